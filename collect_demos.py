@@ -1,0 +1,408 @@
+"""Experts and noisy demonstrations for SMILE.
+
+"Good Better Best: Self-Motivated Imitation Learning for noisy Demonstrations"
+(ICLR 2024 submission, arXiv 2310.15815), Sec. 4.1 "Datasets" and Appendix
+"Results on the experiment setup of checkpoints" / "less proportion of expert data".
+
+    python collect_demos.py --env HalfCheetah-v4                     # data/HalfCheetah-v4/noise.npz
+    python collect_demos.py --env HalfCheetah-v4 --setup checkpoints # data/.../checkpoints.npz
+    python collect_demos.py --env Hopper-v4 --expert-fraction 0.05   # data/.../noise_expert0.05.npz
+    python collect_demos.py --env Hopper-v4 --train-expert --steps 300000
+
+Noise model (Sec. 4.1, the authors' SAC_collect.py): for each noise level sigma in
+{0, .05, .1, .2, .3, .4, .6, .7, .8, .9, 1.0} we record 10 trajectories of at most 1000 steps with
+    a = pi_E(s) + sigma * z,   z ~ N(0, I),
+where pi_E is the deterministic SB3 SAC expert.
+NOTE: like the authors, the noisy action is executed *and* stored unclipped; MuJoCo clamps it to
+the actuator's ctrlrange inside the simulator. Methods that need actions inside the box clip
+them themselves (smile.py does not need to).
+
+File format (.npz, read by smile.py and baselines.py; the names are fixed):
+    observations (N, obs_dim) float32, actions (N, act_dim) float32, rewards (N,) float32,
+    terminals (N,) bool, timeouts (N,) bool,
+    traj_lengths (M,) int64, traj_returns (M,) float64, traj_noise (M,) float64 (NaN: no level),
+    traj_checkpoint (M,) int64 (only with --setup checkpoints), env_id (str), expert_return (float).
+Trajectories are stored contiguously, in the order of traj_lengths.
+
+Experts live in experts/<env>/: expert.pt (the SB3 SAC actor, saved with `Actor.save`, loaded with
+`Actor.load`), checkpoints/actor_<steps>.pt and card.json. Storing the actor alone keeps the six
+experts small; the full SAC model and replay buffer for resuming go to experts/<env>/_train/
+(ignored by git).
+
+Seeds: demonstration episodes use env seeds 10_000 + seed * 1000 + k (k = trajectory index);
+smile.py evaluates with seeds from 100_000 on, so demonstrations and evaluation never share starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0)  # the authors' list
+ENVS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4")
+DEMO_SEED_BASE = 10_000
+
+
+# ---------------------------------------------------------------------------------------------
+# Arguments
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Args:
+    env: str = "HalfCheetah-v4"
+    """gymnasium MuJoCo task id (-v4)"""
+    setup: str = "noise"
+    """'noise': Gaussian noise levels (Sec. 4.1); 'checkpoints': SAC checkpoints (Fig. 6)"""
+    expert_fraction: float | None = None
+    """share of noise-0 trajectories (Fig. 7 uses 0.05 and 0.14); None: 10 per level (9.1%)"""
+    n_per_level: int = 10
+    """trajectories per noise level or per checkpoint (Sec. 4.1: ten)"""
+    levels: tuple = NOISE_LEVELS
+    """noise std levels"""
+    max_steps: int = 1000
+    """maximum trajectory length (the authors' max_length)"""
+    seed: int = 0
+    """seed for the noise and the episodes' starts"""
+    out: str | None = None
+    """output .npz (default data/<env>/<setup>.npz)"""
+    force: bool = False
+    """overwrite an existing output"""
+    expert_dir: str = str(ROOT / "experts")
+    """where experts/<env>/ lives"""
+    train_expert: bool = False
+    """train the SB3 SAC expert from scratch (resumes if interrupted)"""
+    steps: int = 300_000
+    """SAC environment steps for --train-expert"""
+    n_checkpoints: int = 10
+    """checkpoints saved along --train-expert"""
+    eval_episodes: int = 10
+    """episodes of evaluate_policy for the expert card"""
+    import_run: str | None = None
+    """folder of SB3 SAC zips (sac_<steps>_steps.zip) to convert into experts/<env>/ (actor only)"""
+
+
+def parse_args(argv=None) -> Args:
+    d = Args()
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default=d.env, help=f"task id, one of {', '.join(ENVS)} (or any -v4 MuJoCo id)")
+    p.add_argument("--setup", default=d.setup, choices=["noise", "checkpoints"], help="data set kind")
+    p.add_argument("--expert-fraction", type=float, default=None, help="share of noise-0 trajectories, in (0, 1)")
+    p.add_argument("--n-per-level", type=int, default=d.n_per_level, help="trajectories per level/checkpoint")
+    p.add_argument("--levels", type=float, nargs="+", default=list(d.levels), help="noise std levels")
+    p.add_argument("--max-steps", type=int, default=d.max_steps, help="max trajectory length")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
+    p.add_argument("--out", default=None, help="output .npz path")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--expert-dir", default=d.expert_dir, help="folder holding <env>/expert.pt")
+    p.add_argument("--train-expert", action="store_true", help="train the SAC expert (resumable)")
+    p.add_argument("--steps", type=int, default=d.steps, help="SAC steps for --train-expert")
+    p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints during training")
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
+    p.add_argument("--import-run", default=None, help="folder of SB3 SAC .zip checkpoints to ship as this env's expert")
+    a = p.parse_args(argv)
+    args = Args(**{k.replace("-", "_"): v for k, v in vars(a).items()})
+    args.levels = tuple(args.levels)
+    if args.expert_fraction is not None and not 0.0 < args.expert_fraction < 1.0:
+        p.error("--expert-fraction must lie strictly between 0 and 1")
+    if args.n_per_level < 1 or args.max_steps < 1 or args.steps < 1:
+        p.error("--n-per-level, --max-steps and --steps must be positive")
+    return args
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment and expert
+# ---------------------------------------------------------------------------------------------
+def make_env(env_id: str):
+    """gym.make with a clear error for an unknown id."""
+    import gymnasium as gym
+
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as e:
+        raise SystemExit(f"error: unknown environment {env_id!r} ({e}). Try one of: {', '.join(ENVS)}") from None
+
+
+def expert_path(args: Args) -> Path:
+    return Path(args.expert_dir) / args.env / "expert.pt"
+
+
+def load_actor(path: Path, env):
+    """Load an SB3 SAC actor (`Actor.load`) and check that it matches the env's spaces."""
+    from stable_baselines3.sac.policies import Actor
+
+    if not path.exists():
+        raise SystemExit(f"error: no expert at {path}. Train one with:\n"
+                         f"    python collect_demos.py --env {env.spec.id} --train-expert")
+    actor = Actor.load(str(path), device="cpu")
+    if (actor.observation_space.shape != env.observation_space.shape
+            or actor.action_space.shape != env.action_space.shape):
+        raise SystemExit(f"error: expert {path} has spaces obs{actor.observation_space.shape}/"
+                         f"act{actor.action_space.shape}, but {env.spec.id} has obs"
+                         f"{env.observation_space.shape}/act{env.action_space.shape}")
+    return actor
+
+
+def library_versions() -> dict:
+    import gymnasium
+    import mujoco
+    import stable_baselines3
+    import torch
+
+    return {"stable_baselines3": stable_baselines3.__version__, "gymnasium": gymnasium.__version__,
+            "mujoco": mujoco.__version__, "torch": torch.__version__, "numpy": np.__version__}
+
+
+def evaluate_actor(actor, env_id: str, n_episodes: int, seed: int = 2026, max_steps: int | None = None):
+    """Mean and std of the deterministic return with SB3's evaluate_policy on a Monitor-wrapped env."""
+    import gymnasium as gym
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    env = gym.make(env_id, max_episode_steps=max_steps) if max_steps else gym.make(env_id)
+    env = Monitor(env)
+    env.reset(seed=seed)
+    mean, std = evaluate_policy(actor, env, n_eval_episodes=n_episodes, deterministic=True)
+    env.close()
+    return float(mean), float(std)
+
+
+def train_expert(args: Args) -> None:
+    """SB3 SAC with SB3 defaults (MlpPolicy, lr 3e-4, batch 256, buffer 1e6, tau 0.005, gamma 0.99,
+    automatic entropy), as the authors' experts had; checkpoints every steps/n_checkpoints; resumable."""
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)  # one process per core beats one process with two threads here
+    env = make_env(args.env)
+    out_dir = Path(args.expert_dir) / args.env
+    ckpt_dir, train_dir = out_dir / "checkpoints", out_dir / "_train"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    train_dir.mkdir(parents=True, exist_ok=True)
+    every = max(1, args.steps // args.n_checkpoints)
+    state_file = train_dir / "state.json"
+    if (train_dir / "model.zip").exists() and state_file.exists():
+        state = json.loads(state_file.read_text())
+        if state["target_steps"] != args.steps:
+            print(f"note: resuming a run that targeted {state['target_steps']} steps; now {args.steps}")
+        model = SAC.load(train_dir / "model.zip", env=env, device="cpu")
+        model.load_replay_buffer(train_dir / "replay_buffer.pkl")
+        print(f"resuming {args.env} SAC from {model.num_timesteps} steps")
+    else:
+        model = SAC("MlpPolicy", env, seed=args.seed, device="cpu", verbose=0)
+        state = {"wall_s": 0.0}
+    state.update(target_steps=args.steps, seed=state.get("seed", args.seed))
+    t_start, wall_before = time.time(), state["wall_s"]
+
+    class Checkpoints(BaseCallback):
+        def _on_training_start(self):
+            self.bar = tqdm(total=args.steps, initial=self.model.num_timesteps, desc=f"SAC {args.env}",
+                            unit="step", smoothing=0.05, mininterval=5)
+
+        def _on_step(self):
+            self.bar.update(1)
+            n = self.model.num_timesteps
+            if n % every == 0:
+                self.model.actor.save(str(ckpt_dir / f"actor_{n}.pt"))
+                self.model.save(train_dir / "model.zip")
+                self.model.save_replay_buffer(train_dir / "replay_buffer.pkl")
+                state["wall_s"] = wall_before + time.time() - t_start
+                state_file.write_text(json.dumps(state))
+                ep = [e["r"] for e in self.model.ep_info_buffer][-5:]
+                self.bar.write(f"checkpoint {n}: recent training return {np.mean(ep) if ep else float('nan'):.0f}")
+            return True
+
+        def _on_training_end(self):
+            self.bar.close()
+
+    remaining = args.steps - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=Checkpoints(), reset_num_timesteps=False)
+    wall = wall_before + time.time() - t_start
+    mean, std = evaluate_actor(model.actor, args.env, args.eval_episodes)
+    print(f"{args.env} expert after {model.num_timesteps} steps: {mean:.1f} +- {std:.1f} "
+          f"({args.eval_episodes} deterministic episodes)")
+    model.actor.save(str(out_dir / "expert.pt"))
+    write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=state["seed"], wall_s=wall,
+               mean=mean, std=std, episodes=args.eval_episodes,
+               source=f"python collect_demos.py --env {args.env} --train-expert --steps {args.steps}")
+
+
+def import_run(args: Args) -> None:
+    """Ship an existing SB3 SAC run (full .zip checkpoints) as actor-only files plus a fresh card."""
+    import torch
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(1)
+    env = make_env(args.env)
+    zips = sorted(Path(args.import_run).glob("sac_*_steps.zip"), key=lambda p: int(p.stem.split("_")[1]))
+    if not zips:
+        raise SystemExit(f"error: no sac_<steps>_steps.zip in {args.import_run}")
+    out_dir = Path(args.expert_dir) / args.env
+    (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    for z in zips:
+        model = SAC.load(z, device="cpu")
+        if model.observation_space.shape != env.observation_space.shape:
+            raise SystemExit(f"error: {z} does not match {args.env}'s observation space")
+        model.actor.save(str(out_dir / "checkpoints" / f"actor_{z.stem.split('_')[1]}.pt"))
+    model.actor.save(str(out_dir / "expert.pt"))
+    old = Path(args.import_run) / "card.json"
+    old = json.loads(old.read_text()) if old.exists() else {}
+    mean, std = evaluate_actor(model.actor, args.env, args.eval_episodes)
+    print(f"{args.env} expert (imported, {model.num_timesteps} steps): {mean:.1f} +- {std:.1f}")
+    write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=old.get("seed"), wall_s=old.get("wall_s", 0.0),
+               mean=mean, std=std, episodes=args.eval_episodes,
+               source=f"python collect_demos.py --env {args.env} --import-run <SB3 SAC run made with "
+                      f"SB3 defaults, seed {old.get('seed')}, on a 2-core machine>",
+               note="imported from an SB3-defaults SAC run; wall_s unknown (0)")
+
+
+def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, source, note=None):
+    ckpts = sorted((out_dir / "checkpoints").glob("actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    card = {"env_id": env_id, "algorithm": "SB3 SAC, MlpPolicy, SB3 defaults", "steps_trained": steps,
+            "seed": seed, "wall_s": round(wall_s, 1), "eval_return_mean": round(mean, 2),
+            "eval_return_std": round(std, 2), "eval_episodes": episodes,
+            "eval": "evaluate_policy(deterministic=True) on a Monitor env, reset seed 2026",
+            "torch_threads": 1, **library_versions(), "made_by": source,
+            "checkpoints": [int(p.stem.split("_")[1]) for p in ckpts]}
+    if note:
+        card["note"] = note
+    (out_dir / "card.json").write_text(json.dumps(card, indent=1) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# Demonstrations
+# ---------------------------------------------------------------------------------------------
+def level_counts(args: Args) -> list[int]:
+    """Trajectories per level. With --expert-fraction F the noisy levels keep n_per_level each and
+    the noise-0 count is n0 = round(F * n_noisy / (1 - F)), so n0 / (n0 + n_noisy) is as close to F
+    as whole trajectories allow (F=0.05 -> 5/105, F=0.14 -> 16/116 with the default levels)."""
+    counts = [args.n_per_level] * len(args.levels)
+    if args.expert_fraction is not None:
+        if 0.0 not in args.levels:
+            raise SystemExit("error: --expert-fraction needs the noise level 0 in --levels")
+        n_noisy = args.n_per_level * (len(args.levels) - 1)
+        counts[args.levels.index(0.0)] = max(1, round(args.expert_fraction * n_noisy / (1 - args.expert_fraction)))
+    return counts
+
+
+def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
+    """Run one episode per entry in lockstep: a = actor(s) + noise_std * z (executed and stored).
+    The actor is evaluated batched over all running episodes that share it."""
+    import gymnasium as gym
+
+    n = len(seeds)
+    envs = [gym.make(env_id, max_episode_steps=max_steps) for _ in range(n)]
+    obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds)])
+    for e, s in zip(envs, seeds):
+        e.action_space.seed(int(s))
+    act_dim = envs[0].action_space.shape[0]
+    trajs = [dict(obs=[], act=[], rew=[], term=False, trunc=False) for _ in range(n)]
+    alive = np.ones(n, dtype=bool)
+    noise_std = np.asarray(noise_std, dtype=np.float64)
+    while alive.any():
+        idx = np.flatnonzero(alive)
+        act = np.zeros((n, act_dim))
+        for actor in set(actors[i] for i in idx):  # batched forward per distinct actor
+            sel = [i for i in idx if actors[i] is actor]
+            act[sel] = actor.predict(obs[sel], deterministic=True)[0]
+        z = rng.standard_normal((n, act_dim))  # drawn for all, so the noise does not depend on timing
+        act = act + noise_std[:, None] * z  # a = pi_E(s) + sigma * z
+        for i in idx:
+            o2, r, term, trunc, _ = envs[i].step(act[i].astype(np.float32))
+            t = trajs[i]
+            t["obs"].append(obs[i].copy()); t["act"].append(act[i].copy()); t["rew"].append(r)
+            obs[i] = o2
+            if term or trunc:
+                alive[i] = False
+                t["term"], t["trunc"] = bool(term), bool(trunc and not term)
+    for e in envs:
+        e.close()
+    return trajs
+
+
+def collect(args: Args) -> Path:
+    """Write the data set of the chosen setup to an .npz (via a temporary file and rename)."""
+    import torch
+
+    torch.set_num_threads(1)
+    env = make_env(args.env)
+    name = args.setup if args.expert_fraction is None else f"{args.setup}_expert{args.expert_fraction:g}"
+    out = Path(args.out) if args.out else ROOT / "data" / args.env / f"{name}.npz"
+    if out.exists() and not args.force:
+        raise SystemExit(f"error: {out} exists; pass --force to overwrite it or --out for another path")
+    expert = load_actor(expert_path(args), env)
+    card_file = expert_path(args).parent / "card.json"
+    expert_return = json.loads(card_file.read_text())["eval_return_mean"] if card_file.exists() else float("nan")
+
+    if args.setup == "noise":
+        counts = level_counts(args)
+        noise = np.repeat(np.asarray(args.levels, dtype=np.float64), counts)  # ordered by level
+        actors = [expert] * len(noise)
+        ckpt_label = None
+    else:
+        if args.expert_fraction is not None:
+            raise SystemExit("error: --expert-fraction applies to --setup noise only")
+        ckpts = sorted((expert_path(args).parent / "checkpoints").glob("actor_*.pt"),
+                       key=lambda p: int(p.stem.split("_")[1]))
+        if not ckpts:
+            raise SystemExit(f"error: no checkpoints in {expert_path(args).parent / 'checkpoints'}")
+        loaded = [load_actor(p, env) for p in ckpts]
+        actors = [a for a in loaded for _ in range(args.n_per_level)]
+        ckpt_label = np.repeat([int(p.stem.split("_")[1]) for p in ckpts], args.n_per_level)
+        noise = np.zeros(len(actors))  # the checkpoints act deterministically
+    seeds = DEMO_SEED_BASE + args.seed * 1000 + np.arange(len(actors))
+    rng = np.random.default_rng(args.seed)
+    t0 = time.time()
+    trajs = rollout_batch(args.env, actors, noise, seeds, args.max_steps, rng)
+
+    lengths = np.array([len(t["rew"]) for t in trajs], dtype=np.int64)
+    data = dict(
+        observations=np.concatenate([np.asarray(t["obs"], np.float32) for t in trajs]),
+        actions=np.concatenate([np.asarray(t["act"], np.float32) for t in trajs]),
+        rewards=np.concatenate([np.asarray(t["rew"], np.float32) for t in trajs]),
+        terminals=np.concatenate([np.eye(1, n, n - 1, dtype=bool)[0] & t["term"] for t, n in zip(trajs, lengths)]),
+        timeouts=np.concatenate([np.eye(1, n, n - 1, dtype=bool)[0] & t["trunc"] for t, n in zip(trajs, lengths)]),
+        traj_lengths=lengths,
+        traj_returns=np.array([np.sum(np.asarray(t["rew"], np.float32), dtype=np.float64) for t in trajs]),
+        traj_noise=noise if ckpt_label is None else np.full(len(trajs), np.nan),
+        env_id=np.array(args.env),
+        expert_return=np.array(float(expert_return)),
+    )
+    if ckpt_label is not None:
+        data["traj_checkpoint"] = ckpt_label.astype(np.int64)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez_compressed(tmp, **data)
+    os.replace(tmp, out)
+    groups = noise if ckpt_label is None else ckpt_label
+    print(f"wrote {out}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
+    for g in np.unique(groups):
+        m = groups == g
+        label = f"noise {g:.2f}" if ckpt_label is None else f"checkpoint {int(g)}"
+        print(f"  {label}: {m.sum()} trajectories, return {data['traj_returns'][m].mean():9.1f} "
+              f"+- {data['traj_returns'][m].std():7.1f}")
+    return out
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.import_run:
+        import_run(args)
+    elif args.train_expert:
+        train_expert(args)
+    else:
+        collect(args)
+
+
+if __name__ == "__main__":
+    main()
