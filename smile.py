@@ -60,7 +60,7 @@ class Args:
     device: str = arg("auto", "'auto' (cuda if available, else cpu), 'cpu' or 'cuda'")
     threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)")
     # variants (the paper's ablations)
-    no_filter: bool = arg(False, "SMILE w/o filtering: train on the whole data set (Sec. 4.1)")
+    filter: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)")
     naive_reverse: bool = arg(False, "act by T-step denoising with eps_theta instead of pi_phi (App., Fig. 4)")
     naive_spl: bool = arg(False, "naive self-paced learning: drop samples with loss below --spl-threshold (Tab. 2)")
     spl_threshold: float = arg(0.01, "naive SPL: per-dimension MSE ||pi(s)-a||^2/|A| under which a sample is dropped (ours)")
@@ -96,9 +96,9 @@ class Args:
     max_episode_steps: int = arg(1000, "episode length limit of evaluation")
 
     def __post_init__(self):
-        if sum([self.no_filter, self.naive_reverse, self.naive_spl]) > 1:
+        if sum([not self.filter, self.naive_reverse, self.naive_spl]) > 1:
             raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
-        self.variant = ("smile_no_filter" if self.no_filter else "naive_reverse" if self.naive_reverse
+        self.variant = ("smile_no_filter" if not self.filter else "naive_reverse" if self.naive_reverse
                         else "naive_spl" if self.naive_spl else "smile")
         if self.iterations is None:
             self.iterations = int(math.ceil(self.num_samples / self.batch_size))  # Alg. 1: step*B < 2e7
@@ -336,6 +336,19 @@ def predicted_steps(Q, traj_id, n_traj, zero_sigma=True):
 
 
 @torch.no_grad()
+def filter_trajectories(denoiser, act_fn, obs, act, traj_id, kept_traj, sigmas, args: Args):
+    """Alg. 2: score the current data set D with the (EMA) models and keep trajectories with
+    t(tau) > threshold (App.: drop when t(tau) <= 1). Returns (t_tau, keep, applied); the new D is
+    applied only if at least args.min_trajectories remain (Sec. 4.3), else filtering should stop."""
+    idx = torch.nonzero(kept_traj[traj_id]).flatten()  # rows of D
+    act_pi = act_fn(obs[idx])  # a^{pi_phi}, deterministic (B, act_dim)
+    Q = conditioned_q(denoiser, obs[idx], act[idx], act_pi, sigmas)  # Eq. 13, Q_t'(a | a^pi, s)
+    t_tau = predicted_steps(Q, traj_id[idx], len(kept_traj), args.zero_sigma)  # (n_traj,)
+    keep = kept_traj & (t_tau > args.filter_threshold)
+    return t_tau, keep, int(keep.sum()) >= args.min_trajectories
+
+
+@torch.no_grad()
 def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
     """Naive reverse (App., Fig. 4): a_T ~ N(0, sigma_T^2 I), then a_{t-1} = mu_t(a_t, hat a_0) for t = T..1
     (Eq. 10's posterior mean with the one-shot estimate, no noise injected).
@@ -463,7 +476,7 @@ def main(args: Args) -> dict:
     filter_f = open(out / "filter.csv", "w", newline="")
     filter_log = csv.writer(filter_f)
     filter_log.writerow(["iteration", "traj_index", "predicted_t", "kept", "applied"])
-    eval_returns, filtering, train_denoiser = {}, not args.no_filter, True
+    eval_returns, filtering, train_denoiser = {}, args.filter, True
     t_start, train_s, losses, loss_mean = time.time(), 0.0, [], (float("nan"), float("nan"))
 
     def save_weights():
@@ -486,14 +499,9 @@ def main(args: Args) -> dict:
         return returns
 
     def filter_step(iteration):
-        """Alg. 2: score the current data set with the EMA models, drop trajectories with t(tau) <= threshold."""
         nonlocal filtering, train_denoiser
-        idx = rows[kept_traj[traj_id]]
-        act_pi = act_fn(obs_all[idx])  # a^{pi_phi}, deterministic
-        Q = conditioned_q(ema_denoiser.averaged.module, obs_all[idx], act_all[idx], act_pi, sigmas)  # Eq. 13
-        t_tau = predicted_steps(Q, traj_id[idx], n_traj, args.zero_sigma)  # (n_traj,)
-        keep = kept_traj & (t_tau > args.filter_threshold)
-        applied = int(keep.sum()) >= args.min_trajectories
+        t_tau, keep, applied = filter_trajectories(ema_denoiser.averaged.module, act_fn, obs_all, act_all, traj_id,
+                                                   kept_traj, sigmas, args)
         for k in torch.nonzero(kept_traj).flatten().tolist():
             filter_log.writerow([iteration, k, int(t_tau[k]), int(bool(keep[k]) or not applied), int(applied)])
         filter_f.flush()
@@ -577,13 +585,13 @@ def main(args: Args) -> dict:
             if filtering and iteration % args.filter_every == 0 and iteration < args.iterations:
                 if args.naive_spl:
                     spl_step(iteration)
-                elif not args.no_filter:
+                else:
                     filter_step(iteration)
             bar.update(1)
         status = "finished" if status == "running" else status
     except KeyboardInterrupt:
         status = "interrupted"
-        print(f"\ninterrupted at iteration {iteration}: progress so far is in {out}; weights saved")
+        print(f"\ninterrupted at iteration {iteration}: progress so far is in {out}; weights saved", file=sys.stderr)
     finally:
         bar.close()
         save_weights()
