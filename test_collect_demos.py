@@ -1,0 +1,124 @@
+"""Tests of collect_demos.py: the data format, determinism, the expert fraction, the shipped experts."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import collect_demos
+
+ROOT = Path(__file__).resolve().parent
+SHIPPED = sorted(p.parent.name for p in (ROOT / "experts").glob("*/expert.pt"))
+TINY = ["--env", "HalfCheetah-v4", "--levels", "0", "0.5", "--n-per-level", "1", "--max-steps", "50"]
+
+
+def collect(tmp_path, *argv, name="d.npz"):
+    out = tmp_path / name
+    collect_demos.collect(collect_demos.parse_args([*TINY, *argv, "--out", str(out)]))
+    return out
+
+
+def test_format(tmp_path):
+    with np.load(collect(tmp_path)) as d:
+        N = len(d["observations"])
+        assert d["observations"].shape == (N, 17) and d["observations"].dtype == np.float32
+        assert d["actions"].shape == (N, 6) and d["actions"].dtype == np.float32
+        assert d["rewards"].shape == d["terminals"].shape == d["timeouts"].shape == (N,)
+        assert d["traj_lengths"].sum() == N == 100
+        ends = np.cumsum(d["traj_lengths"])
+        returns = [d["rewards"][a:b].sum() for a, b in zip(np.r_[0, ends[:-1]], ends)]
+        assert d["traj_returns"] == pytest.approx(returns, rel=1e-6)
+        assert d["traj_noise"].tolist() == [0.0, 0.5]
+        assert d["timeouts"][ends - 1].all() and d["timeouts"].sum() == 2  # HalfCheetah never terminates
+        assert str(d["env_id"]) == "HalfCheetah-v4" and np.isfinite(d["expert_return"])
+        # the expert (noise 0) earns more than the noise 0.5 trajectory over the same 50 steps
+        assert d["traj_returns"][0] > d["traj_returns"][1]
+        # the stored noisy actions are not clipped (the authors' recipe)
+        assert np.abs(d["actions"][50:]).max() > 1.0
+
+
+def test_same_seed_same_file(tmp_path):
+    a, b = collect(tmp_path, name="a.npz"), collect(tmp_path, name="b.npz")
+    c = collect(tmp_path, "--seed", "1", name="c.npz")
+    with np.load(a) as da, np.load(b) as db, np.load(c) as dc:
+        for k in da.files:
+            np.testing.assert_array_equal(da[k], db[k])
+        assert not np.array_equal(da["actions"], dc["actions"])
+
+
+@pytest.mark.parametrize("fraction,n_expert", [(0.05, 5), (0.14, 16)])
+def test_expert_fraction_counts(fraction, n_expert):
+    args = collect_demos.parse_args(["--env", "HalfCheetah-v4", "--expert-fraction", str(fraction)])
+    counts = collect_demos.level_counts(args)
+    assert counts[0] == n_expert and counts[1:] == [10] * 10
+    assert n_expert / sum(counts) == pytest.approx(fraction, abs=0.01)
+
+
+def test_expert_fraction_file(tmp_path):
+    out = tmp_path / "f.npz"
+    collect_demos.collect(collect_demos.parse_args(
+        ["--env", "HalfCheetah-v4", "--levels", "0", "0.3", "0.6", "--n-per-level", "2", "--max-steps", "20",
+         "--expert-fraction", "0.5", "--out", str(out)]))
+    with np.load(out) as d:
+        assert (d["traj_noise"] == 0).mean() == pytest.approx(0.5)
+
+
+def test_checkpoint_setup(tmp_path):
+    out = tmp_path / "ck.npz"
+    collect_demos.collect(collect_demos.parse_args(
+        ["--env", "HalfCheetah-v4", "--setup", "checkpoints", "--n-per-level", "1", "--max-steps", "30",
+         "--out", str(out)]))
+    card = json.loads((ROOT / "experts" / "HalfCheetah-v4" / "card.json").read_text())
+    with np.load(out) as d:
+        assert d["traj_checkpoint"].tolist() == card["checkpoints"]
+        assert np.isnan(d["traj_noise"]).all()
+
+
+@pytest.mark.parametrize("env_id", SHIPPED)
+def test_shipped_expert_matches_its_card(env_id):
+    """One deterministic episode with SB3's evaluate_policy lands near the card's mean return."""
+    env = collect_demos.make_env(env_id)
+    actor = collect_demos.load_actor(ROOT / "experts" / env_id / "expert.pt", env)
+    card = json.loads((ROOT / "experts" / env_id / "card.json").read_text())
+    mean, _ = collect_demos.evaluate_actor(actor, env_id, n_episodes=1, seed=7)
+    tol = max(0.2 * abs(card["eval_return_mean"]), 4 * card["eval_return_std"], 10.0)
+    assert abs(mean - card["eval_return_mean"]) < tol, (mean, card["eval_return_mean"])
+    assert card["env_id"] == env_id and card["steps_trained"] > 0
+
+
+def test_train_expert_smoke_and_resume(tmp_path):
+    base = ["--env", "Reacher-v4", "--train-expert", "--n-checkpoints", "2", "--eval-episodes", "1",
+            "--expert-dir", str(tmp_path)]
+    collect_demos.main([*base, "--steps", "200"])
+    collect_demos.main([*base, "--steps", "300"])  # resumes from the 200-step state
+    card = json.loads((tmp_path / "Reacher-v4" / "card.json").read_text())
+    assert card["steps_trained"] == 300
+    assert (tmp_path / "Reacher-v4" / "expert.pt").exists()
+    assert len(list((tmp_path / "Reacher-v4" / "checkpoints").glob("actor_*.pt"))) >= 2
+
+
+def run_cli(*argv):
+    return subprocess.run([sys.executable, str(ROOT / "collect_demos.py"), *argv], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+
+
+def test_bad_input(tmp_path):
+    res = run_cli("--env", "Nope-v4", "--out", str(tmp_path / "x.npz"))
+    assert res.returncode != 0 and "unknown environment 'Nope-v4'" in res.stderr
+    res = run_cli("--env", "Hopper-v4", "--expert-dir", str(tmp_path), "--out", str(tmp_path / "x.npz"))
+    assert res.returncode != 0 and "--train-expert" in res.stderr  # missing expert: how to train one
+    # an expert that does not match the env's spaces
+    (tmp_path / "Hopper-v4").mkdir()
+    (tmp_path / "Hopper-v4" / "expert.pt").write_bytes((ROOT / "experts/HalfCheetah-v4/expert.pt").read_bytes())
+    res = run_cli("--env", "Hopper-v4", "--expert-dir", str(tmp_path), "--out", str(tmp_path / "x.npz"))
+    assert res.returncode != 0 and "has spaces" in res.stderr
+    # an existing output is not overwritten
+    existing = collect(tmp_path, name="exists.npz")
+    res = run_cli(*TINY, "--out", str(existing))
+    assert res.returncode != 0 and "--force" in res.stderr
+    assert not list(tmp_path.glob("*.tmp.npz"))
+    res = run_cli("--expert-fraction", "1.5")
+    assert res.returncode == 2 and "between 0 and 1" in res.stderr
