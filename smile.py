@@ -525,13 +525,14 @@ def main(args: Args) -> dict:
         if not kept_rows.any():
             filtering = False  # the data set is empty: naive SPL stops training
 
-    iteration, status = 0, "running"
+    iteration, status, idx = 0, "running", None
     bar = tqdm(total=args.iterations, desc=f"{args.variant} {args.env}", unit="it", mininterval=2, smoothing=0.02)
     try:
         log_eval(0)
         while iteration < args.iterations:  # Alg. 1: while step * batch_size < 2e7
             t_iter = time.perf_counter()
-            idx = rows[kept_rows & kept_traj[traj_id]]
+            if idx is None:  # rows of the current data set D, recomputed after each filter pass
+                idx = rows[kept_rows & kept_traj[traj_id]]
             if len(idx) == 0:
                 status = "stopped: empty data set (naive SPL)"
                 if iteration not in eval_returns:
@@ -587,6 +588,7 @@ def main(args: Args) -> dict:
                     spl_step(iteration)
                 else:
                     filter_step(iteration)
+                idx = None
             bar.update(1)
         status = "finished" if status == "running" else status
     except KeyboardInterrupt:
