@@ -154,9 +154,10 @@ def make_env(env_id: str, **kwargs):
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
 
 
-def load_dataset(args: Args, env) -> dict:
+def load_dataset(args: Args, env, extra=()) -> dict:
     """Read the .npz (format in collect_demos.py) and check it against the env's spaces.
-    SMILE reads only states, actions and trajectory boundaries: never traj_returns or traj_noise."""
+    SMILE reads only states, actions and trajectory boundaries: never traj_returns or traj_noise.
+    `extra` names further keys a caller needs (the baselines), loaded if present (None if not)."""
     path = Path(args.dataset)
     default = Path(ROOT / "data" / args.env / "noise.npz")
     if not path.exists() and path == default and (ROOT / "experts" / args.env / "expert.pt").exists():
@@ -172,6 +173,7 @@ def load_dataset(args: Args, env) -> dict:
         if missing:
             raise SystemExit(f"error: {path} lacks {missing}; expected the collect_demos.py format")
         data = {k: f[k] for k in DATA_KEYS}
+        data.update({k: f[k] if k in f else None for k in extra})
         data_env = str(f["env_id"]) if "env_id" in f else None
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     N = len(data["observations"])

@@ -392,3 +392,9 @@ def test_ctrl_c_keeps_progress_and_weights(tiny_dataset, tmp_path):
     assert "interrupted at iteration" in err
     assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
     assert len(read_progress(out)) >= 2 and (out / "model.pt").exists()
+
+
+def test_readme_lists_every_flag():
+    readme = (ROOT / "README.md").read_text()
+    for f in smile.fields(smile.Args):
+        assert f"`--{f.name.replace('_', '-')}" in readme, f.name

@@ -1,0 +1,486 @@
+"""Baselines of the SMILE paper (Sec. 4.1, Fig. 2, Fig. 7) on the same data, logs and evaluation.
+
+    python baselines.py --algo bc --env HalfCheetah-v4          # offline, Gaussian MLE (the paper's footnote)
+    python baselines.py --algo coil --env HalfCheetah-v4        # offline, curriculum + return filter
+    python baselines.py --algo ileed --env HalfCheetah-v4       # offline, policy + per-demonstrator expertise
+    python baselines.py --algo gail --env HalfCheetah-v4        # online, discriminator + sb3-contrib TRPO
+    python baselines.py --algo rilco --env HalfCheetah-v4       # online, co-trained classifiers + TRPO
+
+Every method reads the data format of collect_demos.py, evaluates its deterministic policy on 10
+episodes with smile.py's evaluator every `--eval-every-samples` samples, and writes config.json,
+progress.csv and summary.json with smile.py's columns and keys. Offline samples are updates x batch
+size (as SMILE's); online samples are environment steps.
+NOTE: demonstration actions are clipped to the action box for every baseline (the noisy actions are
+stored unclipped; MuJoCo would clamp them anyway). SMILE itself trains on them unclipped.
+Facts behind each method: ../shared/notes/baselines.md (sections 1-5 and 7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import smile
+
+ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
+
+
+# ---------------------------------------------------------------------------------------------
+# Hyperparameters
+# ---------------------------------------------------------------------------------------------
+def arg(default, help):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class Args:
+    algo: str = arg("bc", f"one of {', '.join(ALGOS)}")
+    env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id")
+    dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz)")
+    seed: int = arg(0, "random seed")
+    out: str | None = arg(None, "run folder (default runs/<env>/<algo>/seed<k>)")
+    device: str = arg("auto", "'auto', 'cpu' or 'cuda'")
+    threads: int = arg(1, "torch CPU threads")
+    eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)")
+    eval_episodes: int = arg(10, "deterministic evaluation episodes")
+    max_episode_steps: int = arg(1000, "evaluation episode limit")
+    # offline (bc, ileed, coil)
+    num_samples: float = arg(2e7, "offline budget in samples = updates x batch size (SMILE's 2e7)")
+    batch_size: int = arg(256, "offline minibatch (notes: 256)")
+    lr: float = arg(1e-3, "Adam lr of the offline policies (BC, ILEED; COIL uses --coil-lr)")
+    hidden: int = arg(128, "width of the 2-layer tanh policy MLP (SMILE's policy)")
+    # ILEED (notes Sec. 4, adaptation (b): precision scaling)
+    ileed_embed_dim: int = arg(8, "ILEED: dimension of f(s) and of each demonstrator embedding omega_i")
+    ileed_omega_lr: float = arg(1e-2, "ILEED: Adam lr of the embeddings omega_i (official code: 1e-2)")
+    # COIL (notes Sec. 5, the medium-expert rows)
+    coil_traj_per_stage: int = arg(2, "COIL: trajectories selected per stage")
+    coil_updates_per_stage: int = arg(200, "COIL: BC updates per stage")
+    coil_tau: float = arg(0.9, "COIL: running-mean factor of the return filter")
+    coil_pretrain: int = arg(20_000, "COIL: BC updates on the whole data set first")
+    coil_lr: float = arg(1e-4, "COIL: Adam lr (betas 0.25, 0.999)")
+    # online (gail, rilco): sb3-contrib TRPO with rl-zoo's MuJoCo settings
+    env_steps: int = arg(1_000_000, "online budget in environment steps (rl-zoo TRPO MuJoCo: 1e6)")
+    n_envs: int = arg(2, "TRPO parallel envs (rl-zoo: 2)")
+    n_steps: int = arg(1024, "TRPO steps per env per rollout (rl-zoo: 1024)")
+    disc_lr: float = arg(1e-3, "discriminator Adam lr (ikostrikov, RIL-Co)")
+    disc_hidden: int = arg(100, "discriminator 2-layer tanh width (Ho, ikostrikov, RIL-Co)")
+    disc_batch: int = arg(128, "discriminator minibatch (RIL-Co: 128)")
+    grad_pen: float = arg(10.0, "gradient penalty weight (ikostrikov, RIL-Co)")
+    rilco_prior: float = arg(0.5, "RIL-Co: lambda, weight of the pseudo-negatives")
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
+        for name in ("batch_size", "eval_every_samples", "eval_episodes", "env_steps", "n_envs", "n_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive")
+        self.iterations = int(math.ceil(self.num_samples / self.batch_size))
+        self.dataset = self.dataset or str(smile.ROOT / "data" / self.env / "noise.npz")
+        self.out = self.out or str(smile.ROOT / "runs" / self.env / self.algo / f"seed{self.seed}")
+
+
+def parse_args(argv=None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in fields(Args):
+        typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
+        parser.add_argument("--" + f.name.replace("_", "-"), type=typ, default=f.default, help=f.metadata["help"])
+    try:
+        return Args(**vars(parser.parse_args(argv)))
+    except ValueError as e:
+        parser.error(str(e))
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging and evaluation shared by all methods (smile.py's files and columns)
+# ---------------------------------------------------------------------------------------------
+class RunLog:
+    COLUMNS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
+               "denoiser_loss", "policy_loss", "wall_s"]
+
+    def __init__(self, args: Args, env, act_fn, device):
+        self.args, self.t_start, self.evals = args, time.time(), {}
+        self.out = Path(args.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        config = {**asdict(args), "variant": args.algo, "argv": sys.argv, "git_commit": smile.git_commit(),
+                  "samples_are": "environment steps" if args.algo in ("gail", "rilco") else "updates x batch size"}
+        (self.out / "config.json").write_text(json.dumps(config, indent=1))
+        self.file = open(self.out / "progress.csv", "w", newline="")
+        self.csv = csv.writer(self.file)
+        self.csv.writerow(self.COLUMNS)
+        self.actor = smile.Actor(act_fn, env.action_space, device)
+        self.eval_env = smile.make_eval_env(args)
+
+    def eval(self, iteration, samples, n_traj, n_trans, loss=float("nan")):
+        returns = smile.evaluate(self.actor, self.eval_env, smile.EVAL_SEED)
+        self.evals[samples] = (iteration, returns)
+        self.csv.writerow([iteration, samples, f"{returns.mean():.2f}", f"{returns.std():.2f}", n_traj, n_trans,
+                           "nan", f"{loss:.5f}", f"{time.time() - self.t_start:.1f}"])
+        self.file.flush()
+        print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
+              f"  trajectories {n_traj}")
+        return returns
+
+    def finish(self, status, n_traj_final, train_s, iterations) -> dict:
+        self.file.close()
+        self.eval_env.close()
+        keys = sorted(self.evals)
+        means = [float(self.evals[k][1].mean()) for k in keys]
+        summary = {"status": status, "variant": self.args.algo, "env": self.args.env, "seed": self.args.seed,
+                   "final_return_mean": means[-1], "final_return_std": float(self.evals[keys[-1]][1].std()),
+                   "best_return_mean": max(means), "best_iteration": self.evals[keys[int(np.argmax(means))]][0],
+                   "iterations": iterations, "samples": keys[-1], "wall_s": time.time() - self.t_start,
+                   "train_iterations_per_s": iterations / max(train_s, 1e-9), "n_trajectories_final": n_traj_final,
+                   "git_commit": smile.git_commit()}
+        np.savez(self.out / "eval.npz", samples=np.array(keys), returns=np.stack([self.evals[k][1] for k in keys]))
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
+        return summary
+
+
+def demonstrator_ids(data) -> np.ndarray:
+    """Which demonstrator made each trajectory: the grouping by noise level or checkpoint (a label
+    index; ILEED never sees the noise value itself)."""
+    for key in ("traj_checkpoint", "traj_noise"):
+        labels = data.get(key)
+        if labels is not None and np.isfinite(labels).all():
+            return np.unique(labels, return_inverse=True)[1]
+    raise SystemExit("error: ILEED needs the demonstrator of each trajectory (traj_noise or traj_checkpoint); "
+                     "make the data set with collect_demos.py")
+
+
+# ---------------------------------------------------------------------------------------------
+# Offline policies: Gaussian MLP (BC, ILEED) and tanh-Gaussian (COIL)
+# ---------------------------------------------------------------------------------------------
+class GaussianPolicy(nn.Module):
+    """N(mu(s), diag exp(log_std)^2), mu = SMILE's 2x128 tanh MLP on normalised s, log_std state-independent."""
+
+    def __init__(self, obs_mean, obs_std, act_dim, hidden=128, log_std=0.0, learn_std=True):
+        super().__init__()
+        self.register_buffer("obs_mean", obs_mean)
+        self.register_buffer("obs_std", obs_std)
+        self.mu = smile.Policy(len(obs_mean), act_dim, hidden)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)), requires_grad=learn_std)
+
+    def forward(self, obs):
+        return self.mu((obs - self.obs_mean) / self.obs_std)
+
+    def log_prob(self, obs, act, precision=None):
+        """log N(a; mu(s), Sigma / precision) summed over action dimensions."""
+        var = torch.exp(2 * self.log_std) if precision is None else torch.exp(2 * self.log_std) / precision
+        return (-0.5 * (act - self(obs)) ** 2 / var - 0.5 * torch.log(2 * math.pi * var)).sum(-1)
+
+
+def tanh_gaussian_log_prob(mu, act, std=1.0, eps=1e-6):
+    """COIL's ReparamTanhMultivariateGaussian: a = tanh(u), u ~ N(mu, std^2); log p(a) with atanh."""
+    act = act.clamp(-1 + eps, 1 - eps)
+    u = torch.atanh(act)
+    log_n = -0.5 * ((u - mu) / std) ** 2 - math.log(std) - 0.5 * math.log(2 * math.pi)
+    return (log_n - torch.log(1 - act**2 + eps)).sum(-1)
+
+
+def coil_scores(log_prob_per_step, traj_id, n_traj):
+    """COIL's 'alpha2' score: the log-likelihood that 95.45% of a trajectory's steps exceed."""
+    scores = torch.full((n_traj,), -float("inf"))
+    for k in torch.unique(traj_id).tolist():
+        lp = log_prob_per_step[traj_id == k]
+        t_id = max(1, int(0.9545 * len(lp)))
+        scores[k] = torch.kthvalue(lp, len(lp) - t_id + 1).values  # np.partition(lp, -t_id)[-t_id]
+    return scores
+
+
+def train_offline(args: Args, env, data, device) -> dict:
+    obs_all = torch.as_tensor(data["observations"], device=device)
+    low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
+    act_all = torch.max(torch.min(torch.as_tensor(data["actions"], device=device), high), low)  # NOTE: clipped
+    lengths = torch.as_tensor(data["traj_lengths"], device=device)
+    n_traj, act_dim = len(lengths), act_all.shape[1]
+    traj_id = torch.repeat_interleave(torch.arange(n_traj, device=device), lengths)
+    obs_mean, obs_std = obs_all.mean(0), obs_all.std(0) + 1e-3  # demonstrations' statistics
+    gen = torch.Generator(device=device).manual_seed(args.seed)
+    policy = GaussianPolicy(obs_mean, obs_std, act_dim, args.hidden, learn_std=args.algo != "coil").to(device)
+    pool = torch.ones(n_traj, dtype=torch.bool, device=device)  # COIL's remaining trajectories
+    train_rows = torch.arange(len(obs_all), device=device)
+
+    if args.algo == "ileed":  # f(s), omega_i: expertise sigma_i(s) = sigmoid(<f(s), omega_i>)
+        demo = torch.as_tensor(demonstrator_ids(data), device=device)[traj_id]  # (N,)
+        n_demo = int(demo.max()) + 1
+        featurizer = nn.Sequential(nn.Linear(obs_all.shape[1], args.hidden), nn.ReLU(),
+                                   nn.Linear(args.hidden, args.ileed_embed_dim)).to(device)
+        omega = nn.Parameter(torch.randn(n_demo, args.ileed_embed_dim, generator=gen, device=device))
+        opt = torch.optim.Adam([{"params": list(policy.parameters()) + list(featurizer.parameters()), "lr": args.lr},
+                                {"params": [omega], "lr": args.ileed_omega_lr}])
+
+        def expertise(obs, ids):
+            feat = featurizer((obs - obs_mean) / obs_std)
+            return torch.sigmoid((feat * omega[ids]).sum(-1)).clamp(min=1e-3)  # floored as in the notes
+    elif args.algo == "coil":
+        returns = data.get("traj_returns")
+        if returns is None:
+            raise SystemExit("error: COIL needs traj_returns (it is return-based); make the data set with "
+                             "collect_demos.py")
+        returns = torch.as_tensor(returns, dtype=torch.float32)
+        running_mean = min(0.0, float(returns.min()))
+        opt = torch.optim.Adam(policy.parameters(), lr=args.coil_lr, betas=(0.25, 0.999))
+        stage_min_returns = []
+    else:
+        opt = torch.optim.Adam(policy.parameters(), lr=args.lr)
+
+    def loss_fn(idx):
+        obs, act = obs_all[idx], act_all[idx]
+        if args.algo == "ileed":  # adaptation (b): log N(a; mu(s), Sigma / sigma_i(s))
+            return -policy.log_prob(obs, act, expertise(obs, demo[idx])[:, None]).mean()
+        if args.algo == "coil":
+            return -tanh_gaussian_log_prob(policy(obs), act).mean()
+        return -policy.log_prob(obs, act).mean()  # BC: maximum likelihood
+
+    def act_fn(obs):
+        return torch.tanh(policy(obs)) if args.algo == "coil" else policy(obs)
+
+    log = RunLog(args, env, act_fn, device)
+    eval_every = max(1, args.eval_every_samples // args.batch_size)
+    iteration, train_s, status, losses = 0, 0.0, "finished", []
+    n_traj_now = lambda: int(pool.sum())  # noqa: E731
+    log.eval(0, 0, n_traj_now(), len(train_rows))
+    try:
+        while iteration < args.iterations:
+            t0 = time.perf_counter()
+            if args.algo == "coil" and iteration >= args.coil_pretrain and (
+                    iteration - args.coil_pretrain) % args.coil_updates_per_stage == 0:
+                if not pool.any():
+                    status = "finished: COIL's pool is empty"
+                    break
+                with torch.no_grad():  # one stage: the trajectories nearest the current policy
+                    rows = torch.nonzero(pool[traj_id]).flatten()
+                    lp = tanh_gaussian_log_prob(policy(obs_all[rows]), act_all[rows])
+                    scores = coil_scores(lp.cpu(), traj_id[rows].cpu(), n_traj)
+                chosen = torch.topk(scores, min(args.coil_traj_per_stage, int(pool.sum()))).indices.to(device)
+                pool[chosen] = False
+                train_rows = torch.nonzero(torch.isin(traj_id, chosen)).flatten()
+                stage_min_returns.append(float(returns[chosen.cpu()].min()))
+                if len(stage_min_returns) == 4:  # an epoch = 4 stages, then the return filter
+                    running_mean = args.coil_tau * running_mean + (1 - args.coil_tau) * min(stage_min_returns)
+                    pool &= (returns >= running_mean).to(device)
+                    stage_min_returns = []
+            idx = train_rows[torch.randint(len(train_rows), (args.batch_size,), generator=gen, device=device)]
+            loss = loss_fn(idx)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            iteration += 1
+            if iteration % 100 == 0:
+                losses.append(float(loss.detach()))
+                if not math.isfinite(losses[-1]):
+                    raise FloatingPointError(f"NaN/inf loss at iteration {iteration}; try a lower --lr")
+            train_s += time.perf_counter() - t0
+            if iteration % eval_every == 0 or iteration == args.iterations:
+                log.eval(iteration, iteration * args.batch_size, n_traj_now(), len(train_rows),
+                         float(np.mean(losses)) if losses else float("nan"))
+                losses = []
+    except KeyboardInterrupt:
+        status = "interrupted"
+        print(f"\ninterrupted at iteration {iteration}; progress so far is in {args.out}", file=sys.stderr)
+    if iteration * args.batch_size not in log.evals and status != "interrupted":
+        log.eval(iteration, iteration * args.batch_size, n_traj_now(), len(train_rows))
+    torch.save({"policy": policy.state_dict()}, Path(args.out) / "model.pt")
+    summary = log.finish(status, n_traj_now(), train_s, iteration)
+    if args.algo == "ileed":
+        with torch.no_grad():
+            summary["ileed_mean_expertise"] = [float(expertise(obs_all[demo == i], demo[demo == i]).mean())
+                                               for i in range(n_demo)]
+        (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=1))
+    if status == "interrupted":
+        raise SystemExit(130)
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# Online methods: GAIL and RIL-Co on sb3-contrib TRPO
+# ---------------------------------------------------------------------------------------------
+def mlp_discriminator(in_dim, hidden):
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+
+
+def ap_loss(z):
+    """RIL-Co's AP loss (alpha = beta = 0.5): normalised logistic + sigmoid loss, symmetric, in (0, 1)."""
+    logistic, logistic_neg = F.softplus(-z), F.softplus(z)
+    return 0.5 * logistic / (logistic + logistic_neg) + 0.5 * torch.sigmoid(-z)
+
+
+def gradient_penalty(disc, x_real, x_fake):
+    """(||grad D(x_hat)|| - 1)^2 on interpolates (ikostrikov, RIL-Co)."""
+    n = min(len(x_real), len(x_fake))
+    alpha = torch.rand(n, 1)
+    x_hat = (alpha * x_real[:n] + (1 - alpha) * x_fake[:n]).requires_grad_(True)
+    grad = torch.autograd.grad(disc(x_hat).sum(), x_hat, create_graph=True)[0]
+    return ((grad.norm(dim=1) - 1) ** 2).mean()
+
+
+def pseudo_negatives(g_other, candidates, k):
+    """RIL-Co's pseudo-labels: of the candidates, those the *other* classifier scores below 0, the
+    k most negative (fewer if fewer qualify)."""
+    with torch.no_grad():
+        score = g_other(candidates).squeeze(-1)
+    neg = torch.nonzero(score < 0).flatten()
+    return candidates[neg[torch.argsort(score[neg])][:k]]
+
+
+class Discriminators:
+    """GAIL: one logistic classifier D, reward -log(1 - D) = softplus(logit). RIL-Co: two classifiers
+    g1, g2 on a 50/50 split, co-trained with each other's pseudo-negatives, reward AP(-g1(s, a))."""
+
+    def __init__(self, args: Args, demos, in_mean, in_std, gen):
+        self.args, self.gen, self.mean, self.std = args, gen, in_mean, in_std
+        n = 2 if args.algo == "rilco" else 1
+        self.nets = [mlp_discriminator(demos.shape[1], args.disc_hidden) for _ in range(n)]
+        self.opts = [torch.optim.Adam(d.parameters(), lr=args.disc_lr) for d in self.nets]
+        perm = torch.randperm(len(demos), generator=gen)
+        self.splits = [demos[perm]] if n == 1 else [demos[perm[: len(demos) // 2]], demos[perm[len(demos) // 2:]]]
+
+    def logits(self, x, k=0):
+        return self.nets[k]((x - self.mean) / self.std)
+
+    @torch.no_grad()
+    def reward(self, x):
+        z = self.logits(x).squeeze(-1)
+        return F.softplus(z) if self.args.algo == "gail" else ap_loss(-z)
+
+    def sample(self, split, n):
+        return split[torch.randint(len(split), (n,), generator=self.gen)]
+
+    def update(self, agent):
+        """One epoch of minibatches over the agent's (s, a) of the last rollout."""
+        B, lam = self.args.disc_batch, self.args.rilco_prior
+        for lo in range(0, len(agent) - B + 1, B):
+            x_agent = agent[lo:lo + B]
+            for k, (disc, opt) in enumerate(zip(self.nets, self.opts)):
+                g = lambda x, k=k: self.logits(x, k)  # noqa: E731
+                if self.args.algo == "gail":
+                    x_exp = self.sample(self.splits[0], B)
+                    loss = (F.binary_cross_entropy_with_logits(g(x_exp), torch.ones(B, 1))
+                            + F.binary_cross_entropy_with_logits(g(x_agent), torch.zeros(B, 1)))
+                else:
+                    x_exp = self.sample(self.splits[k], B)  # true positives from this classifier's half
+                    cand = self.sample(self.splits[1 - k], 5 * B)  # scored by the other classifier
+                    x_pseudo = pseudo_negatives(lambda x, o=1 - k: self.logits(x, o), cand, B)
+                    loss = ap_loss(g(x_exp)).mean()
+                    if len(x_pseudo) >= 2:
+                        loss = loss + (1 - lam) * ap_loss(-g(x_agent)).mean() + lam * ap_loss(-g(x_pseudo)).mean()
+                    else:
+                        loss = loss + ap_loss(-g(x_agent)).mean()
+                loss = loss + self.args.grad_pen * gradient_penalty(g, x_exp, x_agent)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+
+
+def reward_wrapper_class():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class DiscriminatorReward(VecEnvWrapper):
+        """Replaces the env reward by reward_fn(s, a) (s: the raw observation the action was taken in);
+        the true reward goes to info['true_reward'] and Monitor below keeps the true episode return.
+        The (s, a) pairs are kept for the discriminator's next update."""
+
+        def __init__(self, venv, reward_fn):
+            super().__init__(venv)
+            self.reward_fn, self.pairs, self.last_obs, self.actions = reward_fn, [], None, None
+
+        def reset(self):
+            self.last_obs = self.venv.reset()
+            return self.last_obs
+
+        def step_async(self, actions):
+            self.actions = actions  # SB3 has already clipped them to the box
+            self.venv.step_async(actions)
+
+        def step_wait(self):
+            obs, true_rew, dones, infos = self.venv.step_wait()
+            x = torch.as_tensor(np.concatenate([self.last_obs, self.actions], -1), dtype=torch.float32)
+            self.pairs.append(x)
+            rew = self.reward_fn(x).numpy().astype(np.float32)
+            for info, r in zip(infos, true_rew):
+                info["true_reward"] = float(r)
+            self.last_obs = obs
+            return obs, rew, dones, infos
+
+    return DiscriminatorReward
+
+
+def train_online(args: Args, env, data, device) -> dict:
+    from sb3_contrib import TRPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    low, high = env.action_space.low, env.action_space.high
+    demos = torch.as_tensor(np.concatenate([data["observations"], np.clip(data["actions"], low, high)], -1),
+                            dtype=torch.float32)  # NOTE: clipped, or D could tell them apart by |a| > 1
+    gen = torch.Generator().manual_seed(args.seed)
+    discs = Discriminators(args, demos, demos.mean(0), demos.std(0) + 1e-3, gen)
+    venv = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed)  # Monitor inside: true returns
+    venv = reward_wrapper_class()(venv, discs.reward)
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True)
+    model = TRPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=128, gamma=0.99, gae_lambda=0.95,
+                 cg_max_steps=25, cg_damping=0.1, n_critic_updates=20, learning_rate=1e-3, seed=args.seed,
+                 device="cpu", target_kl=0.04 if args.env.startswith("HalfCheetah") else 0.01)
+
+    def act_fn(obs):
+        obs_norm = venv.normalize_obs(obs.cpu().numpy())
+        return torch.as_tensor(model.predict(obs_norm, deterministic=True)[0])
+
+    log = RunLog(args, env, act_fn, device)
+    wrapper = venv.venv
+
+    class Loop(BaseCallback):
+        def _on_step(self):
+            n = self.model.num_timesteps
+            if n // args.eval_every_samples > (n - args.n_envs) // args.eval_every_samples:
+                log.eval(n // (args.n_envs * args.n_steps), n, len(data["traj_lengths"]), len(demos))
+            return True
+
+        def _on_rollout_end(self):
+            discs.update(torch.cat(wrapper.pairs)[torch.randperm(sum(len(p) for p in wrapper.pairs), generator=gen)])
+            wrapper.pairs.clear()
+
+    t0, status = time.time(), "finished"
+    log.eval(0, 0, len(data["traj_lengths"]), len(demos))
+    try:
+        model.learn(args.env_steps, callback=Loop())
+    except KeyboardInterrupt:
+        status = "interrupted"
+        print(f"\ninterrupted; progress so far is in {args.out}", file=sys.stderr)
+    if model.num_timesteps not in log.evals and status != "interrupted":
+        log.eval(model.num_timesteps // (args.n_envs * args.n_steps), model.num_timesteps,
+                 len(data["traj_lengths"]), len(demos))
+    model.save(Path(args.out) / "model.zip")
+    venv.save(str(Path(args.out) / "vecnormalize.pkl"))
+    summary = log.finish(status, len(data["traj_lengths"]), time.time() - t0,
+                         model.num_timesteps // (args.n_envs * args.n_steps))
+    if status == "interrupted":
+        raise SystemExit(130)
+    return summary
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    smile.seed_everything(args.seed)
+    device = torch.device("cpu") if args.algo in ("gail", "rilco") else torch.device(
+        ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    env = smile.make_env(args.env)
+    data = smile.load_dataset(args, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
+    return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device)
+
+
+if __name__ == "__main__":
+    main(parse_args())
