@@ -1,0 +1,168 @@
+"""Tests of baselines.py: each method end to end on a tiny budget, plus one behavioural check each."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import baselines
+
+ROOT = Path(__file__).resolve().parent
+torch.set_num_threads(1)
+OBS_DIM, ACT_DIM = 17, 6  # HalfCheetah-v4
+W = np.random.default_rng(0).normal(0, 0.15, (OBS_DIM, ACT_DIM)).astype(np.float32)
+
+
+def write_npz(path, obs, act, lengths, noise=None, returns=True):
+    N = len(obs)
+    d = dict(observations=obs.astype(np.float32), actions=act.astype(np.float32), rewards=np.zeros(N, np.float32),
+             terminals=np.zeros(N, bool), timeouts=np.zeros(N, bool), traj_lengths=np.asarray(lengths),
+             traj_noise=np.full(len(lengths), np.nan) if noise is None else np.asarray(noise, float),
+             env_id=np.array("HalfCheetah-v4"))
+    if returns:
+        d["traj_returns"] = -np.arange(len(lengths), dtype=float)
+    np.savez(path, **d)
+    return path
+
+
+def linear_demos(path, noise_levels=(0.05, 0.3, 1.0), n_traj=4, length=250, seed=0, **kw):
+    """Demonstrators a = W s + level * z on random states, n_traj trajectories per level."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(0, 1, (len(noise_levels) * n_traj * length, OBS_DIM))
+    levels = np.repeat(noise_levels, n_traj * length)
+    act = obs @ W + levels[:, None] * rng.normal(0, 1, (len(obs), ACT_DIM))
+    return write_npz(path, obs, act, [length] * (len(noise_levels) * n_traj), np.repeat(noise_levels, n_traj), **kw)
+
+
+TINY_EVAL = ["--eval-episodes", "1", "--max-episode-steps", "10"]
+
+
+def run(algo, dataset, out, *extra):
+    return baselines.main(baselines.parse_args(["--algo", algo, "--dataset", str(dataset), "--out", str(out),
+                                                *TINY_EVAL, *extra]))
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return linear_demos(tmp_path_factory.mktemp("d") / "lin.npz")
+
+
+@pytest.mark.parametrize("algo", baselines.ALGOS)
+def test_each_method_writes_smiles_outputs(algo, demos, tmp_path):
+    budget = (["--env-steps", "1024", "--n-steps", "256", "--eval-every-samples", "512"] if algo in ("gail", "rilco")
+              else ["--num-samples", "12800", "--eval-every-samples", "6400", "--coil-pretrain", "10",
+                    "--coil-updates-per-stage", "10"])
+    summary = run(algo, demos, tmp_path, *budget)
+    for name in ("config.json", "progress.csv", "summary.json", "eval.npz"):
+        assert (tmp_path / name).exists()
+    for key in ("final_return_mean", "final_return_std", "best_return_mean", "iterations", "wall_s",
+                "train_iterations_per_s", "n_trajectories_final"):
+        assert key in summary
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert header == baselines.RunLog.COLUMNS
+    assert np.isfinite(summary["final_return_mean"])
+
+
+def test_bc_recovers_a_linear_policy(tmp_path):
+    data = linear_demos(tmp_path / "bc.npz", noise_levels=(0.1,), n_traj=40)
+    run("bc", data, tmp_path / "run", "--num-samples", str(4000 * 256), "--eval-every-samples", str(10**9))
+    policy = baselines.GaussianPolicy(torch.zeros(OBS_DIM), torch.ones(OBS_DIM), ACT_DIM)
+    policy.load_state_dict(torch.load(tmp_path / "run" / "model.pt")["policy"])
+    obs = torch.randn(2000, OBS_DIM, generator=torch.Generator().manual_seed(5))
+    target = np.clip(obs.numpy() @ W, -1, 1)
+    err = np.sqrt(((policy(obs).detach().numpy() - target) ** 2).mean())
+    assert err < 0.08, err  # the noise std is 0.1 per dimension; the fit is much closer than that
+    assert np.exp(policy.log_std.detach().numpy()).mean() == pytest.approx(0.1, abs=0.04)  # MLE std
+
+
+def test_ileed_ranks_demonstrators_by_their_noise(demos, tmp_path):
+    summary = run("ileed", demos, tmp_path, "--num-samples", str(3000 * 256), "--eval-every-samples", str(10**9))
+    expertise = summary["ileed_mean_expertise"]  # demonstrators in label order 0.05, 0.3, 1.0
+    assert expertise[0] > expertise[1] > expertise[2], expertise
+
+
+def test_coil_selects_the_trajectories_nearest_the_policy():
+    """COIL's 'alpha2' score is the log-likelihood that 95.45% of a trajectory's steps exceed
+    (np.partition(logp, -t_id)[-t_id] in the official code); a stage takes the top-k of it."""
+    gen = torch.Generator().manual_seed(0)
+    traj_id = torch.arange(5).repeat_interleave(40)
+    log_prob = torch.randn(200, generator=gen) - torch.tensor([3.0, 0.1, 1.0, 5.0, 0.5])[traj_id]
+    scores = baselines.coil_scores(log_prob, traj_id, 5)
+    for k in range(5):
+        lp = log_prob[traj_id == k].numpy()
+        t_id = int(0.9545 * len(lp))
+        assert scores[k].item() == pytest.approx(np.partition(lp, -t_id)[-t_id])
+    assert set(torch.topk(scores, 2).indices.tolist()) == {1, 4}  # the two most likely under the policy
+    # with the same spread, the trajectory whose pre-tanh actions sit on the policy's mean is the most likely
+    mu = torch.full((120, ACT_DIM), 0.3)
+    offsets = torch.tensor([0.0, 0.8, -0.8])[torch.arange(3).repeat_interleave(40)]
+    act = torch.tanh(mu + offsets[:, None] + 0.1 * torch.randn(120, ACT_DIM, generator=gen))
+    scores = baselines.coil_scores(baselines.tanh_gaussian_log_prob(mu, act, std=0.3), torch.arange(3).repeat_interleave(40), 3)
+    assert int(scores.argmax()) == 0
+
+
+def test_gail_wrapper_trains_on_discriminator_reward_and_logs_true_return():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env("HalfCheetah-v4", n_envs=2, seed=0, env_kwargs={"max_episode_steps": 20})
+    wrapped = baselines.reward_wrapper_class()(venv, lambda x: torch.full((len(x),), 7.0))
+    wrapped.reset()
+    true_sum, episodes = np.zeros(2), []
+    for _ in range(20):
+        obs, rew, dones, infos = wrapped.step(np.random.default_rng(0).uniform(-1, 1, (2, ACT_DIM)))
+        assert (rew == 7.0).all()  # what the agent is trained on
+        true_sum += [i["true_reward"] for i in infos]
+        episodes += [i["episode"]["r"] for i in infos if "episode" in i]
+    assert episodes == pytest.approx(list(true_sum), abs=1e-3)  # Monitor: the true environment return
+    assert sum(len(p) for p in wrapped.pairs) == 40 and wrapped.pairs[0].shape == (2, OBS_DIM + ACT_DIM)
+
+
+def test_rilco_pseudo_labels_mark_the_planted_noisy_half():
+    """Demos: half expert (actions near a fixed a* = 0.5), half noisy (uniform actions); agent samples:
+    uniform actions. After training, the co-trained classifiers' pseudo-negatives are the noisy half."""
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(4000, OBS_DIM, generator=gen)
+    noisy = torch.arange(4000) % 2 == 1
+    act = torch.where(noisy[:, None], torch.rand(4000, ACT_DIM, generator=gen) * 2 - 1,
+                      0.5 + 0.05 * torch.randn(4000, ACT_DIM, generator=gen))
+    demos = torch.cat([obs, act], -1)
+    args = baselines.Args(algo="rilco")
+    discs = baselines.Discriminators(args, demos, demos.mean(0), demos.std(0), gen)
+    for _ in range(60):
+        agent = torch.cat([torch.randn(640, OBS_DIM, generator=gen), torch.rand(640, ACT_DIM, generator=gen) * 2 - 1], -1)
+        discs.update(agent)
+    is_noisy = {tuple(x.tolist()) for x in demos[noisy][:, -ACT_DIM:]}
+    for k in (0, 1):
+        cand = discs.splits[1 - k][:640]
+        picked = baselines.pseudo_negatives(lambda x, o=1 - k: discs.logits(x, o), cand, 128)
+        assert len(picked) >= 32
+        share = np.mean([tuple(x.tolist()) in is_noisy for x in picked[:, -ACT_DIM:]])
+        assert share >= 0.9, share
+    # the reward is higher on expert pairs than on noisy ones
+    assert discs.reward(demos[~noisy]).mean() > discs.reward(demos[noisy]).mean()
+
+
+def test_bad_input(demos, tmp_path):
+    def cli(*argv):
+        return subprocess.run([sys.executable, str(ROOT / "baselines.py"), *argv], capture_output=True, text=True,
+                              timeout=300, cwd=ROOT)
+
+    res = cli("--algo", "dagger")
+    assert res.returncode == 2 and "unknown --algo 'dagger'" in res.stderr
+    res = cli("--algo", "bc", "--env", "Nope-v4", "--dataset", str(demos))
+    assert res.returncode != 0 and "unknown environment" in res.stderr
+    res = cli("--algo", "bc", "--env", "Hopper-v4", "--dataset", str(demos))
+    assert res.returncode != 0 and "(N, 11)" in res.stderr
+    res = cli("--algo", "bc", "--dataset", str(tmp_path / "missing.npz"))
+    assert res.returncode != 0 and "collect_demos.py" in res.stderr
+    no_returns = linear_demos(tmp_path / "nr.npz", returns=False)
+    res = cli("--algo", "coil", "--dataset", str(no_returns))
+    assert res.returncode != 0 and "COIL needs traj_returns" in res.stderr
+    rng = np.random.default_rng(0)
+    unlabelled = write_npz(tmp_path / "nl.npz", rng.normal(size=(100, OBS_DIM)), rng.normal(size=(100, ACT_DIM)), [50, 50])
+    res = cli("--algo", "ileed", "--dataset", str(unlabelled))
+    assert res.returncode != 0 and "ILEED needs the demonstrator" in res.stderr
