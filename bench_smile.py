@@ -22,7 +22,7 @@ p.add_argument("--threads", type=int, default=1)
 p.add_argument("--out", default=str(smile.ROOT / "results" / "bench_fused_vs_loop.json"))
 a = p.parse_args()
 
-speeds = {"fused": [], "loop": []}
+speeds, commit = {"fused": [], "loop": []}, smile.git_commit()
 with tempfile.TemporaryDirectory() as tmp:
     for r in range(a.repeats):
         for name, flag in (("fused", "--fused-passes"), ("loop", "--no-fused-passes")):
@@ -33,7 +33,7 @@ with tempfile.TemporaryDirectory() as tmp:
 result = {name: max(v) for name, v in speeds.items()}
 result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
               threads=a.threads, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
-              git_commit=smile.git_commit())
+              git_commit=commit)
 Path(a.out).parent.mkdir(parents=True, exist_ok=True)
 Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
 print(f"fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x")
