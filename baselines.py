@@ -17,13 +17,12 @@ Facts behind each method: ../shared/notes/baselines.md (sections 1-5 and 7).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +38,7 @@ ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
-def arg(default, help):
-    return field(default=default, metadata={"help": help})
+arg = smile.arg
 
 
 @dataclass
@@ -91,15 +89,7 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in fields(Args):
-        typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
-        parser.add_argument("--" + f.name.replace("_", "-"), type=typ, default=f.default, help=f.metadata["help"])
-    try:
-        return Args(**vars(parser.parse_args(argv)))
-    except ValueError as e:
-        parser.error(str(e))
+    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -114,11 +114,10 @@ class Args:
             self.out = str(ROOT / "runs" / self.env / self.variant / f"seed{self.seed}")
 
 
-def parse_args(argv=None) -> Args:
-    """argparse built from the dataclass: one flag per field, booleans as --flag/--no-flag."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in fields(Args):
+def parse_args(argv=None, cls=Args, description=__doc__.split("\n\n")[1]):
+    """argparse built from the dataclass `cls`: one flag per field, booleans as --flag/--no-flag."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in fields(cls):
         flag, kw = "--" + f.name.replace("_", "-"), {"help": f.metadata["help"], "default": f.default}
         if f.type == "bool":
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
@@ -126,7 +125,7 @@ def parse_args(argv=None) -> Args:
             typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
             parser.add_argument(flag, type=typ, **kw)
     try:
-        return Args(**vars(parser.parse_args(argv)))
+        return cls(**vars(parser.parse_args(argv)))
     except ValueError as e:
         parser.error(str(e))
 
