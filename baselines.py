@@ -29,6 +29,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from tqdm import tqdm
 
 import smile
 
@@ -242,6 +243,7 @@ def train_offline(args: Args, env, data, device) -> dict:
     iteration, train_s, status, losses = 0, 0.0, "finished", []
     n_traj_now = lambda: int(pool.sum())  # noqa: E731
     log.eval(0, 0, n_traj_now(), len(train_rows))
+    bar = tqdm(total=args.iterations, desc=f"{args.algo} {args.env}", unit="it", mininterval=2)
     try:
         while iteration < args.iterations:
             t0 = time.perf_counter()
@@ -273,6 +275,7 @@ def train_offline(args: Args, env, data, device) -> dict:
                 if not math.isfinite(losses[-1]):
                     raise FloatingPointError(f"NaN/inf loss at iteration {iteration}; try a lower --lr")
             train_s += time.perf_counter() - t0
+            bar.update(1)
             if iteration % eval_every == 0 or iteration == args.iterations:
                 log.eval(iteration, iteration * args.batch_size, n_traj_now(), len(train_rows),
                          float(np.mean(losses)) if losses else float("nan"))
@@ -280,6 +283,7 @@ def train_offline(args: Args, env, data, device) -> dict:
     except KeyboardInterrupt:
         status = "interrupted"
         print(f"\ninterrupted at iteration {iteration}; progress so far is in {args.out}", file=sys.stderr)
+    bar.close()
     if iteration * args.batch_size not in log.evals and status != "interrupted":
         log.eval(iteration, iteration * args.batch_size, n_traj_now(), len(train_rows))
     torch.save({"policy": policy.state_dict()}, Path(args.out) / "model.pt")
@@ -433,7 +437,14 @@ def train_online(args: Args, env, data, device) -> dict:
     wrapper = venv.venv
 
     class Loop(BaseCallback):
+        def _on_training_start(self):
+            self.bar = tqdm(total=args.env_steps, desc=f"{args.algo} {args.env}", unit="step", mininterval=2)
+
+        def _on_training_end(self):
+            self.bar.close()
+
         def _on_step(self):
+            self.bar.update(args.n_envs)
             n = self.model.num_timesteps
             if n // args.eval_every_samples > (n - args.n_envs) // args.eval_every_samples:
                 log.eval(n // (args.n_envs * args.n_steps), n, len(data["traj_lengths"]), len(demos))
