@@ -97,7 +97,7 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--expert-fraction", type=float, default=None, help="share of noise-0 trajectories, in (0, 1)")
     p.add_argument("--n-per-level", type=int, default=d.n_per_level, help="trajectories per level/checkpoint")
     p.add_argument("--levels", type=float, nargs="+", default=list(d.levels), help="noise std levels")
-    p.add_argument("--max-steps", type=int, default=d.max_steps, help="max trajectory length")
+    p.add_argument("--max-steps", type=int, default=d.max_steps, help="max trajectory length (capped by the task's limit)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed")
     p.add_argument("--out", default=None, help="output .npz path")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
@@ -301,7 +301,8 @@ def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
     import gymnasium as gym
 
     n = len(seeds)
-    envs = [gym.make(env_id, max_episode_steps=max_steps) for _ in range(n)]
+    limit = gym.spec(env_id).max_episode_steps  # the task's own limit (Reacher: 50), capped at max_steps
+    envs = [gym.make(env_id, max_episode_steps=min(limit, max_steps) if limit else max_steps) for _ in range(n)]
     obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds)])
     for e, s in zip(envs, seeds):
         e.action_space.seed(int(s))

@@ -93,7 +93,7 @@ class Args:
     # evaluation
     eval_every: int = arg(2500, "iterations between evaluations (authors: 2500)")
     eval_episodes: int = arg(10, "deterministic episodes per evaluation, run in parallel")
-    max_episode_steps: int = arg(1000, "episode length limit of evaluation")
+    max_episode_steps: int = arg(1000, "episode length limit of evaluation (capped by the task's own limit)")
 
     def __post_init__(self):
         if sum([not self.filter, self.naive_reverse, self.naive_spl]) > 1:
@@ -380,10 +380,19 @@ class Actor:
         return np.clip(act, self.low, self.high).reshape(*np.shape(observation)[:-1], -1), None
 
 
+def episode_limit(env_id: str, max_steps: int) -> int:
+    """The task's own time limit (Reacher: 50), capped at max_steps (1000)."""
+    import gymnasium as gym
+
+    limit = gym.spec(env_id).max_episode_steps
+    return min(limit, max_steps) if limit else max_steps
+
+
 def make_eval_env(args: Args):
     from stable_baselines3.common.env_util import make_vec_env
 
-    return make_vec_env(args.env, n_envs=args.eval_episodes, env_kwargs={"max_episode_steps": args.max_episode_steps})
+    steps = episode_limit(args.env, args.max_episode_steps)
+    return make_vec_env(args.env, n_envs=args.eval_episodes, env_kwargs={"max_episode_steps": steps})
 
 
 def evaluate(actor: Actor, vec_env, seed: int) -> np.ndarray:

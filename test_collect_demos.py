@@ -40,6 +40,15 @@ def test_format(tmp_path):
         assert np.abs(d["actions"][50:]).max() > 1.0
 
 
+def test_task_time_limit_is_kept(tmp_path):
+    """Reacher's episodes end after its own 50 steps, not after --max-steps 1000 (as the authors')."""
+    out = tmp_path / "r.npz"
+    collect_demos.collect(collect_demos.parse_args(["--env", "Reacher-v4", "--levels", "0", "--n-per-level", "2",
+                                                    "--out", str(out)]))
+    with np.load(out) as d:
+        assert d["traj_lengths"].tolist() == [50, 50] and d["timeouts"].sum() == 2
+
+
 def test_same_seed_same_file(tmp_path):
     a, b = collect(tmp_path, name="a.npz"), collect(tmp_path, name="b.npz")
     c = collect(tmp_path, "--seed", "1", name="c.npz")

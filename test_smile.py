@@ -398,3 +398,9 @@ def test_readme_lists_every_flag():
     readme = (ROOT / "README.md").read_text()
     for f in smile.fields(smile.Args):
         assert f"`--{f.name.replace('_', '-')}" in readme, f.name
+
+
+def test_evaluation_keeps_the_task_time_limit():
+    assert smile.episode_limit("Reacher-v4", 1000) == 50
+    assert smile.episode_limit("HalfCheetah-v4", 1000) == 1000
+    assert smile.episode_limit("HalfCheetah-v4", 15) == 15
