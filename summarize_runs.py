@@ -75,7 +75,7 @@ def main(runs):
             ax2.plot(x, [p["n_trajectories"] for p in r["progress"]], color=line.get_color())
         if rs[0]["expert_return"]:
             ax.axhline(rs[0]["expert_return"], color="k", ls="--", lw=1, label="expert")
-        ax.set(xlabel="samples (iterations x batch)", ylabel="return (10 episodes)", title=env)
+        ax.set(xlabel="samples (offline: updates x batch; GAIL, RIL-Co: env steps)", ylabel="return (10 episodes)", title=env)
         ax2.set(xlabel="samples", ylabel="trajectories in the data set", title="self-motivated filtering")
         ax.legend(fontsize=8)
         commits = sorted({r["git_commit"][:10] for r in rs})
