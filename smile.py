@@ -17,10 +17,11 @@ Map of this file to the paper:
     diffusion_schedule .......... Eq. 6-7  (beta_t, sigma_t = sqrt(sum_k<=t beta_k^2))
     Denoiser, denoiser_loss ..... Eq. 8    (eps_theta(s, a_t, t))
     Policy, policy_loss ......... Eq. 9-10 (one-step generator pi_phi)
-    conditioned_q, filter_step .. Eq. 13, Prop. 3.3-3.4, Alg. 2
+    conditioned_q ............... Eq. 13, Prop. 3.3-3.4
+    predicted_steps, filter_trajectories  Sec. 3.3 t(tau), Alg. 2
     reverse_sample .............. Appendix "Comparison to Naive Reverse Process"
     spl_step .................... Appendix "Comparison to Naive Self-Paced Learning"
-    train (main) ................ Alg. 1
+    main ........................ Alg. 1 (train loop, evaluation, logging)
 """
 
 from __future__ import annotations
