@@ -25,7 +25,8 @@ a = p.parse_args()
 
 torch.set_num_threads(1)
 weights = torch.load(Path(a.run) / "model.pt")
-args = smile.Args(**{k: v for k, v in weights["args"].items() if k != "variant"})
+known = {f.name for f in smile.fields(smile.Args)}  # a run made before a flag was renamed still loads
+args = smile.Args(**{k: v for k, v in weights["args"].items() if k in known})
 denoiser = smile.Denoiser(weights["obs_dim"], weights["act_dim"], args.T, args.hidden)
 policy = smile.Policy(weights["obs_dim"], weights["act_dim"], args.hidden)
 denoiser.load_state_dict(weights["denoiser"])
