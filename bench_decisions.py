@@ -20,6 +20,7 @@ import smile
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 p.add_argument("--run", default=str(smile.ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
 p.add_argument("--decisions", type=int, default=1000)
+p.add_argument("--out", default=None, help="result .json (default results/bench_decisions_<env>.json)")
 p.add_argument("--repeats", type=int, default=3, help="alternating repeats; the fastest of each is kept")
 a = p.parse_args()
 
@@ -55,8 +56,8 @@ names = list(actors)
 result = {"env": args.env, "decisions": a.decisions, "seconds": best, "all_runs": times,
           "ratio": best[names[1]] / best[names[0]], "run": str(a.run), "command": " ".join(["python"] + sys.argv),
           "seed": 0, "git_commit": commit, "T": args.T}
-out = smile.ROOT / "results" / f"bench_decisions_{args.env}.json"
-out.parent.mkdir(exist_ok=True)
+out = Path(a.out) if a.out else smile.ROOT / "results" / f"bench_decisions_{args.env}.json"
+out.parent.mkdir(parents=True, exist_ok=True)
 out.write_text(json.dumps(result, indent=1) + "\n")
 for k, v in best.items():
     print(f"{k}: {v * 1000:.1f} ms per {a.decisions} decisions")

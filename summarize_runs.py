@@ -28,6 +28,20 @@ def summarize(run: Path) -> dict:
            "git_commit": config["git_commit"], "summary": summary, "progress": curve}
     data = np.load(config["dataset"])
     out["expert_return"] = float(data["expert_return"]) if "expert_return" in data else None
+    out["traj_returns"] = data["traj_returns"].tolist()  # the data set's labels (Fig. 3, Tab. 1)
+    out["traj_noise"] = [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]
+    if "traj_checkpoint" in data:
+        out["traj_checkpoint"] = data["traj_checkpoint"].tolist()
+    if (run / "filter.csv").exists():  # every pass: predicted step t(tau) of each scored trajectory
+        passes = defaultdict(dict)
+        with open(run / "filter.csv") as f:
+            for r in csv.DictReader(f):
+                passes[int(r["iteration"])][int(r["traj_index"])] = (
+                    None if r["predicted_t"] == "" else int(r["predicted_t"]), int(r["kept"]), int(r["applied"]))
+        out["filter_passes"] = [
+            {"iteration": it, "traj_index": list(p), "predicted_t": [v[0] for v in p.values()],
+             "kept": [v[1] for v in p.values()], "applied": int(max(v[2] for v in p.values()))}
+            for it, p in sorted(passes.items())]
     if (run / "filter.csv").exists() and "traj_noise" in data and np.isfinite(data["traj_noise"]).all():
         noise = data["traj_noise"]
         per_pass = defaultdict(lambda: {"kept": Counter(), "predicted_t": defaultdict(list)})
