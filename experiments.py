@@ -59,6 +59,8 @@ class Profile:
     fraction_online_budget: list  # online flags for Fig. 7 (RIL-Co)
     data_flags: list  # flags added to every collect_demos.py call
     data_dir: str | None  # None: the default data/<env>/; else a folder of this profile's own data sets
+    task_seeds: dict | None = None  # env -> its seeds for Fig. 2 / Tab. 2 where fewer than `seeds`
+    reverse_seeds: list | None = None  # seeds of the naive reverse runs (default: `seeds`)
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -76,9 +78,10 @@ PROFILES = {
         online_budget=["--env-steps", "1024", "--n-steps", "256", "--eval-every-samples", "512", *SMOKE_EVAL],
         fraction_online_budget=["--env-steps", "1024", "--n-steps", "256", "--eval-every-samples", "512", *SMOKE_EVAL],
         data_flags=["--n-per-level", "1", "--max-steps", "40"], data_dir="runs/smoke/data"),
-    # QUICK: about 3 hours of one core. Offline methods at 2e6 samples (a tenth of the paper's budget; SMILE
-    # reaches its expert on HalfCheetah by 1.6e6), two seeds; the online baselines only on HalfCheetah at their
-    # full 1e6 steps (20 min each); Fig. 3 / Tab. 1 from full-budget seed-0 SMILE runs.
+    # QUICK: about 3.5 hours of one core. Offline methods at 2e6 samples (a tenth of the paper's budget; SMILE
+    # reaches its expert on HalfCheetah by 1.6e6): seeds 0 and 1 on HalfCheetah and Hopper (the two strong
+    # experts), seed 0 elsewhere; the online baselines only on HalfCheetah at their full 1e6 steps (20 min each);
+    # Fig. 3 / Tab. 1 from full-budget seed-0 SMILE runs.
     "quick": Profile(
         tasks=TASKS, seeds=[0, 1], offline=["smile", "smile_no_filter", "naive_spl", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=[], online_seeds=[],  # GAIL, RIL-Co: the long runs below
@@ -89,7 +92,8 @@ PROFILES = {
         + [("Hopper-v4", "smile"), ("Walker2d-v4", "smile")],
         fig5_task="Hopper-v4",
         smile_budget=["--num-samples", "2e6"], baseline_budget=["--num-samples", "2e6"], online_budget=[],
-        fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None),
+        fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None,
+        task_seeds={"Walker2d-v4": [0], "Ant-v4": [0], "Humanoid-v4": [0], "Reacher-v4": [0]}, reverse_seeds=[0]),
     "paper": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],
@@ -157,10 +161,12 @@ def plan(profile: str) -> list[Run]:
     p, runs = PROFILES[profile], []
     for seed in p.seeds:
         for env in p.tasks:
+            if seed not in (p.task_seeds or {}).get(env, p.seeds):
+                continue
             runs += [make_run(profile, "main", env, m, seed, dataset_path(profile, env)) for m in p.offline]
             if env in p.online_tasks and seed in p.online_seeds:
                 runs += [make_run(profile, "main", env, m, seed, dataset_path(profile, env)) for m in p.online]
-        for env in p.reverse_tasks:
+        for env in p.reverse_tasks if seed in (p.reverse_seeds or p.seeds) else []:
             runs.append(make_run(profile, "reverse", env, "naive_reverse", seed, dataset_path(profile, env)))
         for env in p.ckpt_tasks:
             runs += [make_run(profile, "checkpoints", env, m, seed, dataset_path(profile, env, "checkpoints"))
