@@ -25,13 +25,7 @@ p.add_argument("--repeats", type=int, default=3, help="alternating repeats; the 
 a = p.parse_args()
 
 torch.set_num_threads(1)
-weights = torch.load(Path(a.run) / "model.pt")
-known = {f.name for f in smile.fields(smile.Args)}  # a run made before a flag was renamed still loads
-args = smile.Args(**{k: v for k, v in weights["args"].items() if k in known})
-denoiser = smile.Denoiser(weights["obs_dim"], weights["act_dim"], args.T, args.hidden)
-policy = smile.Policy(weights["obs_dim"], weights["act_dim"], args.hidden)
-denoiser.load_state_dict(weights["denoiser"])
-policy.load_state_dict(weights["policy"])
+args, denoiser, policy = smile.load_run(a.run)
 betas, sigmas = smile.diffusion_schedule(args)
 gen = torch.Generator().manual_seed(0)
 actors = {"one-step pi_phi": policy,

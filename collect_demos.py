@@ -300,9 +300,10 @@ def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
     The actor is evaluated batched over all running episodes that share it."""
     import gymnasium as gym
 
+    from smile import episode_limit  # the task's own limit (Reacher: 50), capped at max_steps
+
     n = len(seeds)
-    limit = gym.spec(env_id).max_episode_steps  # the task's own limit (Reacher: 50), capped at max_steps
-    envs = [gym.make(env_id, max_episode_steps=min(limit, max_steps) if limit else max_steps) for _ in range(n)]
+    envs = [gym.make(env_id, max_episode_steps=episode_limit(env_id, max_steps)) for _ in range(n)]
     obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds)])
     for e, s in zip(envs, seeds):
         e.action_space.seed(int(s))

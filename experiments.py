@@ -306,11 +306,7 @@ def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
 
     import smile
 
-    weights = torch.load(Path(run_dir) / "model.pt")
-    known = {f.name for f in smile.fields(smile.Args)}
-    args = smile.Args(**{k: v for k, v in weights["args"].items() if k in known})
-    den = smile.Denoiser(weights["obs_dim"], weights["act_dim"], args.T, args.hidden)
-    den.load_state_dict(weights["denoiser"])
+    args, den, _ = smile.load_run(run_dir)
     data = np.load(args.dataset)
     obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
     _, sigmas = smile.diffusion_schedule(args)

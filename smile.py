@@ -381,6 +381,18 @@ class Actor:
         return np.clip(act, self.low, self.high).reshape(*np.shape(observation)[:-1], -1), None
 
 
+def load_run(run_dir) -> tuple:
+    """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights); unknown old flags are ignored."""
+    weights = torch.load(Path(run_dir) / "model.pt")
+    known = {f.name for f in fields(Args)}
+    args = Args(**{k: v for k, v in weights["args"].items() if k in known})
+    denoiser = Denoiser(weights["obs_dim"], weights["act_dim"], args.T, args.hidden)
+    policy = Policy(weights["obs_dim"], weights["act_dim"], args.hidden)
+    denoiser.load_state_dict(weights["denoiser"])
+    policy.load_state_dict(weights["policy"])
+    return args, denoiser, policy
+
+
 def episode_limit(env_id: str, max_steps: int) -> int:
     """The task's own time limit (Reacher: 50), capped at max_steps (1000)."""
     import gymnasium as gym

@@ -42,20 +42,19 @@ def summarize(run: Path) -> dict:
             {"iteration": it, "traj_index": list(p), "predicted_t": [v[0] for v in p.values()],
              "kept": [v[1] for v in p.values()], "applied": int(max(v[2] for v in p.values()))}
             for it, p in sorted(passes.items())]
-    if (run / "filter.csv").exists() and "traj_noise" in data and np.isfinite(data["traj_noise"]).all():
+    if "filter_passes" in out and "traj_noise" in data and np.isfinite(data["traj_noise"]).all():
         noise = data["traj_noise"]
-        per_pass = defaultdict(lambda: {"kept": Counter(), "predicted_t": defaultdict(list)})
-        with open(run / "filter.csv") as f:
-            for r in csv.DictReader(f):
-                p = per_pass[int(r["iteration"])]
-                level = f"{noise[int(r['traj_index'])]:g}"
-                p["kept"][level] += int(r["kept"])
-                if r["predicted_t"] != "":
-                    p["predicted_t"][level].append(int(r["predicted_t"]))
-        out["filter_by_noise_level"] = [
-            {"iteration": it, "kept": dict(p["kept"]),
-             "mean_predicted_t": {k: float(np.mean(v)) for k, v in p["predicted_t"].items()}}
-            for it, p in sorted(per_pass.items())]
+        by_level = []
+        for p in out["filter_passes"]:
+            kept, predicted_t = Counter(), defaultdict(list)
+            for k, t, keep in zip(p["traj_index"], p["predicted_t"], p["kept"]):
+                level = f"{noise[k]:g}"
+                kept[level] += keep
+                if t is not None:
+                    predicted_t[level].append(t)
+            by_level.append({"iteration": p["iteration"], "kept": dict(kept),
+                             "mean_predicted_t": {k: float(np.mean(v)) for k, v in predicted_t.items()}})
+        out["filter_by_noise_level"] = by_level
         kept = summary.get("kept_trajectories")
         if kept is not None:
             out["kept_final_by_noise_level"] = dict(Counter(f"{noise[k]:g}" for k in kept))
