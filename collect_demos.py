@@ -78,6 +78,8 @@ class Args:
     """where experts/<env>/ lives"""
     train_expert: bool = False
     """train the SB3 SAC expert from scratch (resumes if interrupted)"""
+    backend: str = "sb3"
+    """SAC implementation for --train-expert: 'sb3' (PyTorch) or 'sbx' (JAX, `pip install sbx-rl`, ~2x faster)"""
     steps: int = 300_000
     """SAC environment steps for --train-expert"""
     n_checkpoints: int = 10
@@ -103,6 +105,8 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--expert-dir", default=d.expert_dir, help="folder holding <env>/expert.pt")
     p.add_argument("--train-expert", action="store_true", help="train the SAC expert (resumable)")
+    p.add_argument("--backend", default=d.backend, choices=["sb3", "sbx"],
+                   help="SAC for --train-expert: sb3 (PyTorch) or sbx (JAX; optional `pip install sbx-rl`)")
     p.add_argument("--steps", type=int, default=d.steps, help="SAC steps for --train-expert")
     p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints during training")
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
@@ -156,8 +160,12 @@ def library_versions() -> dict:
     import stable_baselines3
     import torch
 
-    return {"stable_baselines3": stable_baselines3.__version__, "gymnasium": gymnasium.__version__,
-            "mujoco": mujoco.__version__, "torch": torch.__version__, "numpy": np.__version__}
+    versions = {"stable_baselines3": stable_baselines3.__version__, "gymnasium": gymnasium.__version__,
+                "mujoco": mujoco.__version__, "torch": torch.__version__, "numpy": np.__version__}
+    for name in ("sbx", "jax"):  # the optional --backend sbx, when it was used
+        if name in sys.modules:
+            versions[name] = getattr(sys.modules[name], "__version__", "unknown")
+    return versions
 
 
 def evaluate_actor(actor, env_id: str, n_episodes: int, seed: int = 2026, max_steps: int | None = None):
@@ -174,15 +182,51 @@ def evaluate_actor(actor, env_id: str, n_episodes: int, seed: int = 2026, max_st
     return float(mean), float(std)
 
 
-def train_expert(args: Args) -> None:
-    """SB3 SAC with SB3 defaults (MlpPolicy, lr 3e-4, batch 256, buffer 1e6, tau 0.005, gamma 0.99,
-    automatic entropy), as the authors' experts had; checkpoints every steps/n_checkpoints; resumable."""
+def sb3_actor(env, state_dict=None):
+    """An SB3 SAC `Actor` (MlpPolicy defaults: 256-256 ReLU, tanh-squashed Gaussian) for env's spaces."""
+    from stable_baselines3.sac.policies import SACPolicy
+
+    actor = SACPolicy(env.observation_space, env.action_space, lr_schedule=lambda _: 3e-4).actor
+    if state_dict is not None:
+        actor.load_state_dict(state_dict)
+    return actor.eval()
+
+
+def sbx_to_sb3_actor(model, env):
+    """The actor of an sbx (JAX) SAC as an SB3 `Actor`: the same network (Dense_0-1 hidden, Dense_2 the
+    mean, Dense_3 the log-std; flax kernels are (in, out), torch weights (out, in)), so the shipped
+    experts load with requirements.txt alone. Deterministic actions are tanh(mean) in both."""
     import torch
-    from stable_baselines3 import SAC
+
+    p = model.policy.actor_state.params["params"]
+    names = ["latent_pi.0", "latent_pi.2", "mu", "log_std"]
+    sd = {}
+    for i, name in enumerate(names):
+        sd[f"{name}.weight"] = torch.as_tensor(np.asarray(p[f"Dense_{i}"]["kernel"]).T.copy())
+        sd[f"{name}.bias"] = torch.as_tensor(np.asarray(p[f"Dense_{i}"]["bias"]).copy())
+    return sb3_actor(env, sd)
+
+
+def train_expert(args: Args) -> None:
+    """SAC with SB3 defaults (MlpPolicy 256-256, lr 3e-4, batch 256, buffer 1e6, tau 0.005, gamma 0.99,
+    automatic entropy), as the authors' experts had; checkpoints every steps/n_checkpoints; resumable.
+    --backend sbx runs the same algorithm and defaults in JAX (sbx-rl); its actor is shipped in SB3 format."""
+    import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
     torch.set_num_threads(1)  # one process per core beats one process with two threads here
+    if args.backend == "sbx":
+        os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+        try:
+            from sbx import SAC
+        except ImportError:
+            raise SystemExit("error: --backend sbx needs the optional package sbx-rl: pip install sbx-rl") from None
+        export = lambda model: sbx_to_sb3_actor(model, env)  # noqa: E731
+    else:
+        from stable_baselines3 import SAC
+
+        export = lambda model: model.actor  # noqa: E731
     env = make_env(args.env)
     out_dir = Path(args.expert_dir) / args.env
     ckpt_dir, train_dir = out_dir / "checkpoints", out_dir / "_train"
@@ -192,6 +236,9 @@ def train_expert(args: Args) -> None:
     state_file = train_dir / "state.json"
     if (train_dir / "model.zip").exists() and state_file.exists():
         state = json.loads(state_file.read_text())
+        if state.get("backend", "sb3") != args.backend:
+            raise SystemExit(f"error: {train_dir} holds a --backend {state.get('backend', 'sb3')} run; "
+                             f"resume it with that backend or remove the folder")
         if state["target_steps"] != args.steps:
             print(f"note: resuming a run that targeted {state['target_steps']} steps; now {args.steps}")
         model = SAC.load(train_dir / "model.zip", env=env, device="cpu")
@@ -200,8 +247,13 @@ def train_expert(args: Args) -> None:
     else:
         model = SAC("MlpPolicy", env, seed=args.seed, device="cpu", verbose=0)
         state = {"wall_s": 0.0}
-    state.update(target_steps=args.steps, seed=state.get("seed", args.seed))
+    state.update(target_steps=args.steps, seed=state.get("seed", args.seed), backend=args.backend)
     t_start, wall_before = time.time(), state["wall_s"]
+
+    def atomic(path: Path, save):  # a kill mid-save leaves the previous file whole
+        tmp = path.with_name(path.name + ".tmp")
+        save(tmp)
+        os.replace(tmp, path)
 
     class Checkpoints(BaseCallback):
         def _on_training_start(self):
@@ -212,11 +264,11 @@ def train_expert(args: Args) -> None:
             self.bar.update(1)
             n = self.model.num_timesteps
             if n % every == 0:
-                self.model.actor.save(str(ckpt_dir / f"actor_{n}.pt"))
-                self.model.save(train_dir / "model.zip")
-                self.model.save_replay_buffer(train_dir / "replay_buffer.pkl")
+                atomic(ckpt_dir / f"actor_{n}.pt", lambda p: export(self.model).save(str(p)))
+                atomic(train_dir / "model.zip", lambda p: self.model.save(p))
+                atomic(train_dir / "replay_buffer.pkl", lambda p: self.model.save_replay_buffer(p))
                 state["wall_s"] = wall_before + time.time() - t_start
-                state_file.write_text(json.dumps(state))
+                atomic(state_file, lambda p: p.write_text(json.dumps(state)))
                 ep = [e["r"] for e in self.model.ep_info_buffer][-5:]
                 self.bar.write(f"checkpoint {n}: recent training return {np.mean(ep) if ep else float('nan'):.0f}")
             return True
@@ -228,13 +280,17 @@ def train_expert(args: Args) -> None:
     if remaining > 0:
         model.learn(remaining, callback=Checkpoints(), reset_num_timesteps=False)
     wall = wall_before + time.time() - t_start
-    mean, std = evaluate_actor(model.actor, args.env, args.eval_episodes)
+    actor = export(model)
+    mean, std = evaluate_actor(actor, args.env, args.eval_episodes)
     print(f"{args.env} expert after {model.num_timesteps} steps: {mean:.1f} +- {std:.1f} "
           f"({args.eval_episodes} deterministic episodes)")
-    model.actor.save(str(out_dir / "expert.pt"))
+    actor.save(str(out_dir / "expert.pt"))
+    backend = " --backend sbx" if args.backend == "sbx" else ""
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=state["seed"], wall_s=wall,
                mean=mean, std=std, episodes=args.eval_episodes,
-               source=f"python collect_demos.py --env {args.env} --train-expert --steps {args.steps}")
+               source=f"python collect_demos.py --env {args.env} --train-expert{backend} --steps {args.steps}",
+               algorithm=("sbx SAC (JAX), MlpPolicy, SB3 defaults; actor exported to SB3 format"
+                          if args.backend == "sbx" else None))
 
 
 def import_run(args: Args) -> None:
@@ -266,9 +322,9 @@ def import_run(args: Args) -> None:
                note="imported from an SB3-defaults SAC run; wall_s unknown (0)")
 
 
-def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, source, note=None):
+def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, source, note=None, algorithm=None):
     ckpts = sorted((out_dir / "checkpoints").glob("actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    card = {"env_id": env_id, "algorithm": "SB3 SAC, MlpPolicy, SB3 defaults", "steps_trained": steps,
+    card = {"env_id": env_id, "algorithm": algorithm or "SB3 SAC, MlpPolicy, SB3 defaults", "steps_trained": steps,
             "seed": seed, "wall_s": round(wall_s, 1), "eval_return_mean": round(mean, 2),
             "eval_return_std": round(std, 2), "eval_episodes": episodes,
             "eval": "evaluate_policy(deterministic=True) on a Monitor env, reset seed 2026",
