@@ -17,8 +17,6 @@ Facts behind each method: ../shared/notes/baselines.md (sections 1-5 and 7).
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import sys
 import time
@@ -31,6 +29,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import plumbing
 import smile
 
 ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
@@ -39,7 +38,7 @@ ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
-arg = smile.arg
+arg = plumbing.arg
 
 
 @dataclass
@@ -49,6 +48,7 @@ class Args:
     dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz)")
     seed: int = arg(0, "random seed")
     out: str | None = arg(None, "run folder (default runs/<env>/<algo>/seed<k>)")
+    force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto', 'cpu' or 'cuda'")
     threads: int = arg(1, "torch CPU threads")
     eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)")
@@ -81,61 +81,94 @@ class Args:
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
-        for name in ("batch_size", "eval_every_samples", "eval_episodes", "env_steps", "n_envs", "n_steps"):
+        for name in ("batch_size", "eval_every_samples", "eval_episodes", "env_steps", "n_envs", "n_steps", "hidden",
+                     "max_episode_steps", "threads", "ileed_embed_dim", "coil_traj_per_stage", "coil_updates_per_stage",
+                     "disc_hidden", "disc_batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive")
+        for name in ("num_samples", "lr", "ileed_omega_lr", "coil_lr", "disc_lr"):
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"--{name.replace('_', '-')} must be > 0")
+        if not (0 <= self.coil_tau < 1 and 0 <= self.rilco_prior <= 1 and self.grad_pen >= 0 and self.coil_pretrain >= 0):
+            raise ValueError("need 0 <= --coil-tau < 1, 0 <= --rilco-prior <= 1, --grad-pen >= 0, --coil-pretrain >= 0")
+        plumbing.check_env_id(self.env)
+        plumbing.check_device(self.device)
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))
-        self.dataset = self.dataset or str(smile.ROOT / "data" / self.env / "noise.npz")
-        self.out = self.out or str(smile.ROOT / "runs" / self.env / self.algo / f"seed{self.seed}")
+        self.dataset = self.dataset or str(plumbing.ROOT / "data" / self.env / "noise.npz")
+        self.out = self.out or str(plumbing.ROOT / "runs" / self.env / self.algo / f"seed{self.seed}")
 
 
 def parse_args(argv=None) -> Args:
-    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0])
+    return plumbing.parse_args(argv, Args, __doc__.split("\n\n")[0])
 
 
 # ---------------------------------------------------------------------------------------------
 # Logging and evaluation shared by all methods (smile.py's files and columns)
 # ---------------------------------------------------------------------------------------------
 class RunLog:
-    COLUMNS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
-               "denoiser_loss", "policy_loss", "wall_s"]
+    """smile.py's files, columns and summary for every method, in a plumbing.RunFolder; progress.csv,
+    eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
+    COLUMNS = smile.PROGRESS
 
-    def __init__(self, args: Args, env, act_fn, device):
-        self.args, self.t_start, self.evals = args, time.time(), {}
-        self.out = Path(args.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        config = {**asdict(args), "variant": args.algo, "argv": sys.argv, "git_commit": smile.git_commit(),
+    def __init__(self, args: Args, env, act_fn, device, signals):
+        self.args, self.signals, self.commit = args, signals, plumbing.git_commit()
+        config = {**asdict(args), "dataset": plumbing.repo_path(args.dataset), "out": plumbing.repo_path(args.out),
+                  "dataset_sha256": plumbing.file_sha256(args.dataset), "variant": args.algo, "argv": sys.argv,
+                  "git_commit": self.commit,
                   "samples_are": "environment steps" if args.algo in ("gail", "rilco") else "updates x batch size"}
-        (self.out / "config.json").write_text(json.dumps(config, indent=1))
-        self.file = open(self.out / "progress.csv", "w", newline="")
-        self.csv = csv.writer(self.file)
-        self.csv.writerow(self.COLUMNS)
-        self.actor = smile.Actor(act_fn, env.action_space, device)
-        self.eval_env = smile.make_eval_env(args)
+        with signals.held():
+            self.folder = plumbing.RunFolder(args.out, config, args.force)
+        self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
+        self.actor = plumbing.Actor(act_fn, env.action_space, device)
+        self.eval_env = plumbing.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+
+    def resume_state(self):
+        """The saved training state of an unfinished run of this configuration, or None."""
+        saved = self.folder.load_state() if self.folder.resume else None
+        if saved is not None:
+            self.rows, self.evals, self.wall_before = saved["log_rows"], saved["log_evals"], saved["log_wall_s"]
+            print(f"resuming {self.folder.out} at {saved['log_rows'][-1][1]} samples", file=sys.stderr)
+        return saved
+
+    def wall_s(self):
+        return self.wall_before + time.time() - self.t_start
 
     def eval(self, iteration, samples, n_traj, n_trans, loss=float("nan")):
-        returns = smile.evaluate(self.actor, self.eval_env, smile.EVAL_SEED)
+        returns = plumbing.evaluate(self.actor, self.eval_env)
         self.evals[samples] = (iteration, returns)
-        self.csv.writerow([iteration, samples, f"{returns.mean():.2f}", f"{returns.std():.2f}", n_traj, n_trans,
-                           "nan", f"{loss:.5f}", f"{time.time() - self.t_start:.1f}"])
-        self.file.flush()
+        self.rows.append([iteration, samples, f"{returns.mean():.2f}", f"{returns.std():.2f}", n_traj, n_trans,
+                          "nan", f"{loss:.5f}", f"{self.wall_s():.1f}"])
         print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
               f"  trajectories {n_traj}")
         return returns
 
-    def finish(self, status, n_traj_final, train_s, iterations) -> dict:
-        self.file.close()
+    def save(self, model=None, state=None):
+        """progress.csv, eval.npz, the policy (model: a dict for torch.save) and the training state, each whole."""
+        with self.signals.held():
+            self.folder.write_csv("progress.csv", self.COLUMNS, self.rows)
+            keys = sorted(self.evals)
+            self.folder.write_npz("eval.npz", samples=np.array(keys, dtype=np.int64),
+                                  returns=np.stack([self.evals[k][1] for k in keys]))
+            if model is not None:
+                self.folder.save_torch("model.pt", model)
+            if state is not None:
+                self.folder.save_torch("state.pt", {**state, "log_rows": self.rows, "log_evals": self.evals,
+                                                    "log_wall_s": self.wall_s()})
+
+    def finish(self, status, n_traj_final, train_s, iterations, **extra) -> dict:
         self.eval_env.close()
         keys = sorted(self.evals)
         means = [float(self.evals[k][1].mean()) for k in keys]
         summary = {"status": status, "variant": self.args.algo, "env": self.args.env, "seed": self.args.seed,
-                   "final_return_mean": means[-1], "final_return_std": float(self.evals[keys[-1]][1].std()),
-                   "best_return_mean": max(means), "best_iteration": self.evals[keys[int(np.argmax(means))]][0],
-                   "iterations": iterations, "samples": keys[-1], "wall_s": time.time() - self.t_start,
+                   "final_return_mean": means[-1] if keys else None,
+                   "final_return_std": float(self.evals[keys[-1]][1].std()) if keys else None,
+                   "best_return_mean": max(means) if keys else None,
+                   "best_iteration": self.evals[keys[int(np.argmax(means))]][0] if keys else None,
+                   "iterations": iterations, "samples": keys[-1] if keys else 0, "wall_s": self.wall_s(),
                    "train_iterations_per_s": iterations / max(train_s, 1e-9), "n_trajectories_final": n_traj_final,
-                   "git_commit": smile.git_commit()}
-        np.savez(self.out / "eval.npz", samples=np.array(keys), returns=np.stack([self.evals[k][1] for k in keys]))
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
+                   "git_commit": self.commit, **extra}
+        with self.signals.held():
+            self.folder.write_json("summary.json", summary)
         return summary
 
 
@@ -190,7 +223,7 @@ def coil_scores(log_prob_per_step, traj_id, n_traj):
     return scores
 
 
-def train_offline(args: Args, env, data, device) -> dict:
+def train_offline(args: Args, env, data, device, signals) -> dict:
     obs_all = torch.as_tensor(data["observations"], device=device)
     low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
     act_all = torch.max(torch.min(torch.as_tensor(data["actions"], device=device), high), low)  # NOTE: clipped
@@ -200,8 +233,10 @@ def train_offline(args: Args, env, data, device) -> dict:
     obs_mean, obs_std = obs_all.mean(0), obs_all.std(0) + 1e-3  # demonstrations' statistics
     gen = torch.Generator(device=device).manual_seed(args.seed)
     policy = GaussianPolicy(obs_mean, obs_std, act_dim, args.hidden, learn_std=args.algo != "coil").to(device)
-    pool = torch.ones(n_traj, dtype=torch.bool, device=device)  # COIL's remaining trajectories
-    train_rows = torch.arange(len(obs_all), device=device)
+    # S: what a step changes besides the networks and optimiser (saved with them for a resume)
+    S = {"iteration": 0, "train_s": 0.0, "losses": [], "pool": torch.ones(n_traj, dtype=torch.bool, device=device),
+         "train_rows": torch.arange(len(obs_all), device=device)}  # pool: COIL's remaining trajectories
+    modules = {"policy": policy}
 
     if args.algo == "ileed":  # f(s), omega_i: expertise sigma_i(s) = sigmoid(<f(s), omega_i>)
         demo = torch.as_tensor(demonstrator_ids(data), device=device)[traj_id]  # (N,)
@@ -211,6 +246,7 @@ def train_offline(args: Args, env, data, device) -> dict:
         omega = nn.Parameter(torch.randn(n_demo, args.ileed_embed_dim, generator=gen, device=device))
         opt = torch.optim.Adam([{"params": list(policy.parameters()) + list(featurizer.parameters()), "lr": args.lr},
                                 {"params": [omega], "lr": args.ileed_omega_lr}])
+        modules.update(featurizer=featurizer, omega=nn.ParameterList([omega]))
 
         def expertise(obs, ids):
             feat = featurizer((obs - obs_mean) / obs_std)
@@ -218,14 +254,13 @@ def train_offline(args: Args, env, data, device) -> dict:
     elif args.algo == "coil":
         returns = data.get("traj_returns")
         if returns is None:
-            raise SystemExit("error: COIL needs traj_returns (it is return-based); make the data set with "
-                             "collect_demos.py")
+            plumbing.fail("COIL needs traj_returns (it is return-based); make the data set with collect_demos.py")
         returns = torch.as_tensor(returns, dtype=torch.float32)
-        running_mean = min(0.0, float(returns.min()))
+        S.update(running_mean=min(0.0, float(returns.min())), stage_min_returns=[])
         opt = torch.optim.Adam(policy.parameters(), lr=args.coil_lr, betas=(0.25, 0.999))
-        stage_min_returns = []
     else:
         opt = torch.optim.Adam(policy.parameters(), lr=args.lr)
+    modules["opt"] = opt
 
     def loss_fn(idx):
         obs, act = obs_all[idx], act_all[idx]
@@ -238,63 +273,89 @@ def train_offline(args: Args, env, data, device) -> dict:
     def act_fn(obs):
         return torch.tanh(policy(obs)) if args.algo == "coil" else policy(obs)
 
-    log = RunLog(args, env, act_fn, device)
+    def coil_stage():
+        """One COIL stage: the trajectories nearest the current policy; every 4 stages the return filter."""
+        pool = S["pool"]
+        with torch.no_grad():
+            rows = torch.nonzero(pool[traj_id]).flatten()
+            lp = tanh_gaussian_log_prob(policy(obs_all[rows]), act_all[rows])
+            scores = coil_scores(lp.cpu(), traj_id[rows].cpu(), n_traj)
+        chosen = torch.topk(scores, min(args.coil_traj_per_stage, int(pool.sum()))).indices.to(device)
+        pool[chosen] = False
+        S["train_rows"] = torch.nonzero(torch.isin(traj_id, chosen)).flatten()
+        S["stage_min_returns"].append(float(returns[chosen.cpu()].min()))
+        if len(S["stage_min_returns"]) == 4:  # an epoch = 4 stages, then the return filter
+            S["running_mean"] = args.coil_tau * S["running_mean"] + (1 - args.coil_tau) * min(S["stage_min_returns"])
+            pool &= (returns >= S["running_mean"]).to(device)
+            S["stage_min_returns"] = []
+
+    log = RunLog(args, env, act_fn, device, signals)
+
+    def save():
+        log.save({"policy": policy.state_dict()}, {"modules": {k: m.state_dict() for k, m in modules.items()},
+                                                   "S": S, "gen": gen.get_state()})
+
     eval_every = max(1, args.eval_every_samples // args.batch_size)
-    iteration, train_s, status, losses = 0, 0.0, "finished", []
-    n_traj_now = lambda: int(pool.sum())  # noqa: E731
-    log.eval(0, 0, n_traj_now(), len(train_rows))
-    bar = tqdm(total=args.iterations, desc=f"{args.algo} {args.env}", unit="it", mininterval=2)
+    n_traj_now = lambda: int(S["pool"].sum())  # noqa: E731
+    status, bar = "finished", None
     try:
-        while iteration < args.iterations:
-            t0 = time.perf_counter()
-            if args.algo == "coil" and iteration >= args.coil_pretrain and (
-                    iteration - args.coil_pretrain) % args.coil_updates_per_stage == 0:
-                if not pool.any():
+        saved = log.resume_state()
+        if saved is not None:
+            for k, m in modules.items():
+                m.load_state_dict(saved["modules"][k])
+            S.update(saved["S"])
+            gen.set_state(saved["gen"])
+        if not log.evals:
+            log.eval(0, 0, n_traj_now(), len(S["train_rows"]))
+            save()
+        bar = tqdm(total=args.iterations, initial=S["iteration"], desc=f"{args.algo} {args.env}", unit="it",
+                   mininterval=2)
+        while S["iteration"] < args.iterations:
+            t0, it = time.perf_counter(), S["iteration"]
+            if args.algo == "coil" and it >= args.coil_pretrain and (it - args.coil_pretrain) % args.coil_updates_per_stage == 0:
+                if not S["pool"].any():
                     status = "finished: COIL's pool is empty"
                     break
-                with torch.no_grad():  # one stage: the trajectories nearest the current policy
-                    rows = torch.nonzero(pool[traj_id]).flatten()
-                    lp = tanh_gaussian_log_prob(policy(obs_all[rows]), act_all[rows])
-                    scores = coil_scores(lp.cpu(), traj_id[rows].cpu(), n_traj)
-                chosen = torch.topk(scores, min(args.coil_traj_per_stage, int(pool.sum()))).indices.to(device)
-                pool[chosen] = False
-                train_rows = torch.nonzero(torch.isin(traj_id, chosen)).flatten()
-                stage_min_returns.append(float(returns[chosen.cpu()].min()))
-                if len(stage_min_returns) == 4:  # an epoch = 4 stages, then the return filter
-                    running_mean = args.coil_tau * running_mean + (1 - args.coil_tau) * min(stage_min_returns)
-                    pool &= (returns >= running_mean).to(device)
-                    stage_min_returns = []
-            idx = train_rows[torch.randint(len(train_rows), (args.batch_size,), generator=gen, device=device)]
+                coil_stage()
+            idx = S["train_rows"][torch.randint(len(S["train_rows"]), (args.batch_size,), generator=gen, device=device)]
             loss = loss_fn(idx)
+            if not torch.isfinite(loss):
+                print(f"\ndiverged at iteration {it}: loss {float(loss)}; the last finite weights are kept "
+                      f"(try a lower --lr)", file=sys.stderr)
+                status = "diverged"
+                break
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            iteration += 1
-            if iteration % 100 == 0:
-                losses.append(float(loss.detach()))
-                if not math.isfinite(losses[-1]):
-                    raise FloatingPointError(f"NaN/inf loss at iteration {iteration}; try a lower --lr")
-            train_s += time.perf_counter() - t0
+            S["iteration"] = it = it + 1
+            if it % 100 == 0:
+                S["losses"].append(float(loss.detach()))
+            S["train_s"] += time.perf_counter() - t0
             bar.update(1)
-            if iteration % eval_every == 0 or iteration == args.iterations:
-                log.eval(iteration, iteration * args.batch_size, n_traj_now(), len(train_rows),
-                         float(np.mean(losses)) if losses else float("nan"))
-                losses = []
-    except KeyboardInterrupt:
-        status = "interrupted"
-        print(f"\ninterrupted at iteration {iteration}; progress so far is in {args.out}", file=sys.stderr)
+            if it % eval_every == 0 or it == args.iterations:
+                log.eval(it, it * args.batch_size, n_traj_now(), len(S["train_rows"]),
+                         float(np.mean(S["losses"])) if S["losses"] else float("nan"))
+                S["losses"] = []
+                save()
+    except plumbing.Interrupted as stop:
+        if bar is not None:
+            bar.close()
+        print(f"\ninterrupted ({stop}) at iteration {S['iteration']}: rerun the same command to resume from the "
+              f"last evaluation; progress so far is in {args.out}", file=sys.stderr)
+        log.finish("interrupted", n_traj_now(), S["train_s"], S["iteration"])
+        raise SystemExit(stop.exit_code)
     bar.close()
-    if iteration * args.batch_size not in log.evals and status != "interrupted":
-        log.eval(iteration, iteration * args.batch_size, n_traj_now(), len(train_rows))
-    torch.save({"policy": policy.state_dict()}, Path(args.out) / "model.pt")
-    summary = log.finish(status, n_traj_now(), train_s, iteration)
+    if S["iteration"] * args.batch_size not in log.evals and status != "diverged":
+        log.eval(S["iteration"], S["iteration"] * args.batch_size, n_traj_now(), len(S["train_rows"]))
+    save()
+    extra = {}
     if args.algo == "ileed":
         with torch.no_grad():
-            summary["ileed_mean_expertise"] = [float(expertise(obs_all[demo == i], demo[demo == i]).mean())
-                                               for i in range(n_demo)]
-        (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=1))
-    if status == "interrupted":
-        raise SystemExit(130)
+            extra["ileed_mean_expertise"] = [float(expertise(obs_all[demo == i], demo[demo == i]).mean())
+                                             for i in range(n_demo)]
+    summary = log.finish(status, n_traj_now(), S["train_s"], S["iteration"], **extra)
+    if status == "diverged":
+        raise SystemExit(1)
     return summary
 
 
@@ -411,7 +472,7 @@ def reward_wrapper_class():
     return DiscriminatorReward
 
 
-def train_online(args: Args, env, data, device) -> dict:
+def train_online(args: Args, env, data, device, signals) -> dict:
     from sb3_contrib import TRPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -433,7 +494,7 @@ def train_online(args: Args, env, data, device) -> dict:
         obs_norm = venv.normalize_obs(obs.cpu().numpy())
         return torch.as_tensor(model.predict(obs_norm, deterministic=True)[0])
 
-    log = RunLog(args, env, act_fn, device)
+    log = RunLog(args, env, act_fn, device, signals)
     wrapper = venv.venv
 
     class Loop(BaseCallback):
@@ -448,6 +509,7 @@ def train_online(args: Args, env, data, device) -> dict:
             n = self.model.num_timesteps
             if n // args.eval_every_samples > (n - args.n_envs) // args.eval_every_samples:
                 log.eval(n // (args.n_envs * args.n_steps), n, len(data["traj_lengths"]), len(demos))
+                log.save()
             return True
 
         def _on_rollout_end(self):
@@ -455,22 +517,24 @@ def train_online(args: Args, env, data, device) -> dict:
             wrapper.pairs.clear()
 
     t0, status = time.time(), "finished"
-    log.eval(0, 0, len(data["traj_lengths"]), len(demos))
     try:
+        log.eval(0, 0, len(data["traj_lengths"]), len(demos))
+        log.save()
         model.learn(args.env_steps, callback=Loop())
-    except KeyboardInterrupt:
-        status = "interrupted"
-        print(f"\ninterrupted; progress so far is in {args.out}", file=sys.stderr)
-    if model.num_timesteps not in log.evals and status != "interrupted":
+    except plumbing.Interrupted as stop:  # online runs are not resumable: a rerun starts over
+        print(f"\ninterrupted ({stop}); progress so far is in {args.out}", file=sys.stderr)
+        log.finish("interrupted", len(data["traj_lengths"]), time.time() - t0,
+                   model.num_timesteps // (args.n_envs * args.n_steps))
+        raise SystemExit(stop.exit_code)
+    if model.num_timesteps not in log.evals:
         log.eval(model.num_timesteps // (args.n_envs * args.n_steps), model.num_timesteps,
                  len(data["traj_lengths"]), len(demos))
-    model.save(Path(args.out) / "model.zip")
-    venv.save(str(Path(args.out) / "vecnormalize.pkl"))
-    summary = log.finish(status, len(data["traj_lengths"]), time.time() - t0,
-                         model.num_timesteps // (args.n_envs * args.n_steps))
-    if status == "interrupted":
-        raise SystemExit(130)
-    return summary
+    with signals.held():
+        log.save()
+        plumbing.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))
+        plumbing.atomic_write(Path(args.out) / "vecnormalize.pkl", lambda p: venv.save(str(p)))
+    return log.finish(status, len(data["traj_lengths"]), time.time() - t0,
+                      model.num_timesteps // (args.n_envs * args.n_steps))
 
 
 def main(args: Args) -> dict:
@@ -478,9 +542,19 @@ def main(args: Args) -> dict:
     smile.seed_everything(args.seed)
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
-    env = smile.make_env(args.env)
-    data = smile.load_dataset(args, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
-    return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device)
+    env = plumbing.make_env(args.env)
+    data = plumbing.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
+    with plumbing.StopSignals() as signals:
+        try:
+            return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device, signals)
+        except plumbing.Interrupted as stop:  # before the training loop began (a signal while setting up)
+            out = Path(args.out)
+            if (out / "config.json").exists() and not (out / "summary.json").exists():
+                plumbing.write_text(out / "summary.json", plumbing.strict_json(
+                    {"status": "interrupted", "variant": args.algo, "env": args.env, "seed": args.seed,
+                     "final_return_mean": None, "iterations": 0, "samples": 0}))
+            print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)
+            raise SystemExit(stop.exit_code)
 
 
 if __name__ == "__main__":

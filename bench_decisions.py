@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import plumbing
 import smile
 
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-p.add_argument("--run", default=str(smile.ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
+p.add_argument("--run", default=str(plumbing.ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
 p.add_argument("--decisions", type=int, default=1000)
 p.add_argument("--out", default=None, help="result .json (default results/bench_decisions_<env>.json)")
 p.add_argument("--repeats", type=int, default=3, help="alternating repeats; the fastest of each is kept")
@@ -31,10 +32,10 @@ gen = torch.Generator().manual_seed(0)
 actors = {"one-step pi_phi": policy,
           "naive reverse (T denoiser passes)": lambda obs: smile.reverse_sample(denoiser, obs, betas, sigmas, gen)}
 
-env, times, commit = smile.make_env(args.env), {k: [] for k in actors}, smile.git_commit()
+env, times, commit = plumbing.make_env(args.env), {k: [] for k in actors}, plumbing.git_commit()
 for _ in range(a.repeats):
     for name, act_fn in actors.items():
-        obs, _ = env.reset(seed=smile.EVAL_SEED)
+        obs, _ = env.reset(seed=plumbing.EVAL_SEED)
         spent = 0.0
         with torch.no_grad():
             for _ in range(a.decisions):
@@ -50,7 +51,7 @@ names = list(actors)
 result = {"env": args.env, "decisions": a.decisions, "seconds": best, "all_runs": times,
           "ratio": best[names[1]] / best[names[0]], "run": str(a.run), "command": " ".join(["python"] + sys.argv),
           "seed": 0, "git_commit": commit, "T": args.T}
-out = Path(a.out) if a.out else smile.ROOT / "results" / f"bench_decisions_{args.env}.json"
+out = Path(a.out) if a.out else plumbing.ROOT / "results" / f"bench_decisions_{args.env}.json"
 out.parent.mkdir(parents=True, exist_ok=True)
 out.write_text(json.dumps(result, indent=1) + "\n")
 for k, v in best.items():

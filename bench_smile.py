@@ -4,6 +4,9 @@
 
 Both run the same training (smile.main, --no-filter, no evaluation until the end) on the same data in
 this one process, one after the other, alternating, so the two numbers share the machine's load.
+The reference loop is `reference_update_denoiser` below: the 10 passes of Alg. 1 one by one, each with
+the time path computed per row, gradients accumulated, then one Adam step. It computes the same
+gradient as smile.update_denoiser (test_smile.py checks it) and replaces it for the "loop" runs.
 Writes results/bench_fused_vs_loop.json with the command, seed and git commit."""
 
 import argparse
@@ -12,28 +15,57 @@ import sys
 import tempfile
 from pathlib import Path
 
+import torch
+
+import plumbing
 import smile
 
-p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-p.add_argument("--env", default="HalfCheetah-v4")
-p.add_argument("--iterations", type=int, default=3000)
-p.add_argument("--repeats", type=int, default=2, help="alternating runs of each")
-p.add_argument("--threads", type=int, default=1)
-p.add_argument("--out", default=str(smile.ROOT / "results" / "bench_fused_vs_loop.json"))
-a = p.parse_args()
 
-speeds, commit = {"fused": [], "loop": []}, smile.git_commit()
-with tempfile.TemporaryDirectory() as tmp:
-    for r in range(a.repeats):
-        for name, flag in (("fused", "--fused-passes"), ("loop", "--no-fused-passes")):
-            args = smile.parse_args(["--env", a.env, "--no-filter", flag, "--iterations", str(a.iterations),
-                                     "--eval-every", str(10 * a.iterations), "--eval-episodes", "1",
-                                     "--threads", str(a.threads), "--out", f"{tmp}/{name}{r}"])
-            speeds[name].append(smile.main(args)["train_iterations_per_s"])
-result = {name: max(v) for name, v in speeds.items()}
-result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
-              threads=a.threads, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
-              git_commit=commit)
-Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
-print(f"fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x")
+def reference_update_denoiser(state, obs, act_0, args):
+    """Alg. 1 as written: `denoiser_passes` separate passes of Eq. 8, loss / P accumulated, one step."""
+    P = args.denoiser_passes
+    state.opt_denoiser.zero_grad(set_to_none=True)
+    t, eps = smile.draw_t_eps(P * args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
+    total = 0.0
+    for t_p, eps_p in zip(t.chunk(P), eps.chunk(P)):
+        loss_p = smile.denoiser_loss(state.denoiser, obs, act_0, t_p, eps_p, state.sigmas, args.denoiser_loss,
+                                     t_table=False) / P
+        loss_p.backward()
+        total = total + loss_p.detach()
+    state.opt_denoiser.step()
+    return total
+
+
+def run(argv, reference: bool) -> dict:
+    fused = smile.update_denoiser
+    smile.update_denoiser = reference_update_denoiser if reference else fused
+    try:
+        return smile.main(smile.parse_args(argv))
+    finally:
+        smile.update_denoiser = fused
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="HalfCheetah-v4")
+    p.add_argument("--iterations", type=int, default=3000)
+    p.add_argument("--repeats", type=int, default=2, help="alternating runs of each")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=str(plumbing.ROOT / "results" / "bench_fused_vs_loop.json"))
+    a = p.parse_args()
+
+    speeds, commit = {"fused": [], "loop": []}, plumbing.git_commit()
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(a.repeats):
+            for name in ("fused", "loop"):
+                argv = ["--env", a.env, "--no-filter", "--iterations", str(a.iterations),
+                        "--eval-every", str(10 * a.iterations), "--eval-episodes", "1",
+                        "--threads", str(a.threads), "--out", f"{tmp}/{name}{r}"]
+                speeds[name].append(run(argv, reference=name == "loop")["train_iterations_per_s"])
+    result = {name: max(v) for name, v in speeds.items()}
+    result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
+                  threads=a.threads, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
+                  git_commit=commit)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x")

@@ -356,7 +356,7 @@ def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
     The actor is evaluated batched over all running episodes that share it."""
     import gymnasium as gym
 
-    from smile import episode_limit  # the task's own limit (Reacher: 50), capped at max_steps
+    from plumbing import episode_limit  # the task's own limit (Reacher: 50), capped at max_steps
 
     n = len(seeds)
     envs = [gym.make(env_id, max_episode_steps=episode_limit(env_id, max_steps)) for _ in range(n)]
@@ -398,6 +398,13 @@ def collect(args: Args) -> Path:
     out = Path(args.out) if args.out else ROOT / "data" / args.env / f"{name}.npz"
     if out.exists() and not args.force:
         raise SystemExit(f"error: {out} exists; pass --force to overwrite it or --out for another path")
+    try:  # fail now, not after the rollouts
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.with_name(out.name + ".tmp.npz")
+        probe.touch()
+        probe.unlink()
+    except OSError as e:
+        raise SystemExit(f"error: cannot write {out} ({e.strerror or e})") from None
     expert = load_actor(expert_path(args), env)
     card_file = expert_path(args).parent / "card.json"
     expert_return = json.loads(card_file.read_text())["eval_return_mean"] if card_file.exists() else float("nan")

@@ -304,6 +304,7 @@ def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
     import numpy as np
     import torch
 
+    import plumbing
     import smile
 
     args, den, _ = smile.load_run(run_dir)
@@ -312,7 +313,7 @@ def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
     _, sigmas = smile.diffusion_schedule(args)
     gen = torch.Generator().manual_seed(seed)
     out = {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
-           "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": smile.git_commit(), "seed": seed,
+           "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": plumbing.git_commit(), "seed": seed,
            "curves": {}}
     with torch.no_grad():
         for k in steps:

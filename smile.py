@@ -14,50 +14,49 @@ the current policy, and the demonstrations that are not better than the policy a
 
 Map of this file to the paper:
     Args ........................ Appendix "Hyperparameters"
-    diffusion_schedule .......... Eq. 6-7  (beta_t, sigma_t = sqrt(sum_k<=t beta_k^2))
+    diffusion_schedule, q_sample  Eq. 6-7  (beta_t, sigma_t = sqrt(sum_k<=t beta_k^2), a_t = a_0 + sigma_t eps)
     Denoiser, denoiser_loss ..... Eq. 8    (eps_theta(s, a_t, t))
-    Policy, policy_loss ......... Eq. 9-10 (one-step generator pi_phi)
+    update_denoiser ............. Alg. 1   (10 passes of Eq. 8, one Adam step)
+    Policy, one_shot_estimate,
+    posterior_mean, policy_loss . Eq. 9-10 (one-step generator pi_phi)
+    EMA ......................... Alg. 1   (EMA copies, used for evaluation and filtering)
     conditioned_q ............... Eq. 13, Prop. 3.3-3.4
-    predicted_steps, filter_trajectories  Sec. 3.3 t(tau), Alg. 2
+    predicted_steps ............. Sec. 3.3 t(tau)
+    self_motivated_filter ....... Alg. 2   (keep t(tau) > 1; below the minimum of 10: stop, freeze eps_theta)
+    naive_spl_filter ............ Appendix "Comparison to Naive Self-Paced Learning"
     reverse_sample .............. Appendix "Comparison to Naive Reverse Process"
-    spl_step .................... Appendix "Comparison to Naive Self-Paced Learning"
-    main ........................ Alg. 1 (train loop, evaluation, logging)
+    TrainState .................. everything Alg. 1 updates (saved at every evaluation; runs resume from it)
+    train ....................... Alg. 1   (the loop)
+    main ........................ plumbing: data, run folder, evaluation, files (plumbing.py)
 """
 
 from __future__ import annotations
 
-import argparse
-import csv
-import json
+import copy
 import math
-import os
-import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-ROOT = Path(__file__).resolve().parent
-EVAL_SEED = 100_000  # evaluation episodes start here; demonstrations use 10_000+ (collect_demos.py)
+import plumbing
+from plumbing import ROOT, arg
 
 
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters (the paper's defaults; every field cites its source)
 # ---------------------------------------------------------------------------------------------
-def arg(default, help):
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class Args:
-    env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id")
+    env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id (-v4)")
     dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz, made if missing)")
     seed: int = arg(0, "random seed (torch, numpy, data sampling, eval start noise)")
     out: str | None = arg(None, "run folder (default runs/<env>/<variant>/seed<k>)")
+    force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto' (cuda if available, else cpu), 'cpu' or 'cuda'")
     threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)")
     # variants (the paper's ablations)
@@ -73,13 +72,11 @@ class Args:
     denoiser_loss: str = arg("l1", "'l1' (App.: 'l1-norm performs better') or 'l2' (Eq. 8)")
     hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)")
     # one-step generator (Sec. 3.2)
-    posterior_weight: bool = arg(False, "weight Eq. 10 by (beta_t^2/sigma_t^2)^2, the literal posterior-mean MSE")
+    posterior_weight: bool = arg(False, "Eq. 10 as written: distance of the posterior means, i.e. weight (beta_t^2/sigma_t^2)^2")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)")
     lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)")
     denoiser_passes: int = arg(10, "loss passes of eps_theta per iteration, accumulated then one step (App., Alg. 1)")
-    fused_passes: bool = arg(True, "fused passes (one batch of passes*batch rows, time path per step, fused Adam);"
-                             " --no-fused-passes is the straightforward reference loop (same gradient)")
     ema_decay: float = arg(0.995, "EMA decay of both networks (App.; authors' 0.995)")
     ema_every: int = arg(10, "iterations between EMA updates (Alg. 1, update_ema_every; authors' 10)")
     ema_start: int = arg(1000, "before this iteration the EMA copy is reset to the live weights (authors)")
@@ -92,7 +89,7 @@ class Args:
     min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)")
     freeze_denoiser: bool = arg(True, "stop training eps_theta once filtering stops (authors' paper-era code)")
     # evaluation
-    eval_every: int = arg(2500, "iterations between evaluations (authors: 2500)")
+    eval_every: int = arg(2500, "iterations between evaluations, each followed by a save of the training state (authors: 2500)")
     eval_episodes: int = arg(10, "deterministic episodes per evaluation, run in parallel")
     max_episode_steps: int = arg(1000, "episode length limit of evaluation (capped by the task's own limit)")
 
@@ -101,91 +98,30 @@ class Args:
             raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
         self.variant = ("smile_no_filter" if not self.filter else "naive_reverse" if self.naive_reverse
                         else "naive_spl" if self.naive_spl else "smile")
+        if not (self.num_samples > 0 and math.isfinite(self.num_samples)):
+            raise ValueError("--num-samples must be positive")
         if self.iterations is None:
-            self.iterations = int(math.ceil(self.num_samples / self.batch_size))  # Alg. 1: step*B < 2e7
-        for name in ("T", "batch_size", "denoiser_passes", "ema_every", "filter_every", "eval_every",
-                     "eval_episodes", "iterations", "threads"):
+            self.iterations = int(math.ceil(self.num_samples / self.batch_size)) if self.batch_size > 0 else 0
+        for name in ("T", "batch_size", "denoiser_passes", "ema_every", "filter_every", "eval_every", "hidden",
+                     "eval_episodes", "iterations", "threads", "min_trajectories", "max_episode_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive")
-        if self.denoiser_loss not in ("l1", "l2"):
-            raise ValueError("--denoiser-loss must be 'l1' or 'l2'")
+        checks = {"--lr must be > 0": self.lr > 0 and math.isfinite(self.lr),
+                  "need 0 < --beta-start <= --beta-end": 0 < self.beta_start <= self.beta_end < math.inf,
+                  "--ema-decay must lie in [0, 1)": 0 <= self.ema_decay < 1,
+                  "--ema-start must be >= 0": self.ema_start >= 0,
+                  "--spl-threshold must be >= 0": self.spl_threshold >= 0,
+                  f"--filter-threshold must lie in [0, T={self.T}]": 0 <= self.filter_threshold <= self.T,
+                  "--denoiser-loss must be 'l1' or 'l2'": self.denoiser_loss in ("l1", "l2")}
+        for message, ok in checks.items():
+            if not ok:
+                raise ValueError(message)
+        plumbing.check_env_id(self.env)
+        plumbing.check_device(self.device)
         if self.dataset is None:
             self.dataset = str(ROOT / "data" / self.env / "noise.npz")
         if self.out is None:
             self.out = str(ROOT / "runs" / self.env / self.variant / f"seed{self.seed}")
-
-
-def parse_args(argv=None, cls=Args, description=__doc__.split("\n\n")[1]):
-    """argparse built from the dataclass `cls`: one flag per field, booleans as --flag/--no-flag."""
-    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in fields(cls):
-        flag, kw = "--" + f.name.replace("_", "-"), {"help": f.metadata["help"], "default": f.default}
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        else:
-            typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
-            parser.add_argument(flag, type=typ, **kw)
-    try:
-        return cls(**vars(parser.parse_args(argv)))
-    except ValueError as e:
-        parser.error(str(e))
-
-
-# ---------------------------------------------------------------------------------------------
-# Utilities and data
-# ---------------------------------------------------------------------------------------------
-def seed_everything(seed: int):
-    import random
-
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def make_env(env_id: str, **kwargs):
-    import gymnasium as gym
-
-    try:
-        return gym.make(env_id, **kwargs)
-    except gym.error.Error as e:
-        raise SystemExit(f"error: unknown environment {env_id!r} ({e})") from None
-
-
-DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
-
-
-def load_dataset(args: Args, env, extra=()) -> dict:
-    """Read the .npz (format in collect_demos.py) and check it against the env's spaces.
-    SMILE reads only states, actions and trajectory boundaries: never traj_returns or traj_noise.
-    `extra` names further keys a caller needs (the baselines), loaded if present (None if not)."""
-    path = Path(args.dataset)
-    default = Path(ROOT / "data" / args.env / "noise.npz")
-    if not path.exists() and path == default and (ROOT / "experts" / args.env / "expert.pt").exists():
-        print(f"{path} is missing: making it with the shipped expert (collect_demos.py --env {args.env})")
-        import collect_demos
-
-        collect_demos.collect(collect_demos.parse_args(["--env", args.env]))
-    if not path.exists():
-        raise SystemExit(f"error: no data set at {path}. Make one with:\n"
-                         f"    python collect_demos.py --env {args.env}   (or pass --dataset PATH)")
-    with np.load(path, allow_pickle=False) as f:
-        missing = [k for k in DATA_KEYS if k not in f]
-        if missing:
-            raise SystemExit(f"error: {path} lacks {missing}; expected the collect_demos.py format")
-        data = {k: f[k] for k in DATA_KEYS}
-        data.update({k: f[k] if k in f else None for k in extra})
-        data_env = str(f["env_id"]) if "env_id" in f else None
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    N = len(data["observations"])
-    if data["observations"].shape != (N, obs_dim) or data["actions"].shape != (N, act_dim):
-        raise SystemExit(f"error: {path} has observations {data['observations'].shape} and actions "
-                         f"{data['actions'].shape}, but {args.env} needs (N, {obs_dim}) and (N, {act_dim})"
-                         + (f" (the file was made for {data_env})" if data_env else ""))
-    if data["traj_lengths"].sum() != N or (data["traj_lengths"] < 1).any():
-        raise SystemExit(f"error: {path}: traj_lengths sum to {data['traj_lengths'].sum()}, not N = {N}")
-    if data_env and data_env != args.env:
-        print(f"warning: {path} was made for {data_env}, training on {args.env}")
-    return data
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,13 +135,13 @@ def diffusion_schedule(args: Args):
     else:
         betas = torch.linspace(args.beta_start, args.beta_end, args.T, dtype=torch.float64)
     betas = torch.cat([torch.zeros(1, dtype=torch.float64), betas])  # (T+1,), beta_0 unused
-    sigmas = torch.sqrt(torch.cumsum(betas**2, 0))  # (T+1,), Eq. 7; sigma_0 = 0
+    sigmas = torch.sqrt(torch.cumsum(betas**2, 0))  # Eq. 7: sigma_t^2 = sum_{k<=t} beta_k^2; sigma_0 = 0
     return betas.float(), sigmas.float()
 
 
 def q_sample(act_0, sigma_t, eps):
-    """a_t = a_0 + sigma_t * eps,  eps ~ N(0, I): the closed form of Eq. 6 (Eq. 7)."""
-    return act_0 + sigma_t * eps
+    """a_t = a_0 + sigma_t * eps,  eps ~ N(0, I): the closed form (Eq. 7) of the chain a_t = a_{t-1} + beta_t z (Eq. 6)."""
+    return act_0 + sigma_t * eps  # Eq. 7
 
 
 # ---------------------------------------------------------------------------------------------
@@ -266,7 +202,7 @@ class Policy(nn.Module):
 # Losses (Eq. 8, Eq. 10)
 # ---------------------------------------------------------------------------------------------
 def draw_t_eps(B: int, act_dim: int, T: int, gen, device):
-    """t ~ U{1..T}, eps ~ N(0, I) for B rows."""
+    """t ~ U{1..T}, eps ~ N(0, I) for B rows (t = 0 is never drawn: sigma_0 = 0 has no noise to learn)."""
     t = torch.randint(1, T + 1, (B,), generator=gen, device=device)
     eps = torch.randn(B, act_dim, generator=gen, device=device)
     return t, eps
@@ -276,34 +212,58 @@ def denoiser_loss(denoiser, obs, act_0, t, eps, sigmas, kind="l1", t_table=True)
     """Eq. 8: E ||eps - eps_theta(s, a_t, t)||, a_t = a_0 + sigma_t eps (Eq. 7). L1 by default (App.).
     Rows may hold several passes over the same batch: the mean over passes*B rows equals the average
     of the per-pass means, so one fused pass has the gradient of the accumulated passes (Alg. 1)."""
-    act_t = q_sample(act_0, sigmas[t, None], eps)  # (B, act_dim)
-    err = eps - denoiser(obs, act_t, t, t_table)
+    act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7, (B, act_dim)
+    err = eps - denoiser(obs, act_t, t, t_table)  # Eq. 8
     return err.abs().mean() if kind == "l1" else err.pow(2).sum(-1).mean()
 
 
 def one_shot_estimate(denoiser, obs, act_t, t, sigmas):
-    """hat a_0 = a_t - sigma_t eps_theta(s, a_t, t): the clean action eps_theta points to."""
+    """hat a_0 = a_t - sigma_t eps_theta(s, a_t, t): the clean action eps_theta points to (Eq. 10, Eq. 13)."""
     return act_t - sigmas[t, None] * denoiser(obs, act_t, t)
 
 
 def posterior_mean(act_t, act_0, t, betas, sigmas):
     """mu_t(a_t, a_0) of q(a_{t-1} | a_t, a_0) for a_t = a_{t-1} + beta_t z: (sigma_{t-1}^2 a_t + beta_t^2 a_0) / sigma_t^2."""
     s2, s2_prev, b2 = sigmas[t, None] ** 2, sigmas[t - 1, None] ** 2, betas[t, None] ** 2
-    return (s2_prev * act_t + b2 * act_0) / s2
+    return (s2_prev * act_t + b2 * act_0) / s2  # Eq. 10's mu_t
 
 
 def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_weight=False):
-    """Eq. 10: || mu_t(a_t, a_0') - mu_t(a_t, a_t - sigma_t sg[eps_theta(s, a_t, t)]) ||^2, a_0' = pi_phi(s).
-    mu_t is linear in a_0, so the difference is (beta_t^2/sigma_t^2) (a_0' - hat a_0).
+    """Eq. 10: || mu_t(a_t, pi_phi(s)) - mu_t(a_t, a_t - sigma_t sg[eps_theta(s, a_t, t)]) ||^2.
+    mu_t is linear in a_0, so this is (beta_t^2/sigma_t^2)^2 || pi_phi(s) - hat a_0 ||^2.
     NOTE: like the authors we drop that weight by default (an L_simple-style MSE onto hat a_0);
-    --posterior-weight keeps it."""
-    act_t = q_sample(act_0, sigmas[t, None], eps)
+    --posterior-weight computes Eq. 10 as written."""
+    act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7
     with torch.no_grad():  # stop-gradient on eps_theta (Sec. 3.2)
         act_0_hat = one_shot_estimate(denoiser, obs, act_t, t, sigmas)  # (B, act_dim)
-    diff = policy(obs) - act_0_hat
+    act_0_pi = policy(obs)  # the one-step generator's a_0
     if posterior_weight:
-        diff = diff * (betas[t, None] ** 2 / sigmas[t, None] ** 2)
+        diff = posterior_mean(act_t, act_0_pi, t, betas, sigmas) - posterior_mean(act_t, act_0_hat, t, betas, sigmas)  # Eq. 10
+    else:
+        diff = act_0_pi - act_0_hat  # Eq. 10 without its weight (authors)
     return diff.pow(2).sum(-1).mean()
+
+
+class EMA:
+    """The EMA copy of a network (Alg. 1): before ema_start it is reset to the live weights; after,
+    theta_ema <- decay * theta_ema + (1 - decay) * theta (the authors' EMA.update_model_average)."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        self.model, self.decay = model, decay
+        self.module = copy.deepcopy(model).requires_grad_(False)
+        self.n_averaged = 0
+
+    @torch.no_grad()
+    def step(self, iteration: int, ema_start: int):
+        if iteration < ema_start:
+            self.module.load_state_dict(self.model.state_dict())
+            return
+        for p_ema, p in zip(self.module.parameters(), self.model.parameters()):
+            if self.n_averaged == 0:
+                p_ema.copy_(p)
+            else:
+                p_ema.lerp_(p, 1 - self.decay)  # decay * p_ema + (1 - decay) * p
+        self.n_averaged += 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -323,7 +283,7 @@ def conditioned_q(denoiser, obs, act, act_tilde, sigmas, chunk=8192):
             else:
                 t_vec = torch.full((len(o),), t_prime, device=obs.device, dtype=torch.long)
                 a_denoised = one_shot_estimate(denoiser, o, a_tilde, t_vec, sigmas)
-            Q[lo:lo + chunk, t_prime] = -(a - a_denoised).pow(2).sum(-1)
+            Q[lo:lo + chunk, t_prime] = -(a - a_denoised).pow(2).sum(-1)  # Eq. 13
     return Q
 
 
@@ -333,21 +293,30 @@ def predicted_steps(Q, traj_id, n_traj, zero_sigma=True):
     count = torch.bincount(traj_id, minlength=n_traj).clamp(min=1)[:, None]
     Q_traj = Q_sum / count  # (n_traj, T+1)
     if zero_sigma:
-        return Q_traj.argmax(1)
-    return Q_traj[:, 1:].argmax(1) + 1  # without the sigma_0 candidate (authors' default)
+        return Q_traj.argmax(1)  # t(tau)
+    return Q_traj[:, 1:].argmax(1) + 1  # t(tau) without the sigma_0 candidate (authors' default)
 
 
 @torch.no_grad()
-def filter_trajectories(denoiser, act_fn, obs, act, traj_id, kept_traj, sigmas, args: Args):
-    """Alg. 2: score the current data set D with the (EMA) models and keep trajectories with
-    t(tau) > threshold (App.: drop when t(tau) <= 1). Returns (t_tau, keep, applied); the new D is
-    applied only if at least args.min_trajectories remain (Sec. 4.3), else filtering should stop."""
-    idx = torch.nonzero(kept_traj[traj_id]).flatten()  # rows of D
-    act_pi = act_fn(obs[idx])  # a^{pi_phi}, deterministic (B, act_dim)
-    Q = conditioned_q(denoiser, obs[idx], act[idx], act_pi, sigmas)  # Eq. 13, Q_t'(a | a^pi, s)
-    t_tau = predicted_steps(Q, traj_id[idx], len(kept_traj), args.zero_sigma)  # (n_traj,)
-    keep = kept_traj & (t_tau > args.filter_threshold)
-    return t_tau, keep, int(keep.sum()) >= args.min_trajectories
+def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas, args: Args):
+    """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep
+    those with t(tau) > 1 (App.: drop when t(tau) <= 1). If fewer than args.min_trajectories (10)
+    would remain, D stays as it is and filtering stops for good (Sec. 4.3), which also freezes
+    eps_theta unless --no-freeze-denoiser. Returns (t_tau, new D, stop)."""
+    rows = kept_traj[traj_id]  # the samples of D
+    act_pi = policy(obs[rows])  # a^{pi_phi}(s), deterministic (Alg. 2)
+    Q = conditioned_q(denoiser, obs[rows], act[rows], act_pi, sigmas)  # Eq. 13: Q_t'(a | a^pi, s)
+    t_tau = predicted_steps(Q, traj_id[rows], len(kept_traj), args.zero_sigma)  # t(tau), (n_traj,)
+    keep = kept_traj & (t_tau > args.filter_threshold)  # Alg. 2: keep the better demonstrations
+    stop = int(keep.sum()) < args.min_trajectories  # Sec. 4.3: the minimum ends filtering
+    return t_tau, (kept_traj if stop else keep), stop
+
+
+@torch.no_grad()
+def naive_spl_filter(policy, obs, act, kept_rows, threshold):
+    """Naive SPL (App.): drop the samples the policy already fits, ||pi(s)-a||^2/|A| < threshold."""
+    loss = (policy(obs) - act).pow(2).mean(-1)  # (N,)
+    return kept_rows & (loss >= threshold)
 
 
 @torch.no_grad()
@@ -365,27 +334,275 @@ def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
 
 
 # ---------------------------------------------------------------------------------------------
-# Evaluation: 10 deterministic episodes in parallel with SB3's evaluate_policy
+# Training state and the loop (Alg. 1)
 # ---------------------------------------------------------------------------------------------
-class Actor:
-    """SB3 PolicyPredictor around the EMA policy (or the naive reverse sampler), batched over envs."""
+class TrainState:
+    """Everything Alg. 1 changes: networks, EMA copies, optimisers, random generators, the iteration,
+    the current data set D (trajectories, and samples for naive SPL), the filter and freeze flags,
+    and the logs. state_dict() / load_state_dict() save and resume a run exactly."""
 
-    def __init__(self, act_fn, action_space, device):
-        self.act_fn, self.low, self.high, self.device = act_fn, action_space.low, action_space.high, device
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, n_traj: int, n_rows: int, device):
+        self.betas, self.sigmas = (x.to(device) for x in diffusion_schedule(args))  # Eq. 6-7
+        self.denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden).to(device)  # eps_theta
+        self.policy = Policy(obs_dim, act_dim, args.hidden).to(device)  # pi_phi
+        self.opt_denoiser = torch.optim.Adam(self.denoiser.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
+        self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
+        self.ema_denoiser, self.ema_policy = EMA(self.denoiser, args.ema_decay), EMA(self.policy, args.ema_decay)
+        self.gen = torch.Generator(device=device).manual_seed(args.seed)  # data sampling, t, eps
+        self.gen_eval = torch.Generator(device=device)  # naive reverse's a_T, reseeded at each evaluation
+        self.iteration = 0
+        self.kept_traj = torch.ones(n_traj, dtype=torch.bool, device=device)  # D: trajectories
+        self.kept_rows = torch.ones(n_rows, dtype=torch.bool, device=device)  # D: samples (naive SPL)
+        self.filtering, self.train_denoiser = args.filter, True
+        self.progress, self.filter_log, self.evals = [], [], {}  # rows of progress.csv / filter.csv; returns
+        self.losses, self.loss_mean, self.train_s, self.wall_s = [], (float("nan"), float("nan")), 0.0, 0.0
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        with torch.no_grad():
-            obs = torch.as_tensor(np.asarray(observation), dtype=torch.float32, device=self.device)
-            act = self.act_fn(obs.reshape(-1, obs.shape[-1])).cpu().numpy()
-        # NOTE: clipping to the box equals what MuJoCo's ctrlrange does to the unclipped action.
-        return np.clip(act, self.low, self.high).reshape(*np.shape(observation)[:-1], -1), None
+    MODULES = ("denoiser", "policy", "opt_denoiser", "opt_policy")
+    VALUES = ("iteration", "filtering", "train_denoiser", "progress", "filter_log", "evals", "losses", "loss_mean",
+              "train_s", "wall_s")
+
+    def state_dict(self) -> dict:
+        return {**{k: getattr(self, k).state_dict() for k in self.MODULES}, **{k: getattr(self, k) for k in self.VALUES},
+                "ema_denoiser": self.ema_denoiser.module.state_dict(), "ema_policy": self.ema_policy.module.state_dict(),
+                "ema_n_averaged": (self.ema_denoiser.n_averaged, self.ema_policy.n_averaged),
+                "gen": self.gen.get_state(), "gen_eval": self.gen_eval.get_state(),
+                "kept_traj": self.kept_traj.cpu(), "kept_rows": self.kept_rows.cpu()}
+
+    def load_state_dict(self, d: dict):
+        for k in self.MODULES:
+            getattr(self, k).load_state_dict(d[k])
+        for k in self.VALUES:
+            setattr(self, k, d[k])
+        self.ema_denoiser.module.load_state_dict(d["ema_denoiser"])
+        self.ema_policy.module.load_state_dict(d["ema_policy"])
+        self.ema_denoiser.n_averaged, self.ema_policy.n_averaged = d["ema_n_averaged"]
+        self.gen.set_state(d["gen"]), self.gen_eval.set_state(d["gen_eval"])
+        self.kept_traj.copy_(d["kept_traj"]), self.kept_rows.copy_(d["kept_rows"])
 
 
-def load_run(run_dir) -> tuple:
-    """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights); unknown old flags are ignored."""
-    weights = torch.load(Path(run_dir) / "model.pt")
+def update_denoiser(state: TrainState, obs, act_0, args: Args):
+    """Alg. 1: `denoiser_passes` passes of Eq. 8 on the batch, accumulated, then one Adam step. The passes
+    are fused into one forward over passes x batch rows (same gradient: see denoiser_loss). Returns the loss;
+    a non-finite loss is returned without a step."""
+    P = args.denoiser_passes
+    state.opt_denoiser.zero_grad(set_to_none=True)
+    t, eps = draw_t_eps(P * args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
+    loss = denoiser_loss(state.denoiser, obs.repeat(P, 1), act_0.repeat(P, 1), t, eps, state.sigmas, args.denoiser_loss)
+    if torch.isfinite(loss):
+        loss.backward()
+        state.opt_denoiser.step()
+    return loss.detach()
+
+
+def update_policy(state: TrainState, obs, act_0, args: Args):
+    """Alg. 1: one pass of Eq. 10 and an Adam step on pi_phi (non-finite: no step)."""
+    state.opt_policy.zero_grad(set_to_none=True)
+    t, eps = draw_t_eps(args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
+    loss = policy_loss(state.policy, state.denoiser, obs, act_0, t, eps, state.betas, state.sigmas, args.posterior_weight)
+    if torch.isfinite(loss):
+        loss.backward()
+        state.opt_policy.step()
+    return loss.detach()
+
+
+def acting_policy(args: Args, state: TrainState):
+    """The policy that acts and that the filter compares the demonstrations with: the EMA pi_phi, or for
+    naive reverse T steps of denoising with the EMA eps_theta."""
+    if args.naive_reverse:
+        return lambda obs: reverse_sample(state.ema_denoiser.module, obs, state.betas, state.sigmas, state.gen_eval)
+    return state.ema_policy.module
+
+
+def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, checkpoint, bar=None) -> str:
+    """Alg. 1 from state.iteration on. evaluate(state) logs one evaluation; checkpoint(state) saves the whole
+    state after each evaluation and its filter pass. Returns the status the run ends with."""
+    act_fn = acting_policy(args, state)
+    if not state.evals:  # the untrained policy's return, at iteration 0
+        evaluate(state)
+        checkpoint(state)
+    rows = None
+    while state.iteration < args.iterations:  # Alg. 1: while step * batch_size < 2e7
+        t_iter = time.perf_counter()
+        if rows is None:  # the samples of the current data set D
+            rows = torch.nonzero(state.kept_rows & state.kept_traj[traj_id]).flatten()
+        if len(rows) == 0:
+            if state.iteration not in state.evals:
+                evaluate(state)
+                checkpoint(state)
+            return "stopped: naive SPL dropped every sample"
+        batch = rows[torch.randint(len(rows), (args.batch_size,), generator=state.gen, device=rows.device)]
+        obs, act_0 = obs_all[batch], act_all[batch]  # Alg. 1: (s, a) ~ D
+        d_loss = update_denoiser(state, obs, act_0, args) if state.train_denoiser else torch.tensor(float("nan"))  # Eq. 8
+        p_loss = update_policy(state, obs, act_0, args)  # Alg. 1: Eq. 10
+        if not torch.isfinite(p_loss) or (state.train_denoiser and not torch.isfinite(d_loss)):
+            print(f"\ndiverged at iteration {state.iteration}: denoiser loss {float(d_loss)}, policy loss "
+                  f"{float(p_loss)}; the last finite weights are kept (try a lower --lr)", file=sys.stderr)
+            return "diverged"
+        if state.iteration % args.ema_every == 0:  # Alg. 1: EMA every 10 iterations
+            if state.train_denoiser:
+                state.ema_denoiser.step(state.iteration, args.ema_start)
+            state.ema_policy.step(state.iteration, args.ema_start)
+        state.iteration += 1
+        it = state.iteration
+        if it % 100 == 0:
+            state.losses.append((float(d_loss), float(p_loss)))
+        state.train_s += time.perf_counter() - t_iter
+        if bar is not None:
+            bar.update(1)
+        evaluation = it % args.eval_every == 0 or it == args.iterations
+        if evaluation:  # Alg. 1: evaluate every 2500 iterations
+            evaluate(state)
+        if state.filtering and it % args.filter_every == 0 and it < args.iterations:  # Alg. 1: filter every 2500
+            before = torch.nonzero(state.kept_traj).flatten().tolist()
+            if args.naive_spl:
+                state.kept_rows = naive_spl_filter(act_fn, obs_all, act_all, state.kept_rows, args.spl_threshold)
+                alive = torch.bincount(traj_id[state.kept_rows], minlength=len(state.kept_traj)) > 0
+                state.filter_log += [[it, k, "", int(bool(alive[k])), 1] for k in before]
+                state.kept_traj.copy_(alive)
+                state.filtering = bool(state.kept_rows.any())  # an empty D ends naive SPL
+            else:
+                t_tau, kept, stop = self_motivated_filter(state.ema_denoiser.module, act_fn, obs_all, act_all, traj_id,
+                                                          state.kept_traj, state.sigmas, args)  # Alg. 2
+                state.filter_log += [[it, k, int(t_tau[k]), int(bool(kept[k])), int(not stop)] for k in before]
+                state.kept_traj.copy_(kept)
+                if stop:  # Sec. 4.3: filtering ends; the authors' paper-era code also freezes eps_theta
+                    state.filtering, state.train_denoiser = False, not args.freeze_denoiser
+            rows = None
+        if evaluation:
+            checkpoint(state)
+    return "finished"
+
+
+# ---------------------------------------------------------------------------------------------
+# Plumbing: one run from the command line (folders, data, evaluation and files live in plumbing.py)
+# ---------------------------------------------------------------------------------------------
+PROGRESS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
+            "denoiser_loss", "policy_loss", "wall_s"]
+FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]
+
+
+def seed_everything(seed: int):
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def summary_of(args: Args, saved: dict | None, status: str, commit: str) -> dict:
+    """summary.json from a TrainState.state_dict() (None: nothing was saved yet)."""
+    evals, it = (saved["evals"], saved["iteration"]) if saved else ({}, 0)
+    its = sorted(evals)
+    means = [float(evals[i].mean()) for i in its]
+    return {"status": status, "variant": args.variant, "env": args.env, "seed": args.seed,
+            "final_return_mean": means[-1] if its else None,
+            "final_return_std": float(evals[its[-1]].std()) if its else None,
+            "best_return_mean": max(means) if its else None, "best_iteration": its[int(np.argmax(means))] if its else None,
+            "iterations": it, "samples": it * args.batch_size, "wall_s": saved["wall_s"] if saved else 0.0,
+            "train_iterations_per_s": it / saved["train_s"] if saved and saved["train_s"] > 0 else None,
+            "n_trajectories_final": int(saved["kept_traj"].sum()) if saved else None,
+            "kept_trajectories": torch.nonzero(saved["kept_traj"]).flatten().tolist() if saved else None,
+            "git_commit": commit}
+
+
+def main(args: Args) -> dict:
+    """Train and evaluate one run; write config.json, progress.csv, filter.csv, eval.npz, model.pt, state.pt
+    (all atomically, at every evaluation) and summary.json. Resumes an unfinished run in --out."""
+    torch.set_num_threads(args.threads)
+    seed_everything(args.seed)
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    env = plumbing.make_env(args.env)
+    data = plumbing.load_dataset(args.dataset, env)
+    import gymnasium, stable_baselines3
+
+    commit = plumbing.git_commit()
+    config = {**asdict(args), "dataset": plumbing.repo_path(args.dataset), "out": plumbing.repo_path(args.out),
+              "dataset_sha256": plumbing.file_sha256(args.dataset), "variant": args.variant, "argv": sys.argv,
+              "git_commit": commit, "device_used": str(device),
+              "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
+                           "stable_baselines3": stable_baselines3.__version__}}
+    with plumbing.StopSignals() as signals:
+        with signals.held():
+            folder = plumbing.RunFolder(args.out, config, args.force)
+        try:
+            status, saved = run(args, folder, signals, env, data, device)
+            code = 1 if status == "diverged" else 0
+        except plumbing.Interrupted as stop:
+            status, code = "interrupted", stop.exit_code
+            saved = folder.load_state() if (folder.out / "state.pt").exists() else None  # what is on disk
+            print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): "
+                  f"rerun the same command to resume; progress so far is in {folder.out}", file=sys.stderr)
+        with signals.held():
+            summary = summary_of(args, saved, status, commit)
+            folder.write_json("summary.json", summary)
+    if code:
+        raise SystemExit(code)
+    return summary
+
+
+def run(args: Args, folder, signals, env, data, device) -> tuple:
+    """Build (or resume) the TrainState, train with evaluation and saves; returns (status, state_dict)."""
+    from tqdm import tqdm
+
+    obs_all = torch.as_tensor(data["observations"], device=device)  # (N, obs_dim)
+    act_all = torch.as_tensor(data["actions"], device=device)  # (N, act_dim)
+    lengths = torch.as_tensor(data["traj_lengths"], device=device)
+    traj_id = torch.repeat_interleave(torch.arange(len(lengths), device=device), lengths)  # (N,)
+    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(lengths), len(obs_all), device)
+    saved = folder.load_state() if folder.resume else None
+    if saved is not None:
+        state.load_state_dict(saved)
+        print(f"resuming {folder.out} from iteration {state.iteration}", file=sys.stderr)
+    actor = plumbing.Actor(acting_policy(args, state), env.action_space, device)
+    eval_env = plumbing.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+    bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
+               mininterval=2, smoothing=0.02)
+    clock = time.time() - state.wall_s  # wall time counts every segment of a resumed run
+
+    def evaluate(state):
+        state.gen_eval.manual_seed(args.seed + plumbing.EVAL_SEED)
+        returns = plumbing.evaluate(actor, eval_env)
+        it, rows_of_d = state.iteration, int((state.kept_rows & state.kept_traj[traj_id]).sum())
+        state.evals[it] = returns
+        if state.losses:
+            state.loss_mean, state.losses = tuple(np.mean(state.losses, 0)), []
+        state.progress.append([it, it * args.batch_size, f"{returns.mean():.2f}", f"{returns.std():.2f}",
+                               int(state.kept_traj.sum()), rows_of_d, f"{state.loss_mean[0]:.5f}",
+                               f"{state.loss_mean[1]:.5f}", f"{time.time() - clock:.1f}"])
+        bar.set_postfix(ret=f"{returns.mean():.0f}", trajs=int(state.kept_traj.sum()), refresh=False)
+        bar.write(f"iter {it:7d}  samples {it * args.batch_size:.2e}  return {returns.mean():8.1f} +- "
+                  f"{returns.std():6.1f}  trajectories {int(state.kept_traj.sum())}")
+
+    def save(state, with_state=True):
+        state.wall_s = time.time() - clock
+        with signals.held():  # a signal now waits until every file is whole
+            folder.write_csv("progress.csv", PROGRESS, state.progress)
+            folder.write_csv("filter.csv", FILTER_LOG, state.filter_log)
+            its = sorted(state.evals)
+            folder.write_npz("eval.npz", iterations=np.array(its, dtype=np.int64),
+                             returns=np.stack([state.evals[i] for i in its]))
+            folder.save_torch("model.pt", {"denoiser": state.ema_denoiser.module.state_dict(),
+                                           "policy": state.ema_policy.module.state_dict(), "obs_dim": obs_all.shape[1],
+                                           "act_dim": act_all.shape[1], "args": asdict(args)})
+            if with_state:
+                folder.save_torch("state.pt", state.state_dict())
+
+    try:
+        status = train(args, state, obs_all, act_all, traj_id, evaluate, save, bar)
+        if status == "diverged":
+            save(state, with_state=False)  # the last finite weights and the log so far
+    finally:
+        bar.close()
+        eval_env.close()
+    return status, state.state_dict()
+
+
+def load_run(run_dir, device="cpu") -> tuple:
+    """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`, wherever they were saved;
+    flags a newer version dropped are ignored."""
+    weights = torch.load(Path(run_dir) / "model.pt", map_location=device)
     known = {f.name for f in fields(Args)}
-    args = Args(**{k: v for k, v in weights["args"].items() if k in known})
+    args = Args(**{k: v for k, v in weights["args"].items() if k in known and k != "device"})
     denoiser = Denoiser(weights["obs_dim"], weights["act_dim"], args.T, args.hidden)
     policy = Policy(weights["obs_dim"], weights["act_dim"], args.hidden)
     denoiser.load_state_dict(weights["denoiser"])
@@ -393,250 +610,8 @@ def load_run(run_dir) -> tuple:
     return args, denoiser, policy
 
 
-def episode_limit(env_id: str, max_steps: int) -> int:
-    """The task's own time limit (Reacher: 50), capped at max_steps (1000)."""
-    import gymnasium as gym
-
-    limit = gym.spec(env_id).max_episode_steps
-    return min(limit, max_steps) if limit else max_steps
-
-
-def make_eval_env(args: Args):
-    from stable_baselines3.common.env_util import make_vec_env
-
-    steps = episode_limit(args.env, args.max_episode_steps)
-    return make_vec_env(args.env, n_envs=args.eval_episodes, env_kwargs={"max_episode_steps": steps})
-
-
-def evaluate(actor: Actor, vec_env, seed: int) -> np.ndarray:
-    """Returns of one deterministic episode per env; every evaluation sees the same start states."""
-    from stable_baselines3.common.evaluation import evaluate_policy
-
-    vec_env.seed(seed)
-    returns, _ = evaluate_policy(actor, vec_env, n_eval_episodes=vec_env.num_envs, deterministic=True,
-                                 return_episode_rewards=True)
-    return np.asarray(returns)
-
-
-# ---------------------------------------------------------------------------------------------
-# Training (Alg. 1)
-# ---------------------------------------------------------------------------------------------
-class EMA:
-    """EMA of a network's parameters (torch's AveragedModel); reset to the live weights before ema_start."""
-
-    def __init__(self, model, decay):
-        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
-        self.model, self.averaged = model, AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay))
-
-    def step(self, iteration, ema_start):
-        if iteration < ema_start:
-            self.averaged.module.load_state_dict(self.model.state_dict())
-        else:
-            self.averaged.update_parameters(self.model)
-
-    def __call__(self, *a):
-        return self.averaged.module(*a)
-
-
-def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def main(args: Args) -> dict:
-    """Train and evaluate one run; write config.json, progress.csv, filter.csv, summary.json, model.pt."""
-    from tqdm import tqdm
-
-    torch.set_num_threads(args.threads)
-    seed_everything(args.seed)
-    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
-    env = make_env(args.env)
-    data = load_dataset(args, env)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    import gymnasium, stable_baselines3
-
-    config = {**asdict(args), "variant": args.variant, "argv": sys.argv, "git_commit": git_commit(),
-              "device_used": str(device), "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
-                                                       "stable_baselines3": stable_baselines3.__version__}}
-    (out / "config.json").write_text(json.dumps(config, indent=1))
-
-    obs_all = torch.as_tensor(data["observations"], device=device)  # (N, obs_dim)
-    act_all = torch.as_tensor(data["actions"], device=device)  # (N, act_dim)
-    lengths = torch.as_tensor(data["traj_lengths"], device=device)
-    n_traj, (N, act_dim), obs_dim = len(lengths), act_all.shape, obs_all.shape[1]
-    traj_id = torch.repeat_interleave(torch.arange(n_traj, device=device), lengths)  # (N,)
-    kept_traj = torch.ones(n_traj, dtype=torch.bool, device=device)  # the current data set D
-    kept_rows = torch.ones(N, dtype=torch.bool, device=device)  # naive SPL drops single samples
-    rows = torch.arange(N, device=device)
-
-    betas, sigmas = (x.to(device) for x in diffusion_schedule(args))
-    denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden).to(device)
-    policy = Policy(obs_dim, act_dim, args.hidden).to(device)
-    fused_adam = args.fused_passes and device.type in ("cpu", "cuda")
-    opt_denoiser = torch.optim.Adam(denoiser.parameters(), lr=args.lr, fused=fused_adam)
-    opt_policy = torch.optim.Adam(policy.parameters(), lr=args.lr, fused=fused_adam)
-    ema_denoiser, ema_policy = EMA(denoiser, args.ema_decay), EMA(policy, args.ema_decay)
-    gen = torch.Generator(device=device).manual_seed(args.seed)
-    gen_eval = torch.Generator(device=device)
-
-    if args.naive_reverse:
-        act_fn = lambda obs: reverse_sample(ema_denoiser.averaged.module, obs, betas, sigmas, gen_eval)  # noqa: E731
-    else:
-        act_fn = ema_policy.averaged.module
-    actor, eval_env = Actor(act_fn, env.action_space, device), make_eval_env(args)
-
-    progress_f = open(out / "progress.csv", "w", newline="")
-    progress = csv.writer(progress_f)
-    progress.writerow(["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
-                       "denoiser_loss", "policy_loss", "wall_s"])
-    filter_f = open(out / "filter.csv", "w", newline="")
-    filter_log = csv.writer(filter_f)
-    filter_log.writerow(["iteration", "traj_index", "predicted_t", "kept", "applied"])
-    eval_returns, filtering, train_denoiser = {}, args.filter, True
-    t_start, train_s, losses, loss_mean = time.time(), 0.0, [], (float("nan"), float("nan"))
-
-    def save_weights():
-        torch.save({"denoiser": ema_denoiser.averaged.module.state_dict(), "policy": ema_policy.averaged.module.state_dict(),
-                    "obs_dim": obs_dim, "act_dim": act_dim, "args": asdict(args)}, out / "model.pt.tmp")
-        os.replace(out / "model.pt.tmp", out / "model.pt")
-
-    def log_eval(iteration):
-        nonlocal loss_mean
-        gen_eval.manual_seed(args.seed + EVAL_SEED)
-        returns = evaluate(actor, eval_env, EVAL_SEED)
-        eval_returns[iteration] = returns
-        if losses:
-            loss_mean = tuple(np.mean(losses, 0)); losses.clear()
-        progress.writerow([iteration, iteration * args.batch_size, f"{returns.mean():.2f}", f"{returns.std():.2f}",
-                           int(kept_traj.sum()), int((kept_rows & kept_traj[traj_id]).sum()),
-                           f"{loss_mean[0]:.5f}", f"{loss_mean[1]:.5f}", f"{time.time() - t_start:.1f}"])
-        progress_f.flush()
-        save_weights()
-        return returns
-
-    def filter_step(iteration):
-        nonlocal filtering, train_denoiser
-        t_tau, keep, applied = filter_trajectories(ema_denoiser.averaged.module, act_fn, obs_all, act_all, traj_id,
-                                                   kept_traj, sigmas, args)
-        for k in torch.nonzero(kept_traj).flatten().tolist():
-            filter_log.writerow([iteration, k, int(t_tau[k]), int(bool(keep[k]) or not applied), int(applied)])
-        filter_f.flush()
-        if applied:
-            kept_traj.copy_(keep)
-        else:  # Sec. 4.3: meeting the minimum deactivates the filter
-            filtering = False
-            train_denoiser = not args.freeze_denoiser  # NOTE: authors' v1 freezes eps_theta here
-
-    def spl_step(iteration):
-        """Naive SPL (App.): drop the samples the policy already fits, ||pi(s)-a||^2/|A| < spl_threshold."""
-        nonlocal filtering
-        with torch.no_grad():
-            loss = (ema_policy(obs_all) - act_all).pow(2).mean(-1)  # (N,)
-        kept_rows.logical_and_(loss >= args.spl_threshold)
-        alive = torch.bincount(traj_id[kept_rows], minlength=n_traj) > 0
-        for k in torch.nonzero(kept_traj).flatten().tolist():
-            filter_log.writerow([iteration, k, "", int(bool(alive[k])), 1])
-        filter_f.flush()
-        kept_traj.copy_(alive)
-        if not kept_rows.any():
-            filtering = False  # the data set is empty: naive SPL stops training
-
-    iteration, status, idx = 0, "running", None
-    bar = tqdm(total=args.iterations, desc=f"{args.variant} {args.env}", unit="it", mininterval=2, smoothing=0.02)
-    try:
-        log_eval(0)
-        while iteration < args.iterations:  # Alg. 1: while step * batch_size < 2e7
-            t_iter = time.perf_counter()
-            if idx is None:  # rows of the current data set D, recomputed after each filter pass
-                idx = rows[kept_rows & kept_traj[traj_id]]
-            if len(idx) == 0:
-                status = "stopped: empty data set (naive SPL)"
-                if iteration not in eval_returns:
-                    log_eval(iteration)
-                break
-            batch = idx[torch.randint(len(idx), (args.batch_size,), generator=gen, device=device)]
-            obs, act_0 = obs_all[batch], act_all[batch]  # Alg. 1: (s, a) ~ D, (B, obs_dim), (B, act_dim)
-            # Alg. 1: optimise eps_theta with `denoiser_passes` accumulated loss passes, then one step
-            if train_denoiser:
-                opt_denoiser.zero_grad(set_to_none=True)
-                P = args.denoiser_passes
-                t, eps = draw_t_eps(P * args.batch_size, act_dim, args.T, gen, device)
-                if args.fused_passes:
-                    d_loss = denoiser_loss(denoiser, obs.repeat(P, 1), act_0.repeat(P, 1), t, eps, sigmas,
-                                           args.denoiser_loss)
-                    d_loss.backward()
-                else:  # the straightforward loop (reference for the benchmark)
-                    d_loss = 0.0
-                    for t_p, eps_p in zip(t.chunk(P), eps.chunk(P)):
-                        loss_p = denoiser_loss(denoiser, obs, act_0, t_p, eps_p, sigmas, args.denoiser_loss,
-                                               t_table=False) / P
-                        loss_p.backward()
-                        d_loss = d_loss + loss_p.detach()
-                opt_denoiser.step()
-            else:  # eps_theta frozen after filtering stops
-                d_loss = torch.tensor(float("nan"))
-            # Alg. 1: optimise pi_phi with Eq. 10 (one pass)
-            opt_policy.zero_grad(set_to_none=True)
-            t, eps = draw_t_eps(args.batch_size, act_dim, args.T, gen, device)
-            p_loss = policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, args.posterior_weight)
-            p_loss.backward()
-            opt_policy.step()
-            # Alg. 1: EMA every `ema_every` iterations
-            if iteration % args.ema_every == 0:
-                if train_denoiser:
-                    ema_denoiser.step(iteration, args.ema_start)
-                ema_policy.step(iteration, args.ema_start)
-            iteration += 1
-            if iteration % 100 == 0:
-                losses.append((float(d_loss.detach()), float(p_loss.detach())))
-                if not math.isfinite(losses[-1][1]) or (train_denoiser and not math.isfinite(losses[-1][0])):
-                    raise FloatingPointError(f"NaN/inf loss at iteration {iteration} (denoiser {losses[-1][0]}, "
-                                             f"policy {losses[-1][1]}); try a lower --lr or check the data set")
-            train_s += time.perf_counter() - t_iter
-            # Alg. 1: evaluate, then filter, every 2500 iterations
-            if iteration % args.eval_every == 0 or iteration == args.iterations:
-                returns = log_eval(iteration)
-                bar.set_postfix(ret=f"{returns.mean():.0f}", trajs=int(kept_traj.sum()), refresh=False)
-                bar.write(f"iter {iteration:7d}  samples {iteration * args.batch_size:.2e}  return "
-                          f"{returns.mean():8.1f} +- {returns.std():6.1f}  trajectories {int(kept_traj.sum())}")
-            if filtering and iteration % args.filter_every == 0 and iteration < args.iterations:
-                if args.naive_spl:
-                    spl_step(iteration)
-                else:
-                    filter_step(iteration)
-                idx = None
-            bar.update(1)
-        status = "finished" if status == "running" else status
-    except KeyboardInterrupt:
-        status = "interrupted"
-        print(f"\ninterrupted at iteration {iteration}: progress so far is in {out}; weights saved", file=sys.stderr)
-    finally:
-        bar.close()
-        save_weights()
-        progress_f.close()
-        filter_f.close()
-        eval_env.close()
-
-    its = sorted(eval_returns)
-    means = [float(eval_returns[i].mean()) for i in its]
-    summary = {"status": status, "variant": args.variant, "env": args.env, "seed": args.seed,
-               "final_return_mean": means[-1], "final_return_std": float(eval_returns[its[-1]].std()),
-               "best_return_mean": max(means), "best_iteration": its[int(np.argmax(means))],
-               "iterations": iteration, "samples": iteration * args.batch_size, "wall_s": time.time() - t_start,
-               "train_iterations_per_s": iteration / max(train_s, 1e-9), "n_trajectories_final": int(kept_traj.sum()),
-               "kept_trajectories": torch.nonzero(kept_traj).flatten().tolist(), "git_commit": config["git_commit"]}
-    np.savez(out / "eval.npz", iterations=np.array(its), returns=np.stack([eval_returns[i] for i in its]))
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    if status == "interrupted":
-        raise SystemExit(130)
-    return summary
+def parse_args(argv=None) -> Args:
+    return plumbing.parse_args(argv, Args, __doc__.split("\n\n")[1])
 
 
 if __name__ == "__main__":

@@ -134,15 +134,17 @@ def test_bad_input(tmp_path):
 
 
 def test_smile_makes_the_default_data_set_when_missing(tmp_path, monkeypatch, capsys):
+    import plumbing
     import smile
 
     (tmp_path / "experts").symlink_to(ROOT / "experts")
     monkeypatch.setattr(smile, "ROOT", tmp_path)
+    monkeypatch.setattr(plumbing, "ROOT", tmp_path)
     monkeypatch.setattr(collect_demos, "ROOT", tmp_path)
     parse = collect_demos.parse_args  # keep the test fast: 11 trajectories of 20 steps
     monkeypatch.setattr(collect_demos, "parse_args", lambda argv: parse([*argv, "--n-per-level", "1", "--max-steps", "20"]))
     args = smile.Args(env="HalfCheetah-v4")
     assert args.dataset == str(tmp_path / "data" / "HalfCheetah-v4" / "noise.npz")
-    data = smile.load_dataset(args, collect_demos.make_env("HalfCheetah-v4"))
+    data = plumbing.load_dataset(args.dataset, collect_demos.make_env("HalfCheetah-v4"))
     assert "making it with the shipped expert" in capsys.readouterr().out
     assert (tmp_path / "data" / "HalfCheetah-v4" / "noise.npz").exists() and len(data["traj_lengths"]) == 11

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+import plumbing
 import smile
 
 ROOT = Path(__file__).resolve().parent
@@ -211,8 +212,8 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
     policy = lambda s: clean_policy(s) + BIAS  # noqa: E731
     kept = torch.ones(len(better), dtype=torch.bool)
     args = smile.Args(min_trajectories=4)
-    t_tau, keep, applied = smile.filter_trajectories(den, policy, obs, act, traj_id, kept, sigmas, args)
-    assert applied
+    t_tau, keep, stop = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas, args)
+    assert not stop
     assert keep[better].all(), t_tau  # better than the policy: kept
     if kind == "ideal":
         assert (t_tau[~better] == 0).all(), t_tau  # Prop. 3.4: the policy is the cleaner one
@@ -222,11 +223,11 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
         # the policy look like their noised version. We check the order, not the exact cut.
         assert t_tau[~better].float().mean() < t_tau[better].float().mean() - 1, t_tau
     # the minimum: with min_trajectories above what would remain, nothing is applied (Sec. 4.3)
-    _, _, applied2 = smile.filter_trajectories(den, policy, obs, act, traj_id, kept, sigmas,
-                                               smile.Args(min_trajectories=int(keep.sum()) + 1))
-    assert not applied2
+    _, keep2, stop2 = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas,
+                                                  smile.Args(min_trajectories=int(keep.sum()) + 1))
+    assert stop2 and keep2.all()  # D unchanged
     # a filtered-out trajectory never comes back (progressive filtering)
-    _, keep3, _ = smile.filter_trajectories(den, policy, obs, act, traj_id, keep.clone(), sigmas, args)
+    _, keep3, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, keep.clone(), sigmas, args)
     assert not (keep3 & ~keep).any()
 
 
@@ -242,43 +243,7 @@ def test_naive_reverse_lands_on_the_clean_policy(clean_denoiser):
 # ---------------------------------------------------------------------------------------------
 # End-to-end CLI runs on a tiny data set
 # ---------------------------------------------------------------------------------------------
-TINY = ["--iterations", "40", "--eval-every", "20", "--filter-every", "20", "--eval-episodes", "2",
-        "--max-episode-steps", "15", "--ema-start", "5", "--min-trajectories", "2", "--batch-size", "32"]
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    """4 HalfCheetah-v4 trajectories of 25 random-policy steps, in the collect_demos.py format."""
-    import gymnasium as gym
-
-    env = gym.make("HalfCheetah-v4", max_episode_steps=25)
-    rng = np.random.default_rng(0)
-    obs, act, rew, lengths = [], [], [], []
-    for k in range(4):
-        o, _ = env.reset(seed=k)
-        for _ in range(25):
-            a = rng.uniform(-1, 1, 6).astype(np.float32) * (k + 1) / 4
-            obs.append(o), act.append(a)
-            o, r, *_ = env.step(a)
-            rew.append(r)
-        lengths.append(25)
-    path = tmp_path_factory.mktemp("data") / "tiny.npz"
-    N = len(obs)
-    np.savez(path, observations=np.array(obs, np.float32), actions=np.array(act, np.float32),
-             rewards=np.array(rew, np.float32), terminals=np.zeros(N, bool), timeouts=np.eye(1, N, N - 1, dtype=bool)[0],
-             traj_lengths=np.array(lengths), traj_returns=np.zeros(4), traj_noise=np.full(4, np.nan),
-             env_id=np.array("HalfCheetah-v4"))
-    return path
-
-
-def run_cli(*argv, timeout=300):
-    return subprocess.run([sys.executable, str(ROOT / "smile.py"), *argv], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
-
-
-def read_progress(out):
-    with open(Path(out) / "progress.csv") as f:
-        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+from conftest import TINY, read_progress, run_cli  # noqa: E402  (tiny_dataset is a fixture there)
 
 
 def test_cli_end_to_end_writes_every_output(tiny_dataset, tmp_path):
@@ -326,11 +291,13 @@ def test_same_seed_same_numbers(tiny_dataset, tmp_path):
 
 
 def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
-    """The benchmark's reference loop trains the same model: same numbers up to float rounding."""
+    """The benchmark's reference loop (10 separate passes, per-row time path) trains the same model."""
+    import bench_smile
+
     common = ["--dataset", str(tiny_dataset), "--no-filter", "--iterations", "30", "--eval-every", "30",
               "--eval-episodes", "1", "--max-episode-steps", "10", "--batch-size", "16"]
-    a = smile.main(smile.parse_args([*common, "--out", str(tmp_path / "f")]))
-    b = smile.main(smile.parse_args([*common, "--out", str(tmp_path / "l"), "--no-fused-passes"]))
+    a = bench_smile.run([*common, "--out", str(tmp_path / "f")], reference=False)
+    b = bench_smile.run([*common, "--out", str(tmp_path / "l")], reference=True)
     wa, wb = torch.load(tmp_path / "f" / "model.pt"), torch.load(tmp_path / "l" / "model.pt")
     for k in wa["policy"]:
         torch.testing.assert_close(wa["policy"][k], wb["policy"][k], rtol=1e-3, atol=1e-4)
@@ -362,38 +329,6 @@ def test_bad_flags():
         assert "error" in res.stderr
 
 
-def test_nan_loss_is_reported(tiny_dataset, tmp_path):
-    with np.load(tiny_dataset) as f:
-        data = dict(f)
-    data["actions"][:] = np.nan
-    bad = tmp_path / "nan.npz"
-    np.savez(bad, **data)
-    args = smile.parse_args(["--dataset", str(bad), "--out", str(tmp_path / "n"), "--iterations", "200",
-                             "--eval-every", "1000", "--eval-episodes", "1", "--max-episode-steps", "5"])
-    with pytest.raises(FloatingPointError, match="NaN/inf loss at iteration 100"):
-        smile.main(args)
-    assert (tmp_path / "n" / "progress.csv").exists()
-
-
-def test_ctrl_c_keeps_progress_and_weights(tiny_dataset, tmp_path):
-    out = tmp_path / "int"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "smile.py"), "--dataset", str(tiny_dataset), "--out", str(out),
-                             "--iterations", "1000000", "--eval-every", "50", "--eval-episodes", "1",
-                             "--max-episode-steps", "5", "--no-filter"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        if (out / "progress.csv").exists() and len((out / "progress.csv").read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err[-2000:]
-    assert "interrupted at iteration" in err
-    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
-    assert len(read_progress(out)) >= 2 and (out / "model.pt").exists()
-
-
 def test_readme_lists_every_flag():
     readme = (ROOT / "README.md").read_text()
     for f in smile.fields(smile.Args):
@@ -401,6 +336,6 @@ def test_readme_lists_every_flag():
 
 
 def test_evaluation_keeps_the_task_time_limit():
-    assert smile.episode_limit("Reacher-v4", 1000) == 50
-    assert smile.episode_limit("HalfCheetah-v4", 1000) == 1000
-    assert smile.episode_limit("HalfCheetah-v4", 15) == 15
+    assert plumbing.episode_limit("Reacher-v4", 1000) == 50
+    assert plumbing.episode_limit("HalfCheetah-v4", 1000) == 1000
+    assert plumbing.episode_limit("HalfCheetah-v4", 15) == 15

@@ -1,0 +1,49 @@
+"""Fixtures and helpers shared by the tests: a tiny HalfCheetah data set and the CLI runner."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent
+
+TINY = ["--iterations", "40", "--eval-every", "20", "--filter-every", "20", "--eval-episodes", "2",
+        "--max-episode-steps", "15", "--ema-start", "5", "--min-trajectories", "2", "--batch-size", "32"]
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """4 HalfCheetah-v4 trajectories of 25 random-policy steps, in the collect_demos.py format."""
+    import gymnasium as gym
+
+    env = gym.make("HalfCheetah-v4", max_episode_steps=25)
+    rng = np.random.default_rng(0)
+    obs, act, rew, lengths = [], [], [], []
+    for k in range(4):
+        o, _ = env.reset(seed=k)
+        for _ in range(25):
+            a = rng.uniform(-1, 1, 6).astype(np.float32) * (k + 1) / 4
+            obs.append(o), act.append(a)
+            o, r, *_ = env.step(a)
+            rew.append(r)
+        lengths.append(25)
+    path = tmp_path_factory.mktemp("data") / "tiny.npz"
+    N = len(obs)
+    np.savez(path, observations=np.array(obs, np.float32), actions=np.array(act, np.float32),
+             rewards=np.array(rew, np.float32), terminals=np.zeros(N, bool), timeouts=np.eye(1, N, N - 1, dtype=bool)[0],
+             traj_lengths=np.array(lengths), traj_returns=np.zeros(4), traj_noise=np.full(4, np.nan),
+             env_id=np.array("HalfCheetah-v4"))
+    return path
+
+
+def run_cli(*argv, timeout=300, script="smile.py"):
+    return subprocess.run([sys.executable, str(ROOT / script), *argv], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def read_progress(out):
+    with open(Path(out) / "progress.csv") as f:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
