@@ -155,7 +155,7 @@ class Denoiser(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, T: int, hidden: int = 128):
         super().__init__()
-        in_dim, half = obs_dim + act_dim, (obs_dim + act_dim) // 2
+        self.act_dim, in_dim, half = act_dim, obs_dim + act_dim, (obs_dim + act_dim) // 2
         freqs = torch.exp(-torch.arange(half) * math.log(10000) / max(half - 1, 1))
         steps = torch.arange(T + 1, dtype=torch.float32)[:, None] * freqs[None]  # (T+1, half)
         self.register_buffer("t_sinusoid", torch.cat([steps.sin(), steps.cos()], -1))  # (T+1, 2*half)
@@ -251,19 +251,14 @@ class EMA:
     def __init__(self, model: nn.Module, decay: float):
         self.model, self.decay = model, decay
         self.module = copy.deepcopy(model).requires_grad_(False)
-        self.n_averaged = 0
 
     @torch.no_grad()
     def step(self, iteration: int, ema_start: int):
         if iteration < ema_start:
-            self.module.load_state_dict(self.model.state_dict())
+            self.module.load_state_dict(self.model.state_dict())  # warm-up: follow the live weights
             return
         for p_ema, p in zip(self.module.parameters(), self.model.parameters()):
-            if self.n_averaged == 0:
-                p_ema.copy_(p)
-            else:
-                p_ema.lerp_(p, 1 - self.decay)  # decay * p_ema + (1 - decay) * p
-        self.n_averaged += 1
+            p_ema.lerp_(p, 1 - self.decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
 
 
 # ---------------------------------------------------------------------------------------------
@@ -325,7 +320,7 @@ def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
     (Eq. 10's posterior mean with the one-shot estimate, no noise injected).
     NOTE: the authors' released version (a <- a - beta_t eps_theta from N(0, I)) does not run."""
     T = len(sigmas) - 1
-    act = sigmas[T] * torch.randn(len(obs), denoiser.linears[-1].out_features, generator=gen, device=obs.device)
+    act = sigmas[T] * torch.randn(len(obs), denoiser.act_dim, generator=gen, device=obs.device)  # a_T
     for t in range(T, 0, -1):
         t_vec = torch.full((len(obs),), t, device=obs.device, dtype=torch.long)
         act_0_hat = one_shot_estimate(denoiser, obs, act, t_vec, sigmas)
@@ -364,7 +359,6 @@ class TrainState:
     def state_dict(self) -> dict:
         return {**{k: getattr(self, k).state_dict() for k in self.MODULES}, **{k: getattr(self, k) for k in self.VALUES},
                 "ema_denoiser": self.ema_denoiser.module.state_dict(), "ema_policy": self.ema_policy.module.state_dict(),
-                "ema_n_averaged": (self.ema_denoiser.n_averaged, self.ema_policy.n_averaged),
                 "gen": self.gen.get_state(), "gen_eval": self.gen_eval.get_state(),
                 "kept_traj": self.kept_traj.cpu(), "kept_rows": self.kept_rows.cpu()}
 
@@ -375,7 +369,6 @@ class TrainState:
             setattr(self, k, d[k])
         self.ema_denoiser.module.load_state_dict(d["ema_denoiser"])
         self.ema_policy.module.load_state_dict(d["ema_policy"])
-        self.ema_denoiser.n_averaged, self.ema_policy.n_averaged = d["ema_n_averaged"]
         self.gen.set_state(d["gen"]), self.gen_eval.set_state(d["gen_eval"])
         self.kept_traj.copy_(d["kept_traj"]), self.kept_rows.copy_(d["kept_rows"])
 
