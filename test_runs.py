@@ -3,8 +3,6 @@ overwrite (--force), checks of data and flags at load, divergence, atomic files,
 offline methods of baselines.py; collect_demos.py's early check of --out."""
 
 import json
-import math
-import os
 import signal
 import subprocess
 import sys

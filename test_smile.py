@@ -1,21 +1,13 @@
-"""Tests of smile.py: the paper's equations and propositions with numbers, the filter, the CLI.
+"""Unit tests of smile.py's method: the paper's equations and propositions against closed forms, the filter, Alg. 1's schedule.
 
-Run with `python -m pytest -q`. Everything runs on the CPU with tiny budgets (about a minute)."""
+Run with `python -m pytest -q test_smile.py` (under a minute on one core; the command-line tests are in test_cli.py)."""
 
-import csv
-import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-import plumbing
 import smile
 
 ROOT = Path(__file__).resolve().parent
@@ -231,7 +223,37 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
     assert not (keep3 & ~keep).any()
 
 
-def test_naive_reverse_lands_on_the_clean_policy(clean_denoiser):
+class Bimodal(torch.nn.Module):
+    """Bayes-optimal eps_theta for a_0 in {-1, +1} (each w.p. 1/2, spread W) per action dimension."""
+    act_dim, W = ACT_DIM, 0.1
+
+    def __init__(self, sigmas):
+        super().__init__()
+        self.sigmas = sigmas
+
+    def forward(self, obs, act_t, t, t_table=True):
+        s = self.sigmas[t, None]
+        var = self.W**2 + s**2
+        r = torch.softmax(torch.stack([-(act_t - m) ** 2 / (2 * var) for m in (-1.0, 1.0)]), 0)
+        post = sum(r[i] * (m + self.W**2 / var * (act_t - m)) for i, m in enumerate((-1.0, 1.0)))  # E[a_0 | a_t]
+        return (act_t - post) / s
+
+
+def test_naive_reverse_takes_all_t_steps_to_the_modes():
+    """T posterior-mean steps from N(0, sigma_T^2) with the ideal eps_theta of a two-mode pi^0 end on the
+    modes (+-1); the one-step estimate E[a_0 | a_T] (what a single step would give) mostly lands between them."""
+    betas, sigmas = schedule()
+    obs = torch.zeros(20_000, OBS_DIM)
+    act = smile.reverse_sample(Bimodal(sigmas), obs, betas, sigmas, torch.Generator().manual_seed(0))
+    assert (act.abs() > 0.7).float().mean() > 0.99 and ((act.abs() - 1) ** 2).mean().sqrt() < 0.05
+    a_T = sigmas[-1] * torch.randn(20_000, ACT_DIM, generator=torch.Generator().manual_seed(0))
+    one = smile.one_shot_estimate(Bimodal(sigmas), obs, a_T, torch.full((20_000,), 10), sigmas)
+    assert (one.abs() > 0.7).float().mean() < 0.5
+    # the same sampler starting at a_T ~ N(0, sigma_T^2): its output is not the a_T it drew
+    assert act.std() == pytest.approx(1.0, abs=0.05)
+
+
+def test_naive_reverse_with_the_trained_denoiser_lands_on_the_clean_policy(clean_denoiser):
     """T steps of posterior-mean denoising from N(0, sigma_T^2) end near pi^0 (App., naive reverse)."""
     betas, sigmas = schedule()
     obs = torch.rand(2000, OBS_DIM, generator=torch.Generator().manual_seed(3)) * 4 - 2
@@ -241,101 +263,332 @@ def test_naive_reverse_lands_on_the_clean_policy(clean_denoiser):
 
 
 # ---------------------------------------------------------------------------------------------
-# End-to-end CLI runs on a tiny data set
+# The paper's quantities against closed forms (tests that fail on plausible wrong versions)
 # ---------------------------------------------------------------------------------------------
-from conftest import TINY, read_progress, run_cli  # noqa: E402  (tiny_dataset is a fixture there)
+def test_defaults_are_the_papers():
+    a = smile.Args()
+    assert (a.T, a.beta_start, a.beta_end, a.batch_size, a.lr, a.denoiser_passes) == (10, 0.05, 0.6, 128, 1e-3, 10)
+    assert (a.ema_decay, a.ema_every, a.ema_start, a.num_samples, a.iterations) == (0.995, 10, 1000, 2e7, 156_250)
+    assert (a.filter_every, a.filter_threshold, a.min_trajectories, a.eval_every) == (2500, 1, 10, 2500)
+    assert a.filter and a.zero_sigma and a.freeze_denoiser and a.denoiser_loss == "l1" and not a.posterior_weight
+    assert not a.authors_betas and not a.naive_reverse and not a.naive_spl
 
 
-def test_cli_end_to_end_writes_every_output(tiny_dataset, tmp_path):
-    out = tmp_path / "run"
-    res = run_cli("--env", "HalfCheetah-v4", "--dataset", str(tiny_dataset), "--out", str(out), *TINY)
-    assert res.returncode == 0, res.stderr[-3000:]
-    for name in ("config.json", "progress.csv", "filter.csv", "summary.json", "model.pt", "eval.npz"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
-    for key in ("final_return_mean", "final_return_std", "best_return_mean", "iterations", "wall_s",
-                "train_iterations_per_s", "n_trajectories_final"):
-        assert key in summary
-    assert summary["iterations"] == 40 and summary["status"] == "finished"
-    rows = read_progress(out)
-    assert [int(r["iteration"]) for r in rows] == [0, 20, 40]
-    assert all(int(r["n_trajectories"]) >= 2 for r in rows)  # never below the minimum
-    with open(out / "filter.csv") as f:
-        assert next(csv.reader(f)) == ["iteration", "traj_index", "predicted_t", "kept", "applied"]
-    weights = torch.load(out / "model.pt")
-    assert set(weights) >= {"denoiser", "policy"}
-    assert "git_commit" in json.loads((out / "config.json").read_text())
+def test_draw_t_never_draws_zero_and_covers_every_step():
+    t, eps = smile.draw_t_eps(200_000, 3, 10, torch.Generator().manual_seed(0), "cpu")
+    counts = torch.bincount(t, minlength=11)
+    assert counts[0] == 0 and (counts[1:] > 18_000).all() and len(counts) == 11  # U{1..T}
+    assert eps.mean().abs() < 0.01 and (eps.std() - 1).abs() < 0.01
 
 
-@pytest.mark.parametrize("variant", ["--no-filter", "--naive-reverse", "--naive-spl"])
-def test_variants_write_the_same_outputs(tiny_dataset, tmp_path, variant):
-    args = smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / "v"), variant, *TINY])
-    summary = smile.main(args)
-    assert summary["variant"] == {"--no-filter": "smile_no_filter", "--naive-reverse": "naive_reverse",
-                                  "--naive-spl": "naive_spl"}[variant]
-    assert np.isfinite(summary["final_return_mean"])
-    assert [int(r["iteration"]) for r in read_progress(tmp_path / "v")][0] == 0
-    if variant == "--no-filter":
-        assert summary["n_trajectories_final"] == 4
+class OracleDenoiser(torch.nn.Module):
+    """Knows a_0: returns the exact noise (a_t - a_0) / sigma_t, so hat a_0 = a_0 (Eq. 7 inverted)."""
+
+    def __init__(self, act_0, sigmas):
+        super().__init__()
+        self.act_0, self.sigmas = act_0, sigmas
+
+    def forward(self, obs, act_t, t, t_table=True):
+        return (act_t - self.act_0.repeat(len(act_t) // len(self.act_0), 1)) / self.sigmas[t, None]
 
 
-def test_same_seed_same_numbers(tiny_dataset, tmp_path):
-    runs = []
-    for k in range(2):
-        smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / f"r{k}"), *TINY]))
-        runs.append(read_progress(tmp_path / f"r{k}"))
-    assert runs[0] == runs[1]
-    other = tmp_path / "other"
-    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(other), "--seed", "1", *TINY]))
-    assert read_progress(other) != runs[0]
+def test_denoiser_loss_is_eq_8_on_a_t_equal_a_0_plus_sigma_t_eps():
+    """An oracle that inverts a_t = a_0 + sigma_t eps has zero loss; a constant predictor c has
+    loss mean |eps - c| (L1) and mean ||eps - c||^2 (L2), computed here by hand."""
+    _, sigmas = schedule()
+    gen = torch.Generator().manual_seed(0)
+    obs, act_0 = torch.randn(64, 3, generator=gen), torch.randn(64, 2, generator=gen)
+    t, eps = smile.draw_t_eps(64, 2, 10, gen, "cpu")
+    for kind in ("l1", "l2"):
+        assert smile.denoiser_loss(OracleDenoiser(act_0, sigmas), obs, act_0, t, eps, sigmas, kind).item() < 1e-5
+    c = torch.tensor([0.3, -0.2])
+    const = lambda o, a, t, t_table=True: c.expand(len(a), 2)  # noqa: E731
+    assert smile.denoiser_loss(const, obs, act_0, t, eps, sigmas, "l1").item() == pytest.approx(
+        (eps - c).abs().mean().item(), rel=1e-6)
+    assert smile.denoiser_loss(const, obs, act_0, t, eps, sigmas, "l2").item() == pytest.approx(
+        (eps - c).pow(2).sum(-1).mean().item(), rel=1e-6)
 
 
-def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
-    """The benchmark's reference loop (10 separate passes, per-row time path) trains the same model."""
-    import bench_smile
+def test_posterior_mean_with_a_nonzero_a_0():
+    """E[a_{t-1} | a_t, a_0] by Monte Carlo, binned at two values of a_t, for a_0 = 0.7 (so that the
+    beta_t^2 a_0 term counts), against mu_t(a_t, a_0) = (sigma_{t-1}^2 a_t + beta_t^2 a_0) / sigma_t^2."""
+    betas, sigmas = schedule()
+    gen = torch.Generator().manual_seed(4)
+    a_0 = 0.7
+    for t in (1, 3, 8):
+        a_prev = a_0 + sigmas[t - 1] * torch.randn(2_000_000, generator=gen)
+        a_t = a_prev + betas[t] * torch.randn(2_000_000, generator=gen)
+        for x in (a_0 - sigmas[t].item(), a_0 + 0.5 * sigmas[t].item()):
+            near = (a_t - x).abs() < 0.01
+            mu = smile.posterior_mean(torch.tensor([[x]]), torch.tensor([[a_0]]), torch.tensor([t]), betas, sigmas)
+            assert a_prev[near].mean().item() == pytest.approx(mu.item(), abs=0.01), (t, x)
 
-    common = ["--dataset", str(tiny_dataset), "--no-filter", "--iterations", "30", "--eval-every", "30",
-              "--eval-episodes", "1", "--max-episode-steps", "10", "--batch-size", "16"]
-    a = bench_smile.run([*common, "--out", str(tmp_path / "f")], reference=False)
-    b = bench_smile.run([*common, "--out", str(tmp_path / "l")], reference=True)
-    wa, wb = torch.load(tmp_path / "f" / "model.pt"), torch.load(tmp_path / "l" / "model.pt")
-    for k in wa["policy"]:
-        torch.testing.assert_close(wa["policy"][k], wb["policy"][k], rtol=1e-3, atol=1e-4)
-    assert a["final_return_mean"] == pytest.approx(b["final_return_mean"], rel=1e-2, abs=1.0)
+
+def test_policy_loss_regresses_pi_onto_the_one_shot_estimate():
+    """With the oracle eps_theta, hat a_0 = a_0 for every t: the loss is ||pi(s) - a_0||^2, and with
+    --posterior-weight (beta_t^2/sigma_t^2)^2 times that per row (Eq. 10 as written). A flipped sign,
+    sigma_{t-1} in place of sigma_t, or a_t as the target all give other numbers."""
+    betas, sigmas = schedule()
+    gen = torch.Generator().manual_seed(5)
+    obs, act_0 = torch.randn(256, 4, generator=gen), torch.randn(256, 2, generator=gen)
+    pol = smile.Policy(4, 2, hidden=16)
+    t, eps = smile.draw_t_eps(256, 2, 10, gen, "cpu")
+    oracle = OracleDenoiser(act_0, sigmas)
+    with torch.no_grad():
+        sq = (pol(obs) - act_0).pow(2).sum(-1)
+        w = (betas[t] ** 2 / sigmas[t] ** 2) ** 2
+    loss = smile.policy_loss(pol, oracle, obs, act_0, t, eps, betas, sigmas)
+    assert loss.item() == pytest.approx(sq.mean().item(), rel=1e-5)
+    weighted = smile.policy_loss(pol, oracle, obs, act_0, t, eps, betas, sigmas, posterior_weight=True)
+    assert weighted.item() == pytest.approx((w * sq).mean().item(), rel=1e-4)
+    loss.backward()  # the gradient reaches pi_phi
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in pol.parameters())
+
+
+def test_one_shot_estimate_inverts_eq_7():
+    _, sigmas = schedule()
+    act_0, eps = torch.randn(10, 2), torch.randn(10, 2)
+    t = torch.arange(1, 11)
+    act_t = smile.q_sample(act_0, sigmas[t, None], eps)
+    const_eps = lambda o, a, tt: eps  # noqa: E731  a denoiser that returns the true noise
+    torch.testing.assert_close(smile.one_shot_estimate(const_eps, None, act_t, t, sigmas), act_0)
+
+
+class GaussianIdeal(torch.nn.Module):
+    """Bayes-optimal eps_theta for a_0 ~ N(m(s), v I): eps = (a_t - m) sigma_t / (v + sigma_t^2)."""
+
+    def __init__(self, sigmas, v):
+        super().__init__()
+        self.sigmas, self.v = sigmas, v
+
+    def forward(self, obs, act_t, t, t_table=True):
+        s = self.sigmas[t, None]
+        return (act_t - clean_policy(obs)) * s / (self.v + s**2)
+
+
+def test_conditioned_q_matches_the_closed_form_of_eq_13():
+    """Q_t'(pi^t | pi^c) - Q_0 = -sigma_t'^2 E||eps_theta(s, a_c, t')||^2 for noise independent of a_c;
+    for the ideal eps_theta on pi^c = N(m, (v + sigma_c^2) I) that is -d sigma_t'^4 (v + sigma_c^2)/(v + sigma_t'^2)^2.
+    Checks Eq. 13 (sign, sigma index, which argument is denoised) column by column."""
+    _, sigmas = schedule()
+    v, c, t = S0**2, 2, 6
+    gen = torch.Generator().manual_seed(6)
+    obs = torch.rand(100_000, OBS_DIM, generator=gen) * 4 - 2
+    act_c = clean_policy(obs) + torch.sqrt(v + sigmas[c] ** 2) * torch.randn(100_000, ACT_DIM, generator=gen)
+    extra = torch.sqrt(sigmas[t] ** 2 - sigmas[c] ** 2)
+    act_t = act_c + extra * torch.randn(100_000, ACT_DIM, generator=gen)
+    Q = smile.conditioned_q(GaussianIdeal(sigmas, v), obs, act_t, act_c, sigmas).mean(0)
+    expected_q0 = -ACT_DIM * extra**2
+    assert Q[0].item() == pytest.approx(expected_q0.item(), rel=0.02)
+    s2 = sigmas[1:] ** 2
+    gap = -ACT_DIM * s2**2 * (v + sigmas[c] ** 2) / (v + s2) ** 2
+    torch.testing.assert_close(Q[1:] - Q[0], gap, rtol=0.03, atol=1e-3)
+    # Prop. 3.3's setting: a_0 ~ pi^0, a~ = a_0 + sigma_t eps: Q_t' = -E||a_0 - hat a_0(a~, t')||^2 in closed form
+    act_0 = clean_policy(obs) + S0 * torch.randn(100_000, ACT_DIM, generator=gen)
+    act_tilde = act_0 + sigmas[t] * torch.randn(100_000, ACT_DIM, generator=gen)
+    Q = smile.conditioned_q(GaussianIdeal(sigmas, v), obs, act_0, act_tilde, sigmas).mean(0)
+    k = v / (v + sigmas**2)  # shrinkage of the ideal one-shot estimate at step t'
+    # a_0 - m = x, a~ - m = x + sigma_t z: residual = x - k (x + sigma_t z) = (1-k) x - k sigma_t z
+    closed = -ACT_DIM * ((1 - k) ** 2 * v + k**2 * sigmas[t] ** 2)
+    closed[0] = -ACT_DIM * sigmas[t] ** 2
+    torch.testing.assert_close(Q, closed, rtol=0.03, atol=1e-3)
+    assert int(Q.argmax()) == t  # Prop. 3.3 with the ideal eps_theta
+
+
+def test_trained_denoiser_reaches_the_ideal_q_curve(clean_denoiser):
+    """The trained eps_theta of the fixture gives the ideal Q_t'(pi^t | pi^c) - Q_0 curve (within 25%):
+    an untrained or random eps_theta, for which Prop. 3.4's argmax is trivially 0 too, fails here."""
+    _, sigmas = schedule()
+    v, c, t = S0**2, 2, 6
+    gen = torch.Generator().manual_seed(7)
+    obs = torch.rand(20_000, OBS_DIM, generator=gen) * 4 - 2
+    act_c = clean_policy(obs) + torch.sqrt(v + sigmas[c] ** 2) * torch.randn(20_000, ACT_DIM, generator=gen)
+    act_t = act_c + torch.sqrt(sigmas[t] ** 2 - sigmas[c] ** 2) * torch.randn(20_000, ACT_DIM, generator=gen)
+    Q = smile.conditioned_q(clean_denoiser, obs, act_t, act_c, sigmas).mean(0)
+    s2 = sigmas[1:] ** 2
+    ideal = -ACT_DIM * s2**2 * (v + sigmas[c] ** 2) / (v + s2) ** 2
+    torch.testing.assert_close(Q[1:] - Q[0], ideal, rtol=0.25, atol=0.02)
+    untrained = smile.Denoiser(OBS_DIM, ACT_DIM, 10, hidden=64)
+    Q_bad = smile.conditioned_q(untrained, obs, act_t, act_c, sigmas).mean(0)
+    assert not torch.allclose(Q_bad[1:] - Q_bad[0], ideal, rtol=0.25, atol=0.02)
+
+
+class ConstantDenoiser(torch.nn.Module):
+    """eps_theta = 1 everywhere: with a^pi = 0, the demonstration a = -sigma_k 1 is denoised exactly
+    at t' = k, so t(tau) = k by construction (sigma_t is strictly increasing)."""
+
+    def forward(self, obs, act_t, t, t_table=True):
+        return torch.ones_like(act_t)
+
+
+def steps_data(ks, length=20, lengths=None, jitter=0.0):
+    """One trajectory per entry of ks, with t(tau) = k under ConstantDenoiser and policy 0."""
+    _, sigmas = schedule()
+    lengths = lengths or [length] * len(ks)
+    obs = torch.zeros(sum(lengths), OBS_DIM)
+    act = torch.cat([-sigmas[k] * torch.ones(n, ACT_DIM) + jitter * torch.randn(n, ACT_DIM) for k, n in zip(ks, lengths)])
+    traj_id = torch.repeat_interleave(torch.arange(len(ks)), torch.tensor(lengths))
+    return obs, act, traj_id, sigmas
+
+
+def zero_policy(obs):
+    return torch.zeros(len(obs), ACT_DIM)
+
+
+def test_predicted_steps_is_the_argmax_of_the_per_trajectory_mean():
+    """Hand-made Q: trajectories of unequal length; the mean over a trajectory's rows picks the step."""
+    Q = torch.tensor([[0., -1, -2], [0, -1, -2], [-5, 0, -1],   # trajectory 0 (3 rows): argmax 0
+                      [-3, -1, 0], [-3, -1, 0],                  # trajectory 1 (2 rows): argmax 2
+                      [-1, 0, -4]])                              # trajectory 2 (1 row): argmax 1
+    traj_id = torch.tensor([0, 0, 0, 1, 1, 2])
+    # row 2 alone would say 1, but the mean of trajectory 0 is [-1.67, -0.67, -1.67]: argmax 1
+    assert smile.predicted_steps(Q, traj_id, 3).tolist() == [1, 2, 1]
+    assert smile.predicted_steps(Q, traj_id, 3, zero_sigma=False).tolist() == [1, 2, 1]
+    Q0 = torch.tensor([[0., -1, -2], [0, -3, -4]])
+    assert smile.predicted_steps(Q0, torch.tensor([0, 1]), 2).tolist() == [0, 0]
+    assert smile.predicted_steps(Q0, torch.tensor([0, 1]), 2, zero_sigma=False).tolist() == [1, 1]
+
+
+@pytest.mark.parametrize("threshold,kept", [(1, [2, 3, 4]), (0, [1, 2, 3, 4]), (4, [4])])
+def test_filter_keeps_exactly_the_trajectories_above_the_threshold(threshold, kept):
+    """Alg. 2 on trajectories whose t(tau) is known (0, 1, 2, 3, 9): keep t(tau) > threshold."""
+    obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
+    all_kept = torch.ones(5, dtype=torch.bool)
+    args = smile.Args(filter_threshold=threshold, min_trajectories=1)
+    t_tau, keep, stop = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, all_kept,
+                                                    sigmas, args)
+    assert t_tau.tolist() == [0, 1, 2, 3, 9]
+    assert torch.nonzero(keep).flatten().tolist() == kept and not stop
+
+
+def test_filter_minimum_at_equality_and_zero_sigma():
+    obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
+    all_kept = torch.ones(5, dtype=torch.bool)
+    run = lambda **kw: smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,  # noqa: E731
+                                                   all_kept, sigmas, smile.Args(**kw))
+    _, keep, stop = run(min_trajectories=3)  # exactly 3 remain: applied
+    assert not stop and keep.tolist() == [False, False, True, True, True]
+    _, keep, stop = run(min_trajectories=4)  # 3 would remain: D unchanged, filtering stops
+    assert stop and keep.all()
+    t_tau, _, _ = run(min_trajectories=1, zero_sigma=False)  # without sigma_0 the t(tau) = 0 demo reads as 1
+    assert t_tau.tolist() == [1, 1, 2, 3, 9]
+    # only the trajectories still in D are scored and can be kept
+    part = torch.tensor([False, True, True, False, True])
+    t_tau, keep, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
+                                                 smile.Args(min_trajectories=1))
+    assert keep.tolist() == [False, False, True, False, True]
+
+
+def test_naive_spl_filter_drops_the_samples_the_policy_fits():
+    obs = torch.zeros(6, 2)
+    act = torch.tensor([[0.0], [0.05], [0.1], [0.2], [1.0], [-1.0]])
+    kept = torch.tensor([True, True, True, True, True, False])
+    pol = lambda o: torch.zeros(len(o), 1)  # noqa: E731  per-sample loss a^2: 0, .0025, .01, .04, 1, 1
+    assert smile.naive_spl_filter(pol, obs, act, kept, 0.01).tolist() == [False, False, True, True, True, False]
+
+
+def test_ema_blends_from_ema_start_on_with_the_decay():
+    """Before ema_start the copy follows the live weights; at and after it, theta_ema <- d theta_ema + (1-d) theta
+    from the first update on (the authors' rule; torch's AveragedModel would copy at its first update)."""
+    net = torch.nn.Linear(2, 1)
+    ema = smile.EMA(net, 0.9)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    ema.step(5, ema_start=10)
+    assert ema.module.weight.eq(1.0).all()  # warm-up: reset to the live weights
+    with torch.no_grad():
+        net.weight.fill_(3.0)
+    ema.step(10, ema_start=10)
+    torch.testing.assert_close(ema.module.weight, torch.full((1, 2), 0.9 * 1.0 + 0.1 * 3.0))
+    ema.step(20, ema_start=10)
+    torch.testing.assert_close(ema.module.weight, torch.full((1, 2), 0.9 * 1.2 + 0.1 * 3.0))
+    assert not any(p.requires_grad for p in ema.module.parameters())
 
 
 # ---------------------------------------------------------------------------------------------
-# Bad input
+# Alg. 1: the loop's schedule (EMA, filter cadence, sampling from D, freezing eps_theta)
 # ---------------------------------------------------------------------------------------------
-def test_unknown_env(tiny_dataset):
-    res = run_cli("--env", "NoSuchEnv-v4", "--dataset", str(tiny_dataset), *TINY)
-    assert res.returncode != 0 and "unknown environment 'NoSuchEnv-v4'" in res.stderr
+def tiny_problem(n_traj=4, length=30, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n_traj * length, OBS_DIM, generator=gen)
+    obs[:, 0] = torch.arange(n_traj).repeat_interleave(length).float()  # obs[:, 0] names the trajectory
+    act = torch.randn(n_traj * length, ACT_DIM, generator=gen)
+    traj_id = torch.arange(n_traj).repeat_interleave(length)
+    return obs, act, traj_id
 
 
-def test_missing_dataset_says_how_to_make_it(tmp_path):
-    res = run_cli("--env", "Hopper-v4", "--dataset", str(tmp_path / "none.npz"), *TINY)
-    assert res.returncode != 0 and "python collect_demos.py --env Hopper-v4" in res.stderr
+def run_train(monkeypatch, record=None, **kw):
+    """smile.train on tiny_problem with no-op evaluation and saves; `record(state, obs)` sees every policy update."""
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(**{"batch_size": 16, "hidden": 16, "eval_every": 10**6, **kw})
+    torch.manual_seed(0)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    if record is not None:
+        real = smile.update_policy
+
+        def recording(state, o, a, args):
+            loss = real(state, o, a, args)
+            record(state, o)
+            return loss
+        monkeypatch.setattr(smile, "update_policy", recording)
+    evaluate = lambda st: st.evals.__setitem__(st.iteration, np.zeros(1))  # noqa: E731
+    status = smile.train(args, state, obs, act, traj_id, evaluate, lambda st: None)
+    return state, status
 
 
-def test_mismatched_dataset(tiny_dataset):
-    res = run_cli("--env", "Hopper-v4", "--dataset", str(tiny_dataset), *TINY)
-    assert res.returncode != 0 and "(N, 11)" in res.stderr and "HalfCheetah-v4" in res.stderr
+def test_ema_follows_alg_1s_schedule(monkeypatch):
+    """EMA every ema_every iterations (at i % 10 == 0, after that iteration's update), a copy before
+    ema_start, a blend with the decay from it on; recomputed here from the live weights."""
+    live = []
+    state, _ = run_train(monkeypatch, lambda st, o: live.append([p.detach().clone() for p in st.policy.parameters()]),
+                         iterations=45, ema_every=10, ema_start=20, ema_decay=0.8, filter=False)
+    ema = None
+    for i, w in enumerate(live):
+        if i % 10 == 0:
+            ema = [x.clone() for x in w] if i < 20 else [0.8 * e + 0.2 * x for e, x in zip(ema, w)]
+    for e, p in zip(ema, state.ema_policy.module.parameters()):
+        torch.testing.assert_close(p, e)
 
 
-def test_bad_flags():
-    for argv in (["--T", "0"], ["--naive-spl", "--no-filter"], ["--denoiser-loss", "huber"], ["--lr", "fast"]):
-        res = run_cli(*argv)
-        assert res.returncode == 2, argv
-        assert "error" in res.stderr
+def test_the_loop_samples_only_from_the_current_data_set(monkeypatch):
+    """Once Alg. 2 has dropped trajectories, every batch comes from the kept ones."""
+    seen = []
+    monkeypatch.setattr(smile, "self_motivated_filter",
+                        lambda den, pol, obs, act, traj_id, kept, sigmas, args: (
+                            torch.full((4,), 5), kept & torch.tensor([True, False, True, False]), False))
+    run_train(monkeypatch, lambda st, o: seen.append((st.iteration, set(o[:, 0].int().tolist()))),
+              iterations=40, filter_every=20)
+    before = set().union(*[s for it, s in seen if it < 20])
+    after = set().union(*[s for it, s in seen if it >= 20])
+    assert before == {0, 1, 2, 3} and after == {0, 2}
 
 
-def test_readme_lists_every_flag():
-    readme = (ROOT / "README.md").read_text()
-    for f in smile.fields(smile.Args):
-        assert f"`--{f.name.replace('_', '-')}" in readme, f.name
+@pytest.mark.parametrize("freeze", [True, False])
+def test_eps_theta_is_frozen_when_filtering_stops(monkeypatch, freeze):
+    """min_trajectories above the data set's size: the first pass (iteration 10) stops filtering, which
+    freezes eps_theta and its EMA copy (authors' v1), unless --no-freeze-denoiser."""
+    snap = {}
+
+    def record(st, o):
+        if st.iteration in (10, 29):
+            snap[st.iteration] = [p.detach().clone() for p in (*st.denoiser.parameters(), *st.ema_denoiser.module.parameters())]
+    state, _ = run_train(monkeypatch, record, iterations=30, filter_every=10, min_trajectories=5, ema_start=0,
+                         freeze_denoiser=freeze)
+    assert not state.filtering and state.train_denoiser == (not freeze)
+    same = all(torch.equal(a, b) for a, b in zip(snap[10], snap[29]))
+    assert same == freeze
 
 
-def test_evaluation_keeps_the_task_time_limit():
-    assert plumbing.episode_limit("Reacher-v4", 1000) == 50
-    assert plumbing.episode_limit("HalfCheetah-v4", 1000) == 1000
-    assert plumbing.episode_limit("HalfCheetah-v4", 15) == 15
+def test_filtering_happens_every_filter_every_iterations_and_not_at_the_end(monkeypatch):
+    calls = []
+    real = smile.self_motivated_filter
+
+    def spy(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+    monkeypatch.setattr(smile, "self_motivated_filter", spy)
+    state, _ = run_train(monkeypatch, iterations=100, filter_every=25, min_trajectories=1)
+    assert len(calls) == 3  # at 25, 50, 75; never at the last iteration
+    assert sorted({row[0] for row in state.filter_log}) == [25, 50, 75]
+    _, _ = run_train(monkeypatch, iterations=100, filter_every=25, filter=False)
+    assert len(calls) == 3  # --no-filter: no pass

@@ -1,0 +1,148 @@
+"""smile.py end to end on a tiny data set: every output, the variants, determinism, bad input.
+
+Run with `python -m pytest -q test_cli.py`; the unit tests of the method are in test_smile.py."""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import plumbing
+import smile
+from conftest import ROOT, TINY, read_progress, run_cli
+
+torch.set_num_threads(1)
+
+
+# ---------------------------------------------------------------------------------------------
+# End-to-end CLI runs on a tiny data set
+# ---------------------------------------------------------------------------------------------
+
+
+def test_cli_end_to_end_writes_every_output(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    res = run_cli("--env", "HalfCheetah-v4", "--dataset", str(tiny_dataset), "--out", str(out), *TINY)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for name in ("config.json", "progress.csv", "filter.csv", "summary.json", "model.pt", "eval.npz"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("final_return_mean", "final_return_std", "best_return_mean", "iterations", "wall_s",
+                "train_iterations_per_s", "n_trajectories_final"):
+        assert key in summary
+    assert summary["iterations"] == 40 and summary["status"] == "finished"
+    rows = read_progress(out)
+    assert [int(r["iteration"]) for r in rows] == [0, 20, 40]
+    assert [int(r["samples"]) for r in rows] == [0, 640, 1280]  # iterations x batch size
+    assert all(int(r["n_trajectories"]) >= 2 for r in rows)  # never below the minimum
+    with open(out / "filter.csv") as f:
+        assert next(csv.reader(f)) == ["iteration", "traj_index", "predicted_t", "kept", "applied"]
+    filt = read_filter(out)  # one pass, at iteration 20, over the 4 trajectories, with t(tau) in 0..T
+    assert [(r["iteration"], r["traj_index"]) for r in filt] == [("20", str(k)) for k in range(4)]
+    assert all(0 <= int(r["predicted_t"]) <= 10 for r in filt)
+    kept = [int(r["traj_index"]) for r in filt if r["kept"] == "1"]
+    applied = filt[0]["applied"] == "1"
+    assert summary["kept_trajectories"] == (kept if applied else [0, 1, 2, 3])
+    assert all((int(r["predicted_t"]) > 1) == (r["kept"] == "1") for r in filt if applied)  # t(tau) > 1
+    weights = torch.load(out / "model.pt")
+    assert set(weights) >= {"denoiser", "policy"}
+    assert "git_commit" in json.loads((out / "config.json").read_text())
+
+
+def read_filter(out):
+    with open(Path(out) / "filter.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("variant", ["--no-filter", "--naive-reverse", "--naive-spl"])
+def test_variants_do_what_they_claim(tiny_dataset, tmp_path, variant, monkeypatch):
+    calls = []
+    real = smile.reverse_sample
+    monkeypatch.setattr(smile, "reverse_sample", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    spl = ["--spl-threshold", "0.1"] if variant == "--naive-spl" else []
+    args = smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / "v"), variant, *spl, *TINY])
+    summary = smile.main(args)
+    assert summary["variant"] == {"--no-filter": "smile_no_filter", "--naive-reverse": "naive_reverse",
+                                  "--naive-spl": "naive_spl"}[variant]
+    rows, filt = read_progress(tmp_path / "v"), read_filter(tmp_path / "v")
+    assert [int(r["iteration"]) for r in rows] == [0, 20, 40] and np.isfinite(summary["final_return_mean"])
+    if variant == "--no-filter":  # the whole data set throughout, no filter pass
+        assert filt == [] and {int(r["n_transitions"]) for r in rows} == {100}
+    elif variant == "--naive-reverse":  # acting by the reverse process: 3 evaluations x 15 steps, and the filter pass
+        assert len(calls) >= 3 * 15 and {r["iteration"] for r in filt} == {"20"}
+    else:  # naive SPL drops single samples (the policy fits the smallest actions), no predicted step
+        assert int(rows[-1]["n_transitions"]) < 100 and all(r["predicted_t"] == "" for r in filt)
+        assert calls == []
+
+
+def test_naive_spl_stops_when_its_data_set_is_empty(tiny_dataset, tmp_path):
+    summary = smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / "e"), "--naive-spl",
+                                           "--spl-threshold", "100", *TINY]))
+    assert summary["status"] == "stopped: naive SPL dropped every sample" and summary["iterations"] == 20
+    assert summary["n_trajectories_final"] == 0
+
+
+def test_same_seed_same_numbers(tiny_dataset, tmp_path):
+    runs = []
+    for k in range(2):
+        smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / f"r{k}"), *TINY]))
+        runs.append(read_progress(tmp_path / f"r{k}"))
+    assert runs[0] == runs[1]
+    other = tmp_path / "other"
+    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(other), "--seed", "1", *TINY]))
+    assert read_progress(other) != runs[0]
+
+
+def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
+    """The benchmark's reference loop (10 separate passes, per-row time path) trains the same model."""
+    import bench_smile
+
+    common = ["--dataset", str(tiny_dataset), "--no-filter", "--iterations", "30", "--eval-every", "30",
+              "--eval-episodes", "1", "--max-episode-steps", "10", "--batch-size", "16"]
+    a = bench_smile.run([*common, "--out", str(tmp_path / "f")], reference=False)
+    b = bench_smile.run([*common, "--out", str(tmp_path / "l")], reference=True)
+    wa, wb = torch.load(tmp_path / "f" / "model.pt"), torch.load(tmp_path / "l" / "model.pt")
+    for k in wa["policy"]:
+        torch.testing.assert_close(wa["policy"][k], wb["policy"][k], rtol=1e-3, atol=1e-4)
+    assert a["final_return_mean"] == pytest.approx(b["final_return_mean"], rel=1e-2, abs=1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input
+# ---------------------------------------------------------------------------------------------
+def test_unknown_env(tiny_dataset):
+    res = run_cli("--env", "NoSuchEnv-v4", "--dataset", str(tiny_dataset), *TINY)
+    assert res.returncode != 0 and "unknown environment 'NoSuchEnv-v4'" in res.stderr
+
+
+def test_missing_dataset_says_how_to_make_it(tmp_path):
+    res = run_cli("--env", "Hopper-v4", "--dataset", str(tmp_path / "none.npz"), *TINY)
+    assert res.returncode != 0 and "python collect_demos.py --env Hopper-v4" in res.stderr
+
+
+def test_mismatched_dataset(tiny_dataset):
+    res = run_cli("--env", "Hopper-v4", "--dataset", str(tiny_dataset), *TINY)
+    assert res.returncode != 0 and "(N, 11)" in res.stderr and "HalfCheetah-v4" in res.stderr
+
+
+def test_bad_flags():
+    for argv in (["--T", "0"], ["--naive-spl", "--no-filter"], ["--denoiser-loss", "huber"], ["--lr", "fast"]):
+        res = run_cli(*argv)
+        assert res.returncode == 2, argv
+        assert "error" in res.stderr
+
+
+def test_readme_lists_every_flag():
+    readme = (ROOT / "README.md").read_text()
+    for f in smile.fields(smile.Args):
+        assert f"`--{f.name.replace('_', '-')}" in readme, f.name
+
+
+def test_evaluation_keeps_the_task_time_limit():
+    assert plumbing.episode_limit("Reacher-v4", 1000) == 50
+    assert plumbing.episode_limit("HalfCheetah-v4", 1000) == 1000
+    assert plumbing.episode_limit("HalfCheetah-v4", 15) == 15
+
+
