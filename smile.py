@@ -252,34 +252,34 @@ class EMA:
         self.model, self.decay = model, decay
         self.module = copy.deepcopy(model).requires_grad_(False)
 
-    @torch.no_grad()
     def step(self, iteration: int, ema_start: int):
-        if iteration < ema_start:
-            self.module.load_state_dict(self.model.state_dict())  # warm-up: follow the live weights
-            return
-        for p_ema, p in zip(self.module.parameters(), self.model.parameters()):
-            p_ema.lerp_(p, 1 - self.decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
+        with torch.no_grad():
+            if iteration < ema_start:
+                self.module.load_state_dict(self.model.state_dict())  # warm-up: follow the live weights
+                return
+            for p_ema, p in zip(self.module.parameters(), self.model.parameters()):
+                p_ema.lerp_(p, 1 - self.decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
 
 
 # ---------------------------------------------------------------------------------------------
 # Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2)
 # ---------------------------------------------------------------------------------------------
-@torch.no_grad()
 def conditioned_q(denoiser, obs, act, act_tilde, sigmas, chunk=8192):
     """Eq. 13: Q_{t'}(a | a~, s) = -|| a - (a~ - sigma_t' eps_theta(s, a~, t')) ||^2 for t' = 0..T.
     How well a~ denoised by t' steps lands on a. Returns (N, T+1); column 0 uses sigma_0 = 0."""
-    N, T = len(obs), len(sigmas) - 1
-    Q = torch.empty(N, T + 1, device=obs.device)
-    for lo in range(0, N, chunk):
-        o, a, a_tilde = obs[lo:lo + chunk], act[lo:lo + chunk], act_tilde[lo:lo + chunk]
-        for t_prime in range(T + 1):
-            if t_prime == 0:
-                a_denoised = a_tilde  # sigma_0 = 0: zero steps of denoising
-            else:
-                t_vec = torch.full((len(o),), t_prime, device=obs.device, dtype=torch.long)
-                a_denoised = one_shot_estimate(denoiser, o, a_tilde, t_vec, sigmas)
-            Q[lo:lo + chunk, t_prime] = -(a - a_denoised).pow(2).sum(-1)  # Eq. 13
-    return Q
+    with torch.no_grad():
+        N, T = len(obs), len(sigmas) - 1
+        Q = torch.empty(N, T + 1, device=obs.device)
+        for lo in range(0, N, chunk):
+            o, a, a_tilde = obs[lo:lo + chunk], act[lo:lo + chunk], act_tilde[lo:lo + chunk]
+            for t_prime in range(T + 1):
+                if t_prime == 0:
+                    a_denoised = a_tilde  # sigma_0 = 0: zero steps of denoising
+                else:
+                    t_vec = torch.full((len(o),), t_prime, device=obs.device, dtype=torch.long)
+                    a_denoised = one_shot_estimate(denoiser, o, a_tilde, t_vec, sigmas)
+                Q[lo:lo + chunk, t_prime] = -(a - a_denoised).pow(2).sum(-1)  # Eq. 13
+        return Q
 
 
 def predicted_steps(Q, traj_id, n_traj, zero_sigma=True):
@@ -292,14 +292,13 @@ def predicted_steps(Q, traj_id, n_traj, zero_sigma=True):
     return Q_traj[:, 1:].argmax(1) + 1  # t(tau) without the sigma_0 candidate (authors' default)
 
 
-@torch.no_grad()
 def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas, args: Args):
     """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep
     those with t(tau) > 1 (App.: drop when t(tau) <= 1). If fewer than args.min_trajectories (10)
     would remain, D stays as it is and filtering stops for good (Sec. 4.3), which also freezes
     eps_theta unless --no-freeze-denoiser. Returns (t_tau, new D, stop)."""
     rows = kept_traj[traj_id]  # the samples of D
-    act_pi = policy(obs[rows])  # a^{pi_phi}(s), deterministic (Alg. 2)
+    act_pi = policy(obs[rows])  # a^{pi_phi}(s), deterministic (Alg. 2; the EMA policy needs no gradient)
     Q = conditioned_q(denoiser, obs[rows], act[rows], act_pi, sigmas)  # Eq. 13: Q_t'(a | a^pi, s)
     t_tau = predicted_steps(Q, traj_id[rows], len(kept_traj), args.zero_sigma)  # t(tau), (n_traj,)
     keep = kept_traj & (t_tau > args.filter_threshold)  # Alg. 2: keep the better demonstrations
@@ -307,25 +306,24 @@ def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas
     return t_tau, (kept_traj if stop else keep), stop
 
 
-@torch.no_grad()
 def naive_spl_filter(policy, obs, act, kept_rows, threshold):
     """Naive SPL (App.): drop the samples the policy already fits, ||pi(s)-a||^2/|A| < threshold."""
-    loss = (policy(obs) - act).pow(2).mean(-1)  # (N,)
+    loss = (policy(obs) - act).pow(2).mean(-1)  # (N,), the EMA policy needs no gradient
     return kept_rows & (loss >= threshold)
 
 
-@torch.no_grad()
 def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
     """Naive reverse (App., Fig. 4): a_T ~ N(0, sigma_T^2 I), then a_{t-1} = mu_t(a_t, hat a_0) for t = T..1
     (Eq. 10's posterior mean with the one-shot estimate, no noise injected).
     NOTE: the authors' released version (a <- a - beta_t eps_theta from N(0, I)) does not run."""
-    T = len(sigmas) - 1
-    act = sigmas[T] * torch.randn(len(obs), denoiser.act_dim, generator=gen, device=obs.device)  # a_T
-    for t in range(T, 0, -1):
-        t_vec = torch.full((len(obs),), t, device=obs.device, dtype=torch.long)
-        act_0_hat = one_shot_estimate(denoiser, obs, act, t_vec, sigmas)
-        act = posterior_mean(act, act_0_hat, t_vec, betas, sigmas)
-    return act
+    with torch.no_grad():
+        T = len(sigmas) - 1
+        act = sigmas[T] * torch.randn(len(obs), denoiser.act_dim, generator=gen, device=obs.device)  # a_T
+        for t in range(T, 0, -1):
+            t_vec = torch.full((len(obs),), t, device=obs.device, dtype=torch.long)
+            act_0_hat = one_shot_estimate(denoiser, obs, act, t_vec, sigmas)
+            act = posterior_mean(act, act_0_hat, t_vec, betas, sigmas)
+        return act
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,57 @@
+"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about an hour of one core).
+
+    pip install mutmut==3.8.1
+    python mutation_test.py            # mutate the method functions, run test_smile.py on each mutant
+    python mutation_test.py --report   # only summarise the last run
+
+mutmut (configured in setup.cfg) makes every small change it knows to each function below (an
+operator, a constant, a comparison, an argument) and runs the fast unit tests (test_smile.py) that
+reach the function; a mutant is "killed" when a test fails. Survivors are listed for review: each is
+either equivalent (the same numbers, e.g. a changed error message) or a missing test. Writes
+results/mutation_smile.json with the command and commit."""
+
+import argparse
+import collections
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import plumbing
+
+METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
+          "x_posterior_mean", "x_policy_loss", "x_conditioned_q", "x_predicted_steps", "x_self_motivated_filter",
+          "x_naive_spl_filter", "x_reverse_sample", "xǁEMAǁstep", "xǁDenoiserǁforward", "x_update_denoiser",
+          "x_update_policy", "x_acting_policy", "x_train"]
+
+
+def results() -> dict:
+    out = subprocess.run(["mutmut", "results", "--all", "true"], capture_output=True, text=True, cwd=plumbing.ROOT).stdout
+    status = {}
+    for line in out.splitlines():
+        m = re.match(r"\s*(smile\.\S+)__mutmut_(\d+): (.+)", line)
+        if m and any(m.group(1) == f"smile.{f}" for f in METHOD):
+            status[f"{m.group(1)}__mutmut_{m.group(2)}"] = m.group(3).strip()
+    return status
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--report", action="store_true", help="only summarise the last run")
+    a = p.parse_args()
+    if not a.report:
+        subprocess.run(["mutmut", "run", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=plumbing.ROOT, check=False)
+    status = results()
+    by_function = collections.defaultdict(collections.Counter)
+    for name, s in status.items():
+        by_function[name.split("__mutmut_")[0].removeprefix("smile.")][s] += 1
+    total = collections.Counter(status.values())
+    for f in METHOD:
+        print(f"{f:28s} " + "  ".join(f"{k} {v}" for k, v in sorted(by_function[f].items())))
+    print("total:", dict(total))
+    survivors = sorted(k for k, s in status.items() if s == "survived")
+    out = {"command": "python mutation_test.py", "git_commit": plumbing.git_commit(), "tests": "test_smile.py",
+           "counts": dict(total), "by_function": {k: dict(v) for k, v in by_function.items()}, "survived": survivors}
+    Path(plumbing.ROOT / "results" / "mutation_smile.json").write_text(json.dumps(out, indent=1) + "\n")
+    print(f"{len(survivors)} survivors: `mutmut show NAME` prints each diff")
