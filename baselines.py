@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -108,14 +108,11 @@ def parse_args(argv=None) -> Args:
 class RunLog:
     """smile.py's files, columns and summary for every method, in a plumbing.RunFolder; progress.csv,
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
-    COLUMNS = smile.PROGRESS
 
     def __init__(self, args: Args, env, act_fn, device, signals):
         self.args, self.signals, self.commit = args, signals, plumbing.git_commit()
-        config = {**asdict(args), "dataset": plumbing.repo_path(args.dataset), "out": plumbing.repo_path(args.out),
-                  "dataset_sha256": plumbing.file_sha256(args.dataset), "variant": args.algo, "argv": sys.argv,
-                  "git_commit": self.commit,
-                  "samples_are": "environment steps" if args.algo in ("gail", "rilco") else "updates x batch size"}
+        config = plumbing.run_config(args, args.algo, device, samples_are="environment steps" if args.algo in (
+            "gail", "rilco") else "updates x batch size")
         with signals.held():
             self.folder = plumbing.RunFolder(args.out, config, args.force)
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
@@ -136,8 +133,8 @@ class RunLog:
     def eval(self, iteration, samples, n_traj, n_trans, loss=float("nan")):
         returns = plumbing.evaluate(self.actor, self.eval_env)
         self.evals[samples] = (iteration, returns)
-        self.rows.append([iteration, samples, f"{returns.mean():.2f}", f"{returns.std():.2f}", n_traj, n_trans,
-                          "nan", f"{loss:.5f}", f"{self.wall_s():.1f}"])
+        self.rows.append(plumbing.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
+                                               self.wall_s()))
         print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
               f"  trajectories {n_traj}")
         return returns
@@ -145,28 +142,16 @@ class RunLog:
     def save(self, model=None, state=None):
         """progress.csv, eval.npz, the policy (model: a dict for torch.save) and the training state, each whole."""
         with self.signals.held():
-            self.folder.write_csv("progress.csv", self.COLUMNS, self.rows)
-            keys = sorted(self.evals)
-            self.folder.write_npz("eval.npz", samples=np.array(keys, dtype=np.int64),
-                                  returns=np.stack([self.evals[k][1] for k in keys]))
-            if model is not None:
-                self.folder.save_torch("model.pt", model)
-            if state is not None:
-                self.folder.save_torch("state.pt", {**state, "log_rows": self.rows, "log_evals": self.evals,
-                                                    "log_wall_s": self.wall_s()})
+            self.folder.save(self.rows, {k: r for k, (_, r) in self.evals.items()}, model,
+                             None if state is None else {**state, "log_rows": self.rows, "log_evals": self.evals,
+                                                         "log_wall_s": self.wall_s()}, key="samples")
 
     def finish(self, status, n_traj_final, train_s, iterations, **extra) -> dict:
         self.eval_env.close()
-        keys = sorted(self.evals)
-        means = [float(self.evals[k][1].mean()) for k in keys]
-        summary = {"status": status, "variant": self.args.algo, "env": self.args.env, "seed": self.args.seed,
-                   "final_return_mean": means[-1] if keys else None,
-                   "final_return_std": float(self.evals[keys[-1]][1].std()) if keys else None,
-                   "best_return_mean": max(means) if keys else None,
-                   "best_iteration": self.evals[keys[int(np.argmax(means))]][0] if keys else None,
-                   "iterations": iterations, "samples": keys[-1] if keys else 0, "wall_s": self.wall_s(),
-                   "train_iterations_per_s": iterations / max(train_s, 1e-9), "n_trajectories_final": n_traj_final,
-                   "git_commit": self.commit, **extra}
+        by_iteration = {it: r for it, r in self.evals.values()}
+        summary = {**plumbing.summary(self.args, self.args.algo, status, by_iteration, iterations,
+                                      max(self.evals, default=0), self.wall_s(), train_s),
+                   "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
         with self.signals.held():
             self.folder.write_json("summary.json", summary)
         return summary
@@ -539,7 +524,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
 
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
-    smile.seed_everything(args.seed)
+    plumbing.seed_everything(args.seed)
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     env = plumbing.make_env(args.env)

@@ -5,7 +5,7 @@
 Both run the same training (smile.main, --no-filter, no evaluation until the end) on the same data in
 this one process, one after the other, alternating, so the two numbers share the machine's load.
 The reference loop is `reference_update_denoiser` below: the 10 passes of Alg. 1 one by one, each with
-the time path computed per row, gradients accumulated, then one Adam step. It computes the same
+the time path computed per row (`rowwise_forward`), gradients accumulated, then one Adam step. It computes the same
 gradient as smile.update_denoiser (test_smile.py checks it) and replaces it for the "loop" runs.
 Writes results/bench_fused_vs_loop.json with the command, seed and git commit."""
 
@@ -15,8 +15,21 @@ import sys
 import tempfile
 from pathlib import Path
 
+import torch
+
 import plumbing
 import smile
+
+
+def rowwise_forward(den, obs, act_t, t):
+    """smile.Denoiser.forward the straightforward way: the time path computed once per row, not per step value."""
+    t_emb = den.time_mlp(den.t_sinusoid[t])  # (B, in_dim)
+    h = torch.cat([obs, act_t], -1)
+    for i, (proj, norm, linear) in enumerate(zip(den.time_proj, den.norms, den.linears)):
+        h = linear(norm(h + proj(t_emb)))
+        if i < len(den.linears) - 1:
+            h = den.act(h)
+    return h
 
 
 def reference_update_denoiser(state, obs, act_0, args):
@@ -24,10 +37,10 @@ def reference_update_denoiser(state, obs, act_0, args):
     P = args.denoiser_passes
     state.opt_denoiser.zero_grad(set_to_none=True)
     t, eps = smile.draw_t_eps(P * args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
+    rowwise = lambda o, a, tt: rowwise_forward(state.denoiser, o, a, tt)  # noqa: E731
     total = 0.0
     for t_p, eps_p in zip(t.chunk(P), eps.chunk(P)):
-        loss_p = smile.denoiser_loss(state.denoiser, obs, act_0, t_p, eps_p, state.sigmas, args.denoiser_loss,
-                                     t_table=False) / P
+        loss_p = smile.denoiser_loss(rowwise, obs, act_0, t_p, eps_p, state.sigmas, args.denoiser_loss) / P
         loss_p.backward()
         total = total + loss_p.detach()
     state.opt_denoiser.step()

@@ -24,7 +24,7 @@ import sys
 import zipfile
 import zlib
 from contextlib import contextmanager
-from dataclasses import field, fields
+from dataclasses import asdict, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +43,21 @@ def fail(message: str, code: int = 1):
 # ---------------------------------------------------------------------------------------------
 # Command line: one flag per dataclass field
 # ---------------------------------------------------------------------------------------------
-def arg(default, help):
-    return field(default=default, metadata={"help": help})
+RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf,
+          ">=1": lambda v: v >= 1, "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1}
+
+
+def arg(default, help, valid=None, choices=None):
+    """A dataclass field that is also a flag; `valid` is its range (a key of RANGES), checked by check_ranges."""
+    return field(default=default, metadata={"help": help, "valid": valid, "choices": choices})
+
+
+def check_ranges(obj):
+    """ValueError (a usage error) for the first field outside its declared range."""
+    for f in fields(obj):
+        v, valid = getattr(obj, f.name), f.metadata.get("valid")
+        if valid and v is not None and not RANGES[valid](v):
+            raise ValueError(f"--{f.name.replace('_', '-')} must be {valid.replace(',', ', ')} (got {v})")
 
 
 def parse_args(argv, cls, description):
@@ -57,11 +70,21 @@ def parse_args(argv, cls, description):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
         else:
             typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
-            parser.add_argument(flag, type=typ, **kw)
+            parser.add_argument(flag, type=typ, choices=f.metadata.get("choices"), **kw)
     try:
         return cls(**vars(parser.parse_args(argv)))
     except ValueError as e:
         parser.error(str(e))
+
+
+def seed_everything(seed: int):
+    import random
+
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
 
 
 def check_env_id(env_id: str):
@@ -164,6 +187,21 @@ def load_dataset(path, env, extra=()) -> dict:
     return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}}
 
 
+def as_tensors(data: dict, device):
+    """(observations (N, obs_dim), actions (N, act_dim), traj_id (N,): which trajectory each row belongs to)."""
+    import torch
+
+    lengths = torch.as_tensor(data["traj_lengths"], device=device)
+    traj_id = torch.repeat_interleave(torch.arange(len(lengths), device=device), lengths)
+    return torch.as_tensor(data["observations"], device=device), torch.as_tensor(data["actions"], device=device), traj_id
+
+
+def progress_row(iteration, samples, returns, n_traj, n_trans, d_loss, p_loss, wall_s) -> list:
+    """One row of progress.csv (columns PROGRESS)."""
+    return [iteration, samples, f"{returns.mean():.2f}", f"{returns.std():.2f}", n_traj, n_trans, f"{d_loss:.5f}",
+            f"{p_loss:.5f}", f"{wall_s:.1f}"]
+
+
 def file_sha256(path) -> str:
     with open(path, "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
@@ -257,6 +295,9 @@ def read_json(path):
 
 
 TMP_PREFIX = ".tmp-"
+PROGRESS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
+            "denoiser_loss", "policy_loss", "wall_s"]  # one row per evaluation, every method
+FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]  # one row per trajectory per filter pass
 
 
 def atomic_write(path: Path, write):
@@ -329,6 +370,19 @@ class RunFolder:
             print(f"warning: {self.out / 'state.pt'} is unreadable ({type(e).__name__}); starting over", file=sys.stderr)
             return None
 
+    def save(self, progress, returns: dict, model=None, state=None, filter_log=None, key="iterations"):
+        """One evaluation's files, each whole: progress.csv, filter.csv, eval.npz (returns: {key: episode
+        returns}), model.pt (the weights to use) and, last, state.pt (what a resume needs)."""
+        self.write_csv("progress.csv", PROGRESS, progress)
+        if filter_log is not None:
+            self.write_csv("filter.csv", FILTER_LOG, filter_log)
+        keys = sorted(returns)
+        self.write_npz("eval.npz", **{key: np.array(keys, dtype=np.int64), "returns": np.stack([returns[k] for k in keys])})
+        if model is not None:
+            self.save_torch("model.pt", model)
+        if state is not None:
+            self.save_torch("state.pt", state)
+
     def write_csv(self, name, header, rows):
         write_text(self.out / name, csv_text(header, rows))
 
@@ -337,6 +391,63 @@ class RunFolder:
 
     def write_json(self, name, obj):
         write_text(self.out / name, strict_json(obj))
+
+
+def run_config(args, variant: str, device, **extra) -> dict:
+    """config.json: every argument (paths repo-relative), the data set's hash, argv, commit, versions."""
+    import gymnasium
+    import stable_baselines3
+    import torch
+
+    return {**asdict(args), "dataset": repo_path(args.dataset), "out": repo_path(args.out),
+            "dataset_sha256": file_sha256(args.dataset), "variant": variant, "argv": sys.argv, "git_commit": git_commit(),
+            "device_used": str(device), "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
+                                                     "stable_baselines3": stable_baselines3.__version__}, **extra}
+
+
+def summary(args, variant: str, status: str, evals: dict, iteration: int, samples: int, wall_s: float, train_s: float,
+            **extra) -> dict:
+    """summary.json's numbers (null where there is none yet); evals: {iteration: episode returns}."""
+    its = sorted(evals)
+    means = [float(evals[i].mean()) for i in its]
+    best = int(np.argmax(means)) if its else None
+    return {"status": status, "variant": variant, "env": args.env, "seed": args.seed,
+            "final_return_mean": means[-1] if its else None, "final_return_std": float(evals[its[-1]].std()) if its else None,
+            "best_return_mean": means[best] if its else None, "best_iteration": its[best] if its else None,
+            "iterations": iteration, "samples": samples, "wall_s": wall_s,
+            "train_iterations_per_s": iteration / train_s if train_s > 0 else None, **extra}
+
+
+def launch(args, variant: str, run, summarize) -> dict:
+    """The frame of one run: threads, seeds, device, env and data (checked before anything is written),
+    the run folder, signals and summary.json. run(args, folder, signals, env, data, device) trains and
+    returns (status, saved state); summarize(saved or None, status) gives the summary. Exit 130/143 on
+    SIGINT/SIGTERM (the summary then tells the last save), 1 on divergence."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    seed_everything(args.seed)
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    env = make_env(args.env)
+    data = load_dataset(args.dataset, env)
+    config = run_config(args, variant, device)
+    with StopSignals() as signals:
+        with signals.held():
+            folder = RunFolder(args.out, config, args.force)
+        try:
+            status, saved = run(args, folder, signals, env, data, device)
+            code = 1 if status == "diverged" else 0
+        except Interrupted as stop:
+            status, code = "interrupted", stop.exit_code
+            saved = folder.load_state() if (folder.out / "state.pt").exists() else None  # what is on disk
+            print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): "
+                  f"rerun the same command to resume; progress so far is in {folder.out}", file=sys.stderr)
+        with signals.held():
+            summary = {**summarize(saved, status), "git_commit": config["git_commit"]}
+            folder.write_json("summary.json", summary)
+    if code:
+        raise SystemExit(code)
+    return summary
 
 
 # ---------------------------------------------------------------------------------------------

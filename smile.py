@@ -16,16 +16,18 @@ Map of this file to the paper:
     Args ........................ Appendix "Hyperparameters"
     diffusion_schedule, q_sample  Eq. 6-7  (beta_t, sigma_t = sqrt(sum_k<=t beta_k^2), a_t = a_0 + sigma_t eps)
     Denoiser, denoiser_loss ..... Eq. 8    (eps_theta(s, a_t, t))
-    update_denoiser ............. Alg. 1   (10 passes of Eq. 8, one Adam step)
+    draw_t_eps .................. Alg. 1   (t ~ U{1..T}, eps ~ N(0, I))
+    update_denoiser ............. Alg. 1   (10 passes of Eq. 8, one Adam step; step_if_finite)
     Policy, one_shot_estimate,
-    posterior_mean, policy_loss . Eq. 9-10 (one-step generator pi_phi)
-    EMA ......................... Alg. 1   (EMA copies, used for evaluation and filtering)
+    posterior_mean, policy_loss . Eq. 9-10 (one-step generator pi_phi), update_policy (Alg. 1)
+    ema_step .................... Alg. 1   (EMA copies, used for evaluation and filtering)
     conditioned_q ............... Eq. 13, Prop. 3.3-3.4
     predicted_steps ............. Sec. 3.3 t(tau)
     self_motivated_filter ....... Alg. 2   (keep t(tau) > 1; below the minimum of 10: stop, freeze eps_theta)
     naive_spl_filter ............ Appendix "Comparison to Naive Self-Paced Learning"
     reverse_sample .............. Appendix "Comparison to Naive Reverse Process"
     TrainState .................. everything Alg. 1 updates (saved at every evaluation; runs resume from it)
+    acting_policy ............... the policy that acts and is compared with the data (pi_phi, or naive reverse)
     train ....................... Alg. 1   (the loop)
     main ........................ plumbing: data, run folder, evaluation, files (plumbing.py)
 """
@@ -42,91 +44,72 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+from tqdm import tqdm
 
 import plumbing
 from plumbing import ROOT, arg
 
 
-# ---------------------------------------------------------------------------------------------
-# Hyperparameters (the paper's defaults; every field cites its source)
-# ---------------------------------------------------------------------------------------------
+# === Hyperparameters (the paper's defaults; every field cites its source) ===========================
 @dataclass
 class Args:
     env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id (-v4)")
     dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz, made if missing)")
-    seed: int = arg(0, "random seed (torch, numpy, data sampling, eval start noise)")
+    seed: int = arg(0, "random seed (torch, numpy, data sampling, eval start noise)", ">=0")
     out: str | None = arg(None, "run folder (default runs/<env>/<variant>/seed<k>)")
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto' (cuda if available, else cpu), 'cpu' or 'cuda'")
-    threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)")
+    threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1")
     # variants (the paper's ablations)
     filter: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)")
     naive_reverse: bool = arg(False, "act by T-step denoising with eps_theta instead of pi_phi (App., Fig. 4)")
     naive_spl: bool = arg(False, "naive self-paced learning: drop samples with loss below --spl-threshold (Tab. 2)")
-    spl_threshold: float = arg(0.01, "naive SPL: per-dimension MSE ||pi(s)-a||^2/|A| under which a sample is dropped (ours)")
+    spl_threshold: float = arg(0.01, "naive SPL: per-dimension MSE ||pi(s)-a||^2/|A| under which a sample is dropped (ours)", ">=0")
     # policy-wise diffusion (Sec. 3.1, Appendix "Hyperparameters")
-    T: int = arg(10, "T, number of diffusion steps (App.: 10)")
-    beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)")
-    beta_end: float = arg(0.6, "beta_T (App.: to 0.6)")
+    T: int = arg(10, "T, number of diffusion steps (App.: 10)", ">=1")
+    beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)", ">0")
+    beta_end: float = arg(0.6, "beta_T (App.: to 0.6)", ">0")
     authors_betas: bool = arg(False, "use the authors' arange(0.05, 0.6, 0.055): beta_T = 0.545 (note Sec. 2)")
-    denoiser_loss: str = arg("l1", "'l1' (App.: 'l1-norm performs better') or 'l2' (Eq. 8)")
-    hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)")
+    denoiser_loss: str = arg("l1", "'l1' (App.: 'l1-norm performs better') or 'l2' (Eq. 8)", choices=("l1", "l2"))
+    hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)", ">=1")
     # one-step generator (Sec. 3.2)
     posterior_weight: bool = arg(False, "Eq. 10 as written: distance of the posterior means, i.e. weight (beta_t^2/sigma_t^2)^2")
     # optimisation (App. "Hyperparameters", Alg. 1)
-    batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)")
-    lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)")
-    denoiser_passes: int = arg(10, "loss passes of eps_theta per iteration, accumulated then one step (App., Alg. 1)")
-    ema_decay: float = arg(0.995, "EMA decay of both networks (App.; authors' 0.995)")
-    ema_every: int = arg(10, "iterations between EMA updates (Alg. 1, update_ema_every; authors' 10)")
-    ema_start: int = arg(1000, "before this iteration the EMA copy is reset to the live weights (authors)")
-    num_samples: float = arg(2e7, "budget in samples = iterations x batch_size (Alg. 1: 2e7)")
-    iterations: int | None = arg(None, "iterations (overrides --num-samples)")
+    batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
+    lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)", ">0")
+    denoiser_passes: int = arg(10, "loss passes of eps_theta per iteration, accumulated then one step (App., Alg. 1)", ">=1")
+    ema_decay: float = arg(0.995, "EMA decay of both networks (App.; authors' 0.995)", "[0,1)")
+    ema_every: int = arg(10, "iterations between EMA updates (Alg. 1, update_ema_every; authors' 10)", ">=1")
+    ema_start: int = arg(1000, "before this iteration the EMA copy is reset to the live weights (authors)", ">=0")
+    num_samples: float = arg(2e7, "budget in samples = iterations x batch_size (Alg. 1: 2e7)", ">0")
+    iterations: int | None = arg(None, "iterations (overrides --num-samples)", ">=1")
     # self-motivated filtering (Sec. 3.3, Alg. 2)
-    filter_every: int = arg(2500, "iterations between filter passes (Sec. 4.3: 2500)")
-    filter_threshold: int = arg(1, "drop a trajectory when its predicted step t(tau) <= this (App.: 1)")
+    filter_every: int = arg(2500, "iterations between filter passes (Sec. 4.3: 2500)", ">=1")
+    filter_threshold: int = arg(1, "drop a trajectory when its predicted step t(tau) <= this (App.: 1)", ">=0")
     zero_sigma: bool = arg(True, "add the candidate t'=0 with sigma_0 = 0 (Sec. 3.3)")
-    min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)")
+    min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)", ">=1")
     freeze_denoiser: bool = arg(True, "stop training eps_theta once filtering stops (authors' paper-era code)")
     # evaluation
-    eval_every: int = arg(2500, "iterations between evaluations, each followed by a save of the training state (authors: 2500)")
-    eval_episodes: int = arg(10, "deterministic episodes per evaluation, run in parallel")
-    max_episode_steps: int = arg(1000, "episode length limit of evaluation (capped by the task's own limit)")
+    eval_every: int = arg(2500, "iterations between evaluations, each followed by a save of the training state (authors: 2500)", ">=1")
+    eval_episodes: int = arg(10, "deterministic episodes per evaluation, run in parallel", ">=1")
+    max_episode_steps: int = arg(1000, "episode length limit of evaluation (capped by the task's own limit)", ">=1")
 
     def __post_init__(self):
+        plumbing.check_ranges(self)
         if sum([not self.filter, self.naive_reverse, self.naive_spl]) > 1:
             raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
-        self.variant = ("smile_no_filter" if not self.filter else "naive_reverse" if self.naive_reverse
-                        else "naive_spl" if self.naive_spl else "smile")
-        if not (self.num_samples > 0 and math.isfinite(self.num_samples)):
-            raise ValueError("--num-samples must be positive")
-        if self.iterations is None:
-            self.iterations = int(math.ceil(self.num_samples / self.batch_size)) if self.batch_size > 0 else 0
-        for name in ("T", "batch_size", "denoiser_passes", "ema_every", "filter_every", "eval_every", "hidden",
-                     "eval_episodes", "iterations", "threads", "min_trajectories", "max_episode_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be positive")
-        checks = {"--lr must be > 0": self.lr > 0 and math.isfinite(self.lr),
-                  "need 0 < --beta-start <= --beta-end": 0 < self.beta_start <= self.beta_end < math.inf,
-                  "--ema-decay must lie in [0, 1)": 0 <= self.ema_decay < 1,
-                  "--ema-start must be >= 0": self.ema_start >= 0,
-                  "--spl-threshold must be >= 0": self.spl_threshold >= 0,
-                  f"--filter-threshold must lie in [0, T={self.T}]": 0 <= self.filter_threshold <= self.T,
-                  "--denoiser-loss must be 'l1' or 'l2'": self.denoiser_loss in ("l1", "l2")}
-        for message, ok in checks.items():
-            if not ok:
-                raise ValueError(message)
+        if not (self.beta_start <= self.beta_end and self.filter_threshold <= self.T):
+            raise ValueError(f"need --beta-start <= --beta-end and --filter-threshold <= T (= {self.T})")
         plumbing.check_env_id(self.env)
         plumbing.check_device(self.device)
-        if self.dataset is None:
-            self.dataset = str(ROOT / "data" / self.env / "noise.npz")
-        if self.out is None:
-            self.out = str(ROOT / "runs" / self.env / self.variant / f"seed{self.seed}")
+        self.variant = ("smile_no_filter" if not self.filter else "naive_reverse" if self.naive_reverse
+                        else "naive_spl" if self.naive_spl else "smile")
+        self.iterations = self.iterations or int(math.ceil(self.num_samples / self.batch_size))  # Alg. 1: step*B < 2e7
+        self.dataset = self.dataset or str(ROOT / "data" / self.env / "noise.npz")
+        self.out = self.out or str(ROOT / "runs" / self.env / self.variant / f"seed{self.seed}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Policy-wise diffusion (Sec. 3.1)
-# ---------------------------------------------------------------------------------------------
+# === Policy-wise diffusion (Sec. 3.1) ===============================================================
 def diffusion_schedule(args: Args):
     """beta_1..beta_T linear (App.), sigma_t = sqrt(sum_{k<=t} beta_k^2) (Eq. 7), index 0 is sigma_0 = 0."""
     if args.authors_betas:  # NOTE: the authors' arange excludes the end point: beta_T = 0.545, not 0.6
@@ -144,9 +127,7 @@ def q_sample(act_0, sigma_t, eps):
     return act_0 + sigma_t * eps  # Eq. 7
 
 
-# ---------------------------------------------------------------------------------------------
-# Models: denoiser eps_theta(s, a_t, t) (Eq. 8) and one-step generator pi_phi(a|s) (Sec. 3.2)
-# ---------------------------------------------------------------------------------------------
+# === Models: denoiser eps_theta(s, a_t, t) (Eq. 8) and one-step generator pi_phi(a|s) (Sec. 3.2) ====
 class Denoiser(nn.Module):
     """eps_theta(s, a_t, t): MLP on [s, a_t] with a sinusoidal embedding of t added before each
     block, LayerNorm in blocks 1-2, GELU (the authors' paper-era architecture).
@@ -166,16 +147,12 @@ class Denoiser(nn.Module):
         self.linears = nn.ModuleList(nn.Linear(d_in, d_out) for d_in, d_out in zip(dims[:-1], dims[1:]))
         self.act = nn.GELU()
 
-    def forward(self, obs, act_t, t, t_table=True):
-        """(B, obs_dim), (B, act_dim), (B,) long -> predicted noise (B, act_dim).
-        t_table=False computes the time path per row (the straightforward way; same numbers)."""
-        if t_table:
-            t_emb, index = self.time_mlp(self.t_sinusoid), t  # (T+1, in_dim)
-        else:
-            t_emb, index = self.time_mlp(self.t_sinusoid[t]), slice(None)  # (B, in_dim)
+    def forward(self, obs, act_t, t):
+        """(B, obs_dim), (B, act_dim), (B,) long -> predicted noise (B, act_dim)."""
+        t_emb = self.time_mlp(self.t_sinusoid)  # (T+1, in_dim), indexed by t below
         h = torch.cat([obs, act_t], -1)  # (B, in_dim)
         for i, (proj, norm, linear) in enumerate(zip(self.time_proj, self.norms, self.linears)):
-            h = linear(norm(h + proj(t_emb)[index]))  # (B, dims[i+1])
+            h = linear(norm(h + proj(t_emb)[t]))  # (B, dims[i+1])
             if i < len(self.linears) - 1:
                 h = self.act(h)
         return h
@@ -198,22 +175,19 @@ class Policy(nn.Module):
         return self.net(obs)  # (B, act_dim)
 
 
-# ---------------------------------------------------------------------------------------------
-# Losses (Eq. 8, Eq. 10)
-# ---------------------------------------------------------------------------------------------
+# === Losses (Eq. 8, Eq. 10) =========================================================================
 def draw_t_eps(B: int, act_dim: int, T: int, gen, device):
     """t ~ U{1..T}, eps ~ N(0, I) for B rows (t = 0 is never drawn: sigma_0 = 0 has no noise to learn)."""
-    t = torch.randint(1, T + 1, (B,), generator=gen, device=device)
-    eps = torch.randn(B, act_dim, generator=gen, device=device)
-    return t, eps
+    return (torch.randint(1, T + 1, (B,), generator=gen, device=device),  # t
+            torch.randn(B, act_dim, generator=gen, device=device))  # eps
 
 
-def denoiser_loss(denoiser, obs, act_0, t, eps, sigmas, kind="l1", t_table=True):
+def denoiser_loss(denoiser, obs, act_0, t, eps, sigmas, kind="l1"):
     """Eq. 8: E ||eps - eps_theta(s, a_t, t)||, a_t = a_0 + sigma_t eps (Eq. 7). L1 by default (App.).
     Rows may hold several passes over the same batch: the mean over passes*B rows equals the average
     of the per-pass means, so one fused pass has the gradient of the accumulated passes (Alg. 1)."""
     act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7, (B, act_dim)
-    err = eps - denoiser(obs, act_t, t, t_table)  # Eq. 8
+    err = eps - denoiser(obs, act_t, t)  # Eq. 8
     return err.abs().mean() if kind == "l1" else err.pow(2).sum(-1).mean()
 
 
@@ -237,33 +211,23 @@ def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_w
     with torch.no_grad():  # stop-gradient on eps_theta (Sec. 3.2)
         act_0_hat = one_shot_estimate(denoiser, obs, act_t, t, sigmas)  # (B, act_dim)
     act_0_pi = policy(obs)  # the one-step generator's a_0
-    if posterior_weight:
-        diff = posterior_mean(act_t, act_0_pi, t, betas, sigmas) - posterior_mean(act_t, act_0_hat, t, betas, sigmas)  # Eq. 10
-    else:
-        diff = act_0_pi - act_0_hat  # Eq. 10 without its weight (authors)
+    diff = (posterior_mean(act_t, act_0_pi, t, betas, sigmas) - posterior_mean(act_t, act_0_hat, t, betas, sigmas)  # Eq. 10
+            if posterior_weight else act_0_pi - act_0_hat)  # Eq. 10 without its weight (authors)
     return diff.pow(2).sum(-1).mean()
 
 
-class EMA:
-    """The EMA copy of a network (Alg. 1): before ema_start it is reset to the live weights; after,
-    theta_ema <- decay * theta_ema + (1 - decay) * theta (the authors' EMA.update_model_average)."""
-
-    def __init__(self, model: nn.Module, decay: float):
-        self.model, self.decay = model, decay
-        self.module = copy.deepcopy(model).requires_grad_(False)
-
-    def step(self, iteration: int, ema_start: int):
-        with torch.no_grad():
-            if iteration < ema_start:
-                self.module.load_state_dict(self.model.state_dict())  # warm-up: follow the live weights
-                return
-            for p_ema, p in zip(self.module.parameters(), self.model.parameters()):
-                p_ema.lerp_(p, 1 - self.decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
+def ema_step(ema: nn.Module, model: nn.Module, iteration: int, args: Args):
+    """Alg. 1's EMA copy: before ema_start it is reset to the live weights; after, theta_ema <- decay * theta_ema
+    + (1 - decay) * theta (the authors' EMA.update_model_average)."""
+    with torch.no_grad():
+        if iteration < args.ema_start:
+            ema.load_state_dict(model.state_dict())  # warm-up: follow the live weights
+            return
+        for p_ema, p in zip(ema.parameters(), model.parameters()):
+            p_ema.lerp_(p, 1 - args.ema_decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
 
 
-# ---------------------------------------------------------------------------------------------
-# Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2)
-# ---------------------------------------------------------------------------------------------
+# === Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2) ============================================
 def conditioned_q(denoiser, obs, act, act_tilde, sigmas, chunk=8192):
     """Eq. 13: Q_{t'}(a | a~, s) = -|| a - (a~ - sigma_t' eps_theta(s, a~, t')) ||^2 for t' = 0..T.
     How well a~ denoised by t' steps lands on a. Returns (N, T+1); column 0 uses sigma_0 = 0."""
@@ -326,9 +290,7 @@ def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
         return act
 
 
-# ---------------------------------------------------------------------------------------------
-# Training state and the loop (Alg. 1)
-# ---------------------------------------------------------------------------------------------
+# === Training state and the loop (Alg. 1) ===========================================================
 class TrainState:
     """Everything Alg. 1 changes: networks, EMA copies, optimisers, random generators, the iteration,
     the current data set D (trajectories, and samples for naive SPL), the filter and freeze flags,
@@ -340,35 +302,40 @@ class TrainState:
         self.policy = Policy(obs_dim, act_dim, args.hidden).to(device)  # pi_phi
         self.opt_denoiser = torch.optim.Adam(self.denoiser.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
         self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
-        self.ema_denoiser, self.ema_policy = EMA(self.denoiser, args.ema_decay), EMA(self.policy, args.ema_decay)
+        self.ema_denoiser, self.ema_policy = (copy.deepcopy(m).requires_grad_(False) for m in (self.denoiser, self.policy))
         self.gen = torch.Generator(device=device).manual_seed(args.seed)  # data sampling, t, eps
         self.gen_eval = torch.Generator(device=device)  # naive reverse's a_T, reseeded at each evaluation
-        self.iteration = 0
+        self.iteration, self.filtering, self.train_denoiser = 0, args.filter, True
         self.kept_traj = torch.ones(n_traj, dtype=torch.bool, device=device)  # D: trajectories
         self.kept_rows = torch.ones(n_rows, dtype=torch.bool, device=device)  # D: samples (naive SPL)
-        self.filtering, self.train_denoiser = args.filter, True
         self.progress, self.filter_log, self.evals = [], [], {}  # rows of progress.csv / filter.csv; returns
         self.losses, self.loss_mean, self.train_s, self.wall_s = [], (float("nan"), float("nan")), 0.0, 0.0
 
-    MODULES = ("denoiser", "policy", "opt_denoiser", "opt_policy")
-    VALUES = ("iteration", "filtering", "train_denoiser", "progress", "filter_log", "evals", "losses", "loss_mean",
-              "train_s", "wall_s")
-
     def state_dict(self) -> dict:
-        return {**{k: getattr(self, k).state_dict() for k in self.MODULES}, **{k: getattr(self, k) for k in self.VALUES},
-                "ema_denoiser": self.ema_denoiser.module.state_dict(), "ema_policy": self.ema_policy.module.state_dict(),
-                "gen": self.gen.get_state(), "gen_eval": self.gen_eval.get_state(),
-                "kept_traj": self.kept_traj.cpu(), "kept_rows": self.kept_rows.cpu()}
+        """Every attribute: networks, EMA copies and optimisers by their state_dict, generators by their state."""
+        pack = lambda v: v.get_state() if isinstance(v, torch.Generator) else (  # noqa: E731
+            v.state_dict() if hasattr(v, "state_dict") else v.cpu() if isinstance(v, torch.Tensor) else v)
+        return {k: pack(v) for k, v in vars(self).items()}
 
-    def load_state_dict(self, d: dict):
-        for k in self.MODULES:
-            getattr(self, k).load_state_dict(d[k])
-        for k in self.VALUES:
-            setattr(self, k, d[k])
-        self.ema_denoiser.module.load_state_dict(d["ema_denoiser"])
-        self.ema_policy.module.load_state_dict(d["ema_policy"])
-        self.gen.set_state(d["gen"]), self.gen_eval.set_state(d["gen_eval"])
-        self.kept_traj.copy_(d["kept_traj"]), self.kept_rows.copy_(d["kept_rows"])
+    def load_state_dict(self, saved: dict):
+        for k, v in saved.items():
+            current = getattr(self, k)
+            if isinstance(current, torch.Generator):
+                current.set_state(v)
+            elif hasattr(current, "load_state_dict"):
+                current.load_state_dict(v)
+            elif isinstance(current, torch.Tensor):
+                current.copy_(v)
+            else:
+                setattr(self, k, v)
+
+
+def step_if_finite(opt, loss):
+    """Backward and one Adam step, unless the loss is NaN/inf (the run then stops as diverged)."""
+    if torch.isfinite(loss):
+        loss.backward()
+        opt.step()
+    return loss.detach()
 
 
 def update_denoiser(state: TrainState, obs, act_0, args: Args):
@@ -379,10 +346,7 @@ def update_denoiser(state: TrainState, obs, act_0, args: Args):
     state.opt_denoiser.zero_grad(set_to_none=True)
     t, eps = draw_t_eps(P * args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
     loss = denoiser_loss(state.denoiser, obs.repeat(P, 1), act_0.repeat(P, 1), t, eps, state.sigmas, args.denoiser_loss)
-    if torch.isfinite(loss):
-        loss.backward()
-        state.opt_denoiser.step()
-    return loss.detach()
+    return step_if_finite(state.opt_denoiser, loss)
 
 
 def update_policy(state: TrainState, obs, act_0, args: Args):
@@ -390,23 +354,20 @@ def update_policy(state: TrainState, obs, act_0, args: Args):
     state.opt_policy.zero_grad(set_to_none=True)
     t, eps = draw_t_eps(args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
     loss = policy_loss(state.policy, state.denoiser, obs, act_0, t, eps, state.betas, state.sigmas, args.posterior_weight)
-    if torch.isfinite(loss):
-        loss.backward()
-        state.opt_policy.step()
-    return loss.detach()
+    return step_if_finite(state.opt_policy, loss)
 
 
 def acting_policy(args: Args, state: TrainState):
     """The policy that acts and that the filter compares the demonstrations with: the EMA pi_phi, or for
     naive reverse T steps of denoising with the EMA eps_theta."""
     if args.naive_reverse:
-        return lambda obs: reverse_sample(state.ema_denoiser.module, obs, state.betas, state.sigmas, state.gen_eval)
-    return state.ema_policy.module
+        return lambda obs: reverse_sample(state.ema_denoiser, obs, state.betas, state.sigmas, state.gen_eval)
+    return state.ema_policy
 
 
-def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, checkpoint, bar=None) -> str:
+def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, checkpoint, bar) -> str:
     """Alg. 1 from state.iteration on. evaluate(state) logs one evaluation; checkpoint(state) saves the whole
-    state after each evaluation and its filter pass. Returns the status the run ends with."""
+    state after each evaluation and its filter pass; bar: a tqdm bar. Returns the status the run ends with."""
     act_fn = acting_policy(args, state)
     if not state.evals:  # the untrained policy's return, at iteration 0
         evaluate(state)
@@ -431,15 +392,13 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, ch
             return "diverged"
         if state.iteration % args.ema_every == 0:  # Alg. 1: EMA every 10 iterations
             if state.train_denoiser:
-                state.ema_denoiser.step(state.iteration, args.ema_start)
-            state.ema_policy.step(state.iteration, args.ema_start)
-        state.iteration += 1
-        it = state.iteration
+                ema_step(state.ema_denoiser, state.denoiser, state.iteration, args)
+            ema_step(state.ema_policy, state.policy, state.iteration, args)
+        state.iteration = it = state.iteration + 1
         if it % 100 == 0:
             state.losses.append((float(d_loss), float(p_loss)))
         state.train_s += time.perf_counter() - t_iter
-        if bar is not None:
-            bar.update(1)
+        bar.update(1)
         evaluation = it % args.eval_every == 0 or it == args.iterations
         if evaluation:  # Alg. 1: evaluate every 2500 iterations
             evaluate(state)
@@ -452,7 +411,7 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, ch
                 state.kept_traj.copy_(alive)
                 state.filtering = bool(state.kept_rows.any())  # an empty D ends naive SPL
             else:
-                t_tau, kept, stop = self_motivated_filter(state.ema_denoiser.module, act_fn, obs_all, act_all, traj_id,
+                t_tau, kept, stop = self_motivated_filter(state.ema_denoiser, act_fn, obs_all, act_all, traj_id,
                                                           state.kept_traj, state.sigmas, args)  # Alg. 2
                 state.filter_log += [[it, k, int(t_tau[k]), int(bool(kept[k])), int(not stop)] for k in before]
                 state.kept_traj.copy_(kept)
@@ -464,84 +423,27 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, ch
     return "finished"
 
 
-# ---------------------------------------------------------------------------------------------
-# Plumbing: one run from the command line (folders, data, evaluation and files live in plumbing.py)
-# ---------------------------------------------------------------------------------------------
-PROGRESS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
-            "denoiser_loss", "policy_loss", "wall_s"]
-FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]
-
-
-def seed_everything(seed: int):
-    import random
-
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def summary_of(args: Args, saved: dict | None, status: str, commit: str) -> dict:
-    """summary.json from a TrainState.state_dict() (None: nothing was saved yet)."""
-    evals, it = (saved["evals"], saved["iteration"]) if saved else ({}, 0)
-    its = sorted(evals)
-    means = [float(evals[i].mean()) for i in its]
-    return {"status": status, "variant": args.variant, "env": args.env, "seed": args.seed,
-            "final_return_mean": means[-1] if its else None,
-            "final_return_std": float(evals[its[-1]].std()) if its else None,
-            "best_return_mean": max(means) if its else None, "best_iteration": its[int(np.argmax(means))] if its else None,
-            "iterations": it, "samples": it * args.batch_size, "wall_s": saved["wall_s"] if saved else 0.0,
-            "train_iterations_per_s": it / saved["train_s"] if saved and saved["train_s"] > 0 else None,
-            "n_trajectories_final": int(saved["kept_traj"].sum()) if saved else None,
-            "kept_trajectories": torch.nonzero(saved["kept_traj"]).flatten().tolist() if saved else None,
-            "git_commit": commit}
-
-
+# === Plumbing: one run from the command line (folders, data, evaluation and files live in plumbing.py) ===
 def main(args: Args) -> dict:
     """Train and evaluate one run; write config.json, progress.csv, filter.csv, eval.npz, model.pt, state.pt
     (all atomically, at every evaluation) and summary.json. Resumes an unfinished run in --out."""
-    torch.set_num_threads(args.threads)
-    seed_everything(args.seed)
-    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
-    env = plumbing.make_env(args.env)
-    data = plumbing.load_dataset(args.dataset, env)
-    import gymnasium, stable_baselines3
+    return plumbing.launch(args, args.variant, run, lambda saved, status: summary_of(args, saved, status))
 
-    commit = plumbing.git_commit()
-    config = {**asdict(args), "dataset": plumbing.repo_path(args.dataset), "out": plumbing.repo_path(args.out),
-              "dataset_sha256": plumbing.file_sha256(args.dataset), "variant": args.variant, "argv": sys.argv,
-              "git_commit": commit, "device_used": str(device),
-              "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
-                           "stable_baselines3": stable_baselines3.__version__}}
-    with plumbing.StopSignals() as signals:
-        with signals.held():
-            folder = plumbing.RunFolder(args.out, config, args.force)
-        try:
-            status, saved = run(args, folder, signals, env, data, device)
-            code = 1 if status == "diverged" else 0
-        except plumbing.Interrupted as stop:
-            status, code = "interrupted", stop.exit_code
-            saved = folder.load_state() if (folder.out / "state.pt").exists() else None  # what is on disk
-            print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): "
-                  f"rerun the same command to resume; progress so far is in {folder.out}", file=sys.stderr)
-        with signals.held():
-            summary = summary_of(args, saved, status, commit)
-            folder.write_json("summary.json", summary)
-    if code:
-        raise SystemExit(code)
-    return summary
+
+def summary_of(args: Args, saved: dict | None, status: str) -> dict:
+    """summary.json from a TrainState.state_dict() (None: nothing was saved yet)."""
+    saved = saved or {"evals": {}, "iteration": 0, "wall_s": 0.0, "train_s": 0.0, "kept_traj": None}
+    kept = None if saved["kept_traj"] is None else torch.nonzero(saved["kept_traj"]).flatten().tolist()
+    return plumbing.summary(args, args.variant, status, saved["evals"], saved["iteration"], saved["iteration"] * args.batch_size,
+                            saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
+                            kept_trajectories=kept)
 
 
 def run(args: Args, folder, signals, env, data, device) -> tuple:
     """Build (or resume) the TrainState, train with evaluation and saves; returns (status, state_dict)."""
-    from tqdm import tqdm
-
-    obs_all = torch.as_tensor(data["observations"], device=device)  # (N, obs_dim)
-    act_all = torch.as_tensor(data["actions"], device=device)  # (N, act_dim)
-    lengths = torch.as_tensor(data["traj_lengths"], device=device)
-    traj_id = torch.repeat_interleave(torch.arange(len(lengths), device=device), lengths)  # (N,)
-    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(lengths), len(obs_all), device)
-    saved = folder.load_state() if folder.resume else None
-    if saved is not None:
+    obs_all, act_all, traj_id = plumbing.as_tensors(data, device)  # (N, obs_dim), (N, act_dim), (N,)
+    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device)
+    if folder.resume and (saved := folder.load_state()) is not None:
         state.load_state_dict(saved)
         print(f"resuming {folder.out} from iteration {state.iteration}", file=sys.stderr)
     actor = plumbing.Actor(acting_policy(args, state), env.action_space, device)
@@ -557,26 +459,18 @@ def run(args: Args, folder, signals, env, data, device) -> tuple:
         state.evals[it] = returns
         if state.losses:
             state.loss_mean, state.losses = tuple(np.mean(state.losses, 0)), []
-        state.progress.append([it, it * args.batch_size, f"{returns.mean():.2f}", f"{returns.std():.2f}",
-                               int(state.kept_traj.sum()), rows_of_d, f"{state.loss_mean[0]:.5f}",
-                               f"{state.loss_mean[1]:.5f}", f"{time.time() - clock:.1f}"])
+        state.progress.append(plumbing.progress_row(it, it * args.batch_size, returns, int(state.kept_traj.sum()),
+                                                    rows_of_d, *state.loss_mean, time.time() - clock))
         bar.set_postfix(ret=f"{returns.mean():.0f}", trajs=int(state.kept_traj.sum()), refresh=False)
         bar.write(f"iter {it:7d}  samples {it * args.batch_size:.2e}  return {returns.mean():8.1f} +- "
                   f"{returns.std():6.1f}  trajectories {int(state.kept_traj.sum())}")
 
     def save(state, with_state=True):
         state.wall_s = time.time() - clock
+        model = {"denoiser": state.ema_denoiser.state_dict(), "policy": state.ema_policy.state_dict(),
+                 "obs_dim": obs_all.shape[1], "act_dim": act_all.shape[1], "args": asdict(args)}
         with signals.held():  # a signal now waits until every file is whole
-            folder.write_csv("progress.csv", PROGRESS, state.progress)
-            folder.write_csv("filter.csv", FILTER_LOG, state.filter_log)
-            its = sorted(state.evals)
-            folder.write_npz("eval.npz", iterations=np.array(its, dtype=np.int64),
-                             returns=np.stack([state.evals[i] for i in its]))
-            folder.save_torch("model.pt", {"denoiser": state.ema_denoiser.module.state_dict(),
-                                           "policy": state.ema_policy.module.state_dict(), "obs_dim": obs_all.shape[1],
-                                           "act_dim": act_all.shape[1], "args": asdict(args)})
-            if with_state:
-                folder.save_torch("state.pt", state.state_dict())
+            folder.save(state.progress, state.evals, model, state.state_dict() if with_state else None, state.filter_log)
 
     try:
         status = train(args, state, obs_all, act_all, traj_id, evaluate, save, bar)
@@ -591,13 +485,10 @@ def run(args: Args, folder, signals, env, data, device) -> tuple:
 def load_run(run_dir, device="cpu") -> tuple:
     """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`, wherever they were saved;
     flags a newer version dropped are ignored."""
-    weights = torch.load(Path(run_dir) / "model.pt", map_location=device)
-    known = {f.name for f in fields(Args)}
-    args = Args(**{k: v for k, v in weights["args"].items() if k in known and k != "device"})
-    denoiser = Denoiser(weights["obs_dim"], weights["act_dim"], args.T, args.hidden)
-    policy = Policy(weights["obs_dim"], weights["act_dim"], args.hidden)
-    denoiser.load_state_dict(weights["denoiser"])
-    policy.load_state_dict(weights["policy"])
+    w = torch.load(Path(run_dir) / "model.pt", map_location=device)
+    args = Args(**{k: v for k, v in w["args"].items() if k in {f.name for f in fields(Args)} and k != "device"})
+    denoiser, policy = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden), Policy(w["obs_dim"], w["act_dim"], args.hidden)
+    denoiser.load_state_dict(w["denoiser"]), policy.load_state_dict(w["policy"])
     return args, denoiser, policy
 
 

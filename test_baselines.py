@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import baselines
+import plumbing
 
 ROOT = Path(__file__).resolve().parent
 torch.set_num_threads(1)
@@ -63,7 +64,7 @@ def test_each_method_writes_smiles_outputs(algo, demos, tmp_path):
                 "train_iterations_per_s", "n_trajectories_final"):
         assert key in summary
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
-    assert header == baselines.RunLog.COLUMNS
+    assert header == plumbing.PROGRESS
     assert np.isfinite(summary["final_return_mean"])
 
 

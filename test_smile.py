@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+import bench_smile
 import smile
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent
 torch.set_num_threads(1)
@@ -59,7 +61,7 @@ def test_posterior_mean_is_the_conditional_expectation():
 
 def test_fused_passes_give_the_accumulated_gradient():
     """Alg. 1 accumulates 10 passes of loss/10 on one batch; one pass over the 10x repeated batch
-    with the same t and noise has the same gradient."""
+    with the same t and noise (and the time path indexed from its table) has the same gradient."""
     torch.manual_seed(0)
     _, sigmas = schedule()
     den = smile.Denoiser(5, 3, 10, hidden=32)
@@ -70,8 +72,9 @@ def test_fused_passes_give_the_accumulated_gradient():
         smile.denoiser_loss(den, obs.repeat(10, 1), act_0.repeat(10, 1), t, eps, sigmas, kind).backward()
         fused = [p.grad.clone() for p in den.parameters()]
         den.zero_grad()
+        rowwise = lambda o, a, tt: bench_smile.rowwise_forward(den, o, a, tt)  # noqa: E731
         for t_p, eps_p in zip(t.chunk(10), eps.chunk(10)):
-            (smile.denoiser_loss(den, obs, act_0, t_p, eps_p, sigmas, kind, t_table=False) / 10).backward()
+            (smile.denoiser_loss(rowwise, obs, act_0, t_p, eps_p, sigmas, kind) / 10).backward()
         for g_fused, p in zip(fused, den.parameters()):
             torch.testing.assert_close(g_fused, p.grad, rtol=1e-4, atol=1e-6)
 
@@ -231,7 +234,7 @@ class Bimodal(torch.nn.Module):
         super().__init__()
         self.sigmas = sigmas
 
-    def forward(self, obs, act_t, t, t_table=True):
+    def forward(self, obs, act_t, t):
         s = self.sigmas[t, None]
         var = self.W**2 + s**2
         r = torch.softmax(torch.stack([-(act_t - m) ** 2 / (2 * var) for m in (-1.0, 1.0)]), 0)
@@ -288,7 +291,7 @@ class OracleDenoiser(torch.nn.Module):
         super().__init__()
         self.act_0, self.sigmas = act_0, sigmas
 
-    def forward(self, obs, act_t, t, t_table=True):
+    def forward(self, obs, act_t, t):
         return (act_t - self.act_0.repeat(len(act_t) // len(self.act_0), 1)) / self.sigmas[t, None]
 
 
@@ -302,7 +305,7 @@ def test_denoiser_loss_is_eq_8_on_a_t_equal_a_0_plus_sigma_t_eps():
     for kind in ("l1", "l2"):
         assert smile.denoiser_loss(OracleDenoiser(act_0, sigmas), obs, act_0, t, eps, sigmas, kind).item() < 1e-5
     c = torch.tensor([0.3, -0.2])
-    const = lambda o, a, t, t_table=True: c.expand(len(a), 2)  # noqa: E731
+    const = lambda o, a, t: c.expand(len(a), 2)  # noqa: E731
     assert smile.denoiser_loss(const, obs, act_0, t, eps, sigmas, "l1").item() == pytest.approx(
         (eps - c).abs().mean().item(), rel=1e-6)
     assert smile.denoiser_loss(const, obs, act_0, t, eps, sigmas, "l2").item() == pytest.approx(
@@ -361,7 +364,7 @@ class GaussianIdeal(torch.nn.Module):
         super().__init__()
         self.sigmas, self.v = sigmas, v
 
-    def forward(self, obs, act_t, t, t_table=True):
+    def forward(self, obs, act_t, t):
         s = self.sigmas[t, None]
         return (act_t - clean_policy(obs)) * s / (self.v + s**2)
 
@@ -417,7 +420,7 @@ class ConstantDenoiser(torch.nn.Module):
     """eps_theta = 1 everywhere: with a^pi = 0, the demonstration a = -sigma_k 1 is denoised exactly
     at t' = k, so t(tau) = k by construction (sigma_t is strictly increasing)."""
 
-    def forward(self, obs, act_t, t, t_table=True):
+    def forward(self, obs, act_t, t):
         return torch.ones_like(act_t)
 
 
@@ -490,19 +493,18 @@ def test_naive_spl_filter_drops_the_samples_the_policy_fits():
 def test_ema_blends_from_ema_start_on_with_the_decay():
     """Before ema_start the copy follows the live weights; at and after it, theta_ema <- d theta_ema + (1-d) theta
     from the first update on (the authors' rule; torch's AveragedModel would copy at its first update)."""
-    net = torch.nn.Linear(2, 1)
-    ema = smile.EMA(net, 0.9)
+    net, ema = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1).requires_grad_(False)
+    args = smile.Args(ema_start=10, ema_decay=0.9)
     with torch.no_grad():
         net.weight.fill_(1.0)
-    ema.step(5, ema_start=10)
-    assert ema.module.weight.eq(1.0).all()  # warm-up: reset to the live weights
+    smile.ema_step(ema, net, 5, args)
+    assert ema.weight.eq(1.0).all()  # warm-up: reset to the live weights
     with torch.no_grad():
         net.weight.fill_(3.0)
-    ema.step(10, ema_start=10)
-    torch.testing.assert_close(ema.module.weight, torch.full((1, 2), 0.9 * 1.0 + 0.1 * 3.0))
-    ema.step(20, ema_start=10)
-    torch.testing.assert_close(ema.module.weight, torch.full((1, 2), 0.9 * 1.2 + 0.1 * 3.0))
-    assert not any(p.requires_grad for p in ema.module.parameters())
+    smile.ema_step(ema, net, 10, args)
+    torch.testing.assert_close(ema.weight, torch.full((1, 2), 0.9 * 1.0 + 0.1 * 3.0))
+    smile.ema_step(ema, net, 20, args)
+    torch.testing.assert_close(ema.weight, torch.full((1, 2), 0.9 * 1.2 + 0.1 * 3.0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -532,7 +534,7 @@ def run_train(monkeypatch, record=None, **kw):
             return loss
         monkeypatch.setattr(smile, "update_policy", recording)
     evaluate = lambda st: st.evals.__setitem__(st.iteration, np.zeros(1))  # noqa: E731
-    status = smile.train(args, state, obs, act, traj_id, evaluate, lambda st: None)
+    status = smile.train(args, state, obs, act, traj_id, evaluate, lambda st: None, tqdm(disable=True))
     return state, status
 
 
@@ -546,7 +548,7 @@ def test_ema_follows_alg_1s_schedule(monkeypatch):
     for i, w in enumerate(live):
         if i % 10 == 0:
             ema = [x.clone() for x in w] if i < 20 else [0.8 * e + 0.2 * x for e, x in zip(ema, w)]
-    for e, p in zip(ema, state.ema_policy.module.parameters()):
+    for e, p in zip(ema, state.ema_policy.parameters()):
         torch.testing.assert_close(p, e)
 
 
@@ -571,7 +573,7 @@ def test_eps_theta_is_frozen_when_filtering_stops(monkeypatch, freeze):
 
     def record(st, o):
         if st.iteration in (10, 29):
-            snap[st.iteration] = [p.detach().clone() for p in (*st.denoiser.parameters(), *st.ema_denoiser.module.parameters())]
+            snap[st.iteration] = [p.detach().clone() for p in (*st.denoiser.parameters(), *st.ema_denoiser.parameters())]
     state, _ = run_train(monkeypatch, record, iterations=30, filter_every=10, min_trajectories=5, ema_start=0,
                          freeze_denoiser=freeze)
     assert not state.filtering and state.train_denoiser == (not freeze)
