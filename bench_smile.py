@@ -7,12 +7,14 @@ this one process, one after the other, alternating, so the two numbers share the
 The reference loop is `reference_update_denoiser` below: the 10 passes of Alg. 1 one by one, each with
 the time path computed per row (`rowwise_forward`), gradients accumulated, then one Adam step. It computes the same
 gradient as smile.update_denoiser (test_smile.py checks it) and replaces it for the "loop" runs.
+It also times the saves of the whole training state (every 2500 iterations) in a default-settings run.
 Writes results/bench_fused_vs_loop.json with the command, seed and git commit."""
 
 import argparse
 import json
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import torch
@@ -62,6 +64,8 @@ if __name__ == "__main__":
     p.add_argument("--iterations", type=int, default=3000)
     p.add_argument("--repeats", type=int, default=2, help="alternating runs of each")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--save-iterations", type=int, default=10_000,
+                   help="length of the default-settings run that times the saves of the training state")
     p.add_argument("--out", default=str(plumbing.ROOT / "results" / "bench_fused_vs_loop.json"))
     a = p.parse_args()
 
@@ -73,10 +77,26 @@ if __name__ == "__main__":
                         "--eval-every", str(10 * a.iterations), "--eval-episodes", "1",
                         "--threads", str(a.threads), "--out", f"{tmp}/{name}{r}"]
                 speeds[name].append(run(argv, reference=name == "loop")["train_iterations_per_s"])
+        # what saving the whole training state costs: a default run (evaluation and save every 2500 iterations)
+        saves, real_save = [], plumbing.RunFolder.save
+
+        def timed_save(self, *args, **kw):
+            t0 = time.perf_counter()
+            real_save(self, *args, **kw)
+            saves.append(time.perf_counter() - t0)
+        plumbing.RunFolder.save = timed_save
+        t0 = time.perf_counter()
+        run(["--env", a.env, "--iterations", str(a.save_iterations), "--out", f"{tmp}/saves"], reference=False)
+        wall = time.perf_counter() - t0
+        plumbing.RunFolder.save = real_save
     result = {name: max(v) for name, v in speeds.items()}
+    result["saving"] = {"iterations": a.save_iterations, "saves": len(saves), "save_s_total": sum(saves),
+                        "save_s_mean": sum(saves) / len(saves), "run_wall_s": wall, "share_of_wall": sum(saves) / wall}
     result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
                   threads=a.threads, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
                   git_commit=commit)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x")
+    print(f"fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x; saving the "
+          f"state: {result['saving']['save_s_mean'] * 1000:.0f} ms per evaluation, "
+          f"{100 * result['saving']['share_of_wall']:.2f}% of the run's wall time")

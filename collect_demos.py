@@ -40,7 +40,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,8 @@ class Args:
     eval_episodes: int = 10
     """episodes of evaluate_policy for the expert card"""
     import_run: str | None = None
+    import_sb3: str | None = None
+    """an SB3 SAC model file (.zip, SB3 1.x or 2.x; or a bare policy state dict) to ship as this env's expert"""
     """folder of SB3 SAC zips (sac_<steps>_steps.zip) to convert into experts/<env>/ (actor only)"""
 
 
@@ -111,6 +113,9 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints during training")
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
     p.add_argument("--import-run", default=None, help="folder of SB3 SAC .zip checkpoints to ship as this env's expert")
+    p.add_argument("--import-sb3", default=None, metavar="FILE",
+                   help="one SB3 SAC model (.zip of SB3 1.x or 2.x, e.g. the authors' experts) to ship as this env's "
+                        "expert; only its policy.pth is read (its pickled gym spaces are never unpickled)")
     a = p.parse_args(argv)
     args = Args(**{k.replace("-", "_"): v for k, v in vars(a).items()})
     args.levels = tuple(args.levels)
@@ -322,6 +327,72 @@ def import_run(args: Args) -> None:
                note="imported from an SB3-defaults SAC run; wall_s unknown (0)")
 
 
+def sb3_policy_state(path: Path) -> tuple[dict, str]:
+    """The policy state dict of an SB3 SAC model file and the SB3 version that wrote it. An SB3 .zip is read
+    member by member: policy.pth (a plain tensor dict, loaded with weights_only) and the version string;
+    its 'data' member (cloudpickled gym spaces of whatever gym the file was made with) is never loaded."""
+    import io
+    import zipfile
+
+    import torch
+
+    if not path.exists():
+        raise SystemExit(f"error: no file {path}")
+    try:
+        if zipfile.is_zipfile(path) and "policy.pth" in zipfile.ZipFile(path).namelist():
+            with zipfile.ZipFile(path) as z:
+                state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
+                names = z.namelist()
+                version = z.read("_stable_baselines3_version").decode().strip() if "_stable_baselines3_version" in names else "?"
+        else:  # a bare torch.save of the policy's state dict
+            state, version = torch.load(path, map_location="cpu", weights_only=True), "?"
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets one line
+        raise SystemExit(f"error: cannot read {path} as an SB3 model or policy state dict ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or not any(k.startswith("actor.") for k in state):
+        raise SystemExit(f"error: {path} holds no SAC actor (no 'actor.*' weights); is it an SB3 SAC model?")
+    return state, version
+
+
+def import_sb3(args: Args) -> None:
+    """Ship one SB3 SAC model (SB3 1.x or 2.x) as experts/<env>/expert.pt (the SB3 2.x Actor format), checked
+    against the task's spaces and evaluated for the card."""
+    import torch
+    from stable_baselines3.sac.policies import SACPolicy
+
+    torch.set_num_threads(1)
+    env = make_env(args.env)
+    path = Path(args.import_sb3)
+    state, version = sb3_policy_state(path)
+    actor_sd = {k.removeprefix("actor."): v for k, v in state.items() if k.startswith("actor.")}
+    hidden = [actor_sd[k].shape[0] for k in sorted((k for k in actor_sd if k.startswith("latent_pi.") and k.endswith(".weight")),
+                                                   key=lambda k: int(k.split(".")[1]))]
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    got = (actor_sd["latent_pi.0.weight"].shape[1], actor_sd["mu.weight"].shape[0])
+    if got != (obs_dim, act_dim):
+        raise SystemExit(f"error: {path} is a policy for obs {got[0]} / act {got[1]} dimensions, but {args.env} has "
+                         f"obs {obs_dim} / act {act_dim}")
+    actor = SACPolicy(env.observation_space, env.action_space, lr_schedule=lambda _: 3e-4, net_arch=hidden).actor
+    missing, unexpected = actor.load_state_dict(actor_sd, strict=False)
+    if missing or unexpected:
+        raise SystemExit(f"error: {path}: the actor's weights do not fit SB3's SAC actor (missing {missing}, "
+                         f"unexpected {unexpected}); gSDE policies are not supported")
+    out_dir = Path(args.expert_dir) / args.env
+    if (out_dir / "expert.pt").exists() and not args.force:
+        raise SystemExit(f"error: {out_dir / 'expert.pt'} exists; pass --force to replace it, or --expert-dir DIR "
+                         f"to keep the imported expert apart (then collect with the same --expert-dir)")
+    mean, std = evaluate_actor(actor.eval(), args.env, args.eval_episodes)
+    print(f"{args.env} expert (imported from {path.name}, SB3 {version}, net {hidden}): {mean:.1f} +- {std:.1f} "
+          f"({args.eval_episodes} deterministic episodes)")
+    (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    for old in (out_dir / "checkpoints").glob("actor_*.pt"):  # another expert's checkpoints
+        old.unlink()
+    actor.save(str(out_dir / "expert.pt"))
+    write_card(out_dir, args.env, steps=None, seed=None, wall_s=0.0, mean=mean, std=std, episodes=args.eval_episodes,
+               source=f"python collect_demos.py --env {args.env} --import-sb3 {path.name}",
+               note=f"imported from {path.name} (written by SB3 {version}); training steps and seed unknown",
+               algorithm=f"SB3 SAC, MlpPolicy {hidden} (imported)")
+
+
 def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, source, note=None, algorithm=None):
     ckpts = sorted((out_dir / "checkpoints").glob("actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     card = {"env_id": env_id, "algorithm": algorithm or "SB3 SAC, MlpPolicy, SB3 defaults", "steps_trained": steps,
@@ -461,7 +532,9 @@ def collect(args: Args) -> Path:
 
 def main(argv=None):
     args = parse_args(argv)
-    if args.import_run:
+    if args.import_sb3:
+        import_sb3(args)
+    elif args.import_run:
         import_run(args)
     elif args.train_expert:
         train_expert(args)

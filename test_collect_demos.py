@@ -148,3 +148,56 @@ def test_smile_makes_the_default_data_set_when_missing(tmp_path, monkeypatch, ca
     data = plumbing.load_dataset(args.dataset, collect_demos.make_env("HalfCheetah-v4"))
     assert "making it with the shipped expert" in capsys.readouterr().out
     assert (tmp_path / "data" / "HalfCheetah-v4" / "noise.npz").exists() and len(data["traj_lengths"]) == 11
+
+
+def test_import_sb3_zip_ships_the_same_actor_without_unpickling_its_spaces(tmp_path):
+    """An SB3 SAC .zip (here saved by this SB3; the authors' are SB3 1.3) becomes experts/<env>/expert.pt: the
+    imported actor acts exactly as the model. Its 'data' member is replaced by junk to show that the old
+    pickled gym spaces are never read; a bare policy state dict works too."""
+    import zipfile
+
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.sac.policies import Actor
+
+    model = SAC("MlpPolicy", gym.make("Hopper-v4"), seed=0, device="cpu", policy_kwargs={"net_arch": [64, 32]})
+    src = tmp_path / "sac.zip"
+    model.save(src)
+    old = tmp_path / "old_sb3.zip"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(old, "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item, b"\x80\x04junk that is not a pickle" if item.filename == "data" else zin.read(item))
+    collect_demos.main(["--env", "Hopper-v4", "--import-sb3", str(old), "--expert-dir", str(tmp_path / "ex"),
+                        "--eval-episodes", "2"])
+    actor = Actor.load(str(tmp_path / "ex" / "Hopper-v4" / "expert.pt"), device="cpu")
+    obs = np.random.default_rng(0).normal(size=(20, 11)).astype(np.float32)
+    np.testing.assert_allclose(actor.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
+                               atol=1e-6)
+    card = json.loads((tmp_path / "ex" / "Hopper-v4" / "card.json").read_text())
+    assert card["eval_episodes"] == 2 and "old_sb3.zip" in card["made_by"] and "[64, 32]" in card["algorithm"]
+    with pytest.raises(SystemExit, match="exists; pass --force"):  # never replaces an expert silently
+        collect_demos.main(["--env", "Hopper-v4", "--import-sb3", str(old), "--expert-dir", str(tmp_path / "ex")])
+    bare = tmp_path / "policy.pth"
+    torch.save(model.policy.state_dict(), bare)
+    collect_demos.main(["--env", "Hopper-v4", "--import-sb3", str(bare), "--expert-dir", str(tmp_path / "ex"),
+                        "--eval-episodes", "1", "--force"])
+    with pytest.raises(SystemExit, match="obs 11 / act 3 dimensions, but HalfCheetah-v4"):
+        collect_demos.main(["--env", "HalfCheetah-v4", "--import-sb3", str(old), "--expert-dir", str(tmp_path / "ex2")])
+    (tmp_path / "not_a_model.zip").write_bytes(b"PK junk")
+    with pytest.raises(SystemExit, match="cannot read"):
+        collect_demos.main(["--env", "Hopper-v4", "--import-sb3", str(tmp_path / "not_a_model.zip"),
+                            "--expert-dir", str(tmp_path / "ex3")])
+
+
+def test_sbx_actor_exports_to_the_sb3_format():
+    """--backend sbx ships its JAX actor as an SB3 Actor: the same deterministic actions."""
+    sbx = pytest.importorskip("sbx", reason="the optional sbx-rl backend is not installed")
+    import gymnasium as gym
+
+    env = gym.make("Hopper-v4")
+    model = sbx.SAC("MlpPolicy", env, seed=0, verbose=0)
+    actor = collect_demos.sbx_to_sb3_actor(model, env)
+    obs = np.random.default_rng(1).normal(size=(20, 11)).astype(np.float32)
+    np.testing.assert_allclose(actor.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
+                               atol=1e-5)
