@@ -17,6 +17,7 @@ Facts behind each method: ../shared/notes/baselines.md (sections 1-5 and 7).
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -58,9 +59,19 @@ class Args:
     num_samples: float = arg(2e7, "offline budget in samples = updates x batch size (SMILE's 2e7)")
     batch_size: int = arg(256, "offline minibatch (notes: 256)")
     lr: float = arg(1e-3, "Adam lr of the offline policies (BC, ILEED; COIL uses --coil-lr)")
-    hidden: int = arg(128, "width of the 2-layer tanh policy MLP (SMILE's policy)")
+    hidden: int = arg(128, "width of the 2-layer tanh policy MLP of BC and ILEED (SMILE's policy)")
+    clip_actions: bool = arg(False, "offline: clip the demonstrations' actions to the action box (default: train on "
+                                    "the unclipped actions, the data SMILE trains on)")
+    ema: bool = arg(True, "offline: evaluate the EMA of the policy's weights with SMILE's schedule (the one rule "
+                          "for SMILE, BC, ILEED and COIL); --no-ema evaluates the raw weights")
+    ema_decay: float = arg(0.995, "EMA decay (SMILE's)")
+    ema_every: int = arg(10, "updates between EMA steps (SMILE's)")
+    ema_start: int = arg(1000, "before this update the EMA copy follows the raw weights (SMILE's)")
     # ILEED (notes Sec. 4, adaptation (b): precision scaling)
-    ileed_embed_dim: int = arg(8, "ILEED: dimension of f(s) and of each demonstrator embedding omega_i")
+    ileed_embed_dim: int = arg(8, "ILEED: dimension of f(s) and of each demonstrator embedding omega_i (official: 2, "
+                                  "sized for MiniGrid; with 2 one of two seeds stalled at expertise 1 for all here)")
+    ileed_balance: bool = arg(True, "ILEED: weight the loss so every demonstrator counts equally (the official data "
+                                    "has equal counts; ours not where noisy episodes end early)")
     ileed_omega_lr: float = arg(1e-2, "ILEED: Adam lr of the embeddings omega_i (official code: 1e-2)")
     # COIL (notes Sec. 5, the medium-expert rows)
     coil_traj_per_stage: int = arg(2, "COIL: trajectories selected per stage")
@@ -68,6 +79,7 @@ class Args:
     coil_tau: float = arg(0.9, "COIL: running-mean factor of the return filter")
     coil_pretrain: int = arg(20_000, "COIL: BC updates on the whole data set first")
     coil_lr: float = arg(1e-4, "COIL: Adam lr (betas 0.25, 0.999)")
+    coil_hidden: int = arg(256, "COIL: width of its 2-layer ReLU policy MLP (official: 256)")
     # online (gail, rilco): sb3-contrib TRPO with rl-zoo's MuJoCo settings
     env_steps: int = arg(1_000_000, "online budget in environment steps (rl-zoo TRPO MuJoCo: 1e6)")
     n_envs: int = arg(2, "TRPO parallel envs (rl-zoo: 2)")
@@ -83,14 +95,16 @@ class Args:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
         for name in ("batch_size", "eval_every_samples", "eval_episodes", "env_steps", "n_envs", "n_steps", "hidden",
                      "max_episode_steps", "threads", "ileed_embed_dim", "coil_traj_per_stage", "coil_updates_per_stage",
-                     "disc_hidden", "disc_batch"):
+                     "disc_hidden", "disc_batch", "ema_every", "coil_hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive")
         for name in ("num_samples", "lr", "ileed_omega_lr", "coil_lr", "disc_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"--{name.replace('_', '-')} must be > 0")
-        if not (0 <= self.coil_tau < 1 and 0 <= self.rilco_prior <= 1 and self.grad_pen >= 0 and self.coil_pretrain >= 0):
-            raise ValueError("need 0 <= --coil-tau < 1, 0 <= --rilco-prior <= 1, --grad-pen >= 0, --coil-pretrain >= 0")
+        if not (0 <= self.coil_tau < 1 and 0 <= self.rilco_prior <= 1 and self.grad_pen >= 0 and self.coil_pretrain >= 0
+                and 0 <= self.ema_decay < 1 and self.ema_start >= 0):
+            raise ValueError("need 0 <= --coil-tau < 1, 0 <= --rilco-prior <= 1, --grad-pen >= 0, --coil-pretrain >= 0, "
+                             "0 <= --ema-decay < 1, --ema-start >= 0")
         plumbing.check_env_id(self.env)
         plumbing.check_device(self.device)
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))
@@ -171,14 +185,19 @@ def demonstrator_ids(data) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Offline policies: Gaussian MLP (BC, ILEED) and tanh-Gaussian (COIL)
 # ---------------------------------------------------------------------------------------------
-class GaussianPolicy(nn.Module):
-    """N(mu(s), diag exp(log_std)^2), mu = SMILE's 2x128 tanh MLP on normalised s, log_std state-independent."""
+def relu_mlp(in_dim, out_dim, hidden):
+    """COIL's (and the official ILEED featuriser's) Linear-ReLU-Linear-ReLU-Linear."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
 
-    def __init__(self, obs_mean, obs_std, act_dim, hidden=128, log_std=0.0, learn_std=True):
+
+class GaussianPolicy(nn.Module):
+    """N(mu(s), diag exp(log_std)^2), mu an MLP on normalised s (default SMILE's 2x128 tanh), log_std state-independent."""
+
+    def __init__(self, obs_mean, obs_std, act_dim, hidden=128, log_std=0.0, learn_std=True, mu=None):
         super().__init__()
         self.register_buffer("obs_mean", obs_mean)
         self.register_buffer("obs_std", obs_std)
-        self.mu = smile.Policy(len(obs_mean), act_dim, hidden)
+        self.mu = mu if mu is not None else smile.Policy(len(obs_mean), act_dim, hidden)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std)), requires_grad=learn_std)
 
     def forward(self, obs):
@@ -209,25 +228,28 @@ def coil_scores(log_prob_per_step, traj_id, n_traj):
 
 
 def train_offline(args: Args, env, data, device, signals) -> dict:
-    obs_all = torch.as_tensor(data["observations"], device=device)
-    low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
-    act_all = torch.max(torch.min(torch.as_tensor(data["actions"], device=device), high), low)  # NOTE: clipped
-    lengths = torch.as_tensor(data["traj_lengths"], device=device)
-    n_traj, act_dim = len(lengths), act_all.shape[1]
-    traj_id = torch.repeat_interleave(torch.arange(n_traj, device=device), lengths)
+    obs_all, act_all, traj_id = plumbing.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
+    if args.clip_actions:
+        low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
+        act_all = torch.max(torch.min(act_all, high), low)
+    n_traj, act_dim = len(data["traj_lengths"]), act_all.shape[1]
     obs_mean, obs_std = obs_all.mean(0), obs_all.std(0) + 1e-3  # demonstrations' statistics
     gen = torch.Generator(device=device).manual_seed(args.seed)
-    policy = GaussianPolicy(obs_mean, obs_std, act_dim, args.hidden, learn_std=args.algo != "coil").to(device)
+    mu = relu_mlp(obs_all.shape[1], act_dim, args.coil_hidden) if args.algo == "coil" else None  # COIL: official 2x256 ReLU
+    policy = GaussianPolicy(obs_mean, obs_std, act_dim, args.hidden, learn_std=args.algo != "coil", mu=mu).to(device)
+    ema_policy = copy.deepcopy(policy).requires_grad_(False)  # evaluated when --ema (SMILE's rule)
     # S: what a step changes besides the networks and optimiser (saved with them for a resume)
     S = {"iteration": 0, "train_s": 0.0, "losses": [], "pool": torch.ones(n_traj, dtype=torch.bool, device=device),
          "train_rows": torch.arange(len(obs_all), device=device)}  # pool: COIL's remaining trajectories
-    modules = {"policy": policy}
+    modules = {"policy": policy, "ema_policy": ema_policy}
 
     if args.algo == "ileed":  # f(s), omega_i: expertise sigma_i(s) = sigmoid(<f(s), omega_i>)
         demo = torch.as_tensor(demonstrator_ids(data), device=device)[traj_id]  # (N,)
         n_demo = int(demo.max()) + 1
-        featurizer = nn.Sequential(nn.Linear(obs_all.shape[1], args.hidden), nn.ReLU(),
-                                   nn.Linear(args.hidden, args.ileed_embed_dim)).to(device)
+        featurizer = relu_mlp(obs_all.shape[1], args.ileed_embed_dim, args.hidden).to(device)  # official: 2 hidden layers
+        # the official loss sums over equal counts per demonstrator; weight samples so each demonstrator counts equally
+        counts = torch.bincount(demo, minlength=n_demo).float()
+        demo_weight = len(demo) / (n_demo * counts[demo]) if args.ileed_balance else torch.ones(len(demo), device=device)
         omega = nn.Parameter(torch.randn(n_demo, args.ileed_embed_dim, generator=gen, device=device))
         opt = torch.optim.Adam([{"params": list(policy.parameters()) + list(featurizer.parameters()), "lr": args.lr},
                                 {"params": [omega], "lr": args.ileed_omega_lr}])
@@ -250,13 +272,14 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
     def loss_fn(idx):
         obs, act = obs_all[idx], act_all[idx]
         if args.algo == "ileed":  # adaptation (b): log N(a; mu(s), Sigma / sigma_i(s))
-            return -policy.log_prob(obs, act, expertise(obs, demo[idx])[:, None]).mean()
+            return -(demo_weight[idx] * policy.log_prob(obs, act, expertise(obs, demo[idx])[:, None])).mean()
         if args.algo == "coil":
             return -tanh_gaussian_log_prob(policy(obs), act).mean()
         return -policy.log_prob(obs, act).mean()  # BC: maximum likelihood
 
-    def act_fn(obs):
-        return torch.tanh(policy(obs)) if args.algo == "coil" else policy(obs)
+    def act_fn(obs):  # the evaluated policy: the EMA weights (SMILE's rule) or, with --no-ema, the raw ones
+        pi = ema_policy if args.ema else policy
+        return torch.tanh(pi(obs)) if args.algo == "coil" else pi(obs)
 
     def coil_stage():
         """One COIL stage: the trajectories nearest the current policy; every 4 stages the return filter."""
@@ -277,7 +300,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
     log = RunLog(args, env, act_fn, device, signals)
 
     def save():
-        log.save({"policy": policy.state_dict()}, {"modules": {k: m.state_dict() for k, m in modules.items()},
+        log.save({"policy": policy.state_dict(), "ema_policy": ema_policy.state_dict()}, {"modules": {k: m.state_dict() for k, m in modules.items()},
                                                    "S": S, "gen": gen.get_state()})
 
     eval_every = max(1, args.eval_every_samples // args.batch_size)
@@ -312,6 +335,8 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if it % args.ema_every == 0:  # SMILE's EMA schedule
+                smile.ema_step(ema_policy, policy, it, args)
             S["iteration"] = it = it + 1
             if it % 100 == 0:
                 S["losses"].append(float(loss.detach()))
@@ -357,12 +382,13 @@ def ap_loss(z):
     return 0.5 * logistic / (logistic + logistic_neg) + 0.5 * torch.sigmoid(-z)
 
 
-def gradient_penalty(disc, x_real, x_fake):
-    """(||grad D(x_hat)|| - 1)^2 on interpolates (ikostrikov, RIL-Co)."""
-    n = min(len(x_real), len(x_fake))
+def gradient_penalty(net, z_real, z_fake):
+    """(||grad D(z_hat)|| - 1)^2 on interpolates, in the discriminator's own (standardised) input space, as
+    ikostrikov's GAIL and RIL-Co compute it."""
+    n = min(len(z_real), len(z_fake))
     alpha = torch.rand(n, 1)
-    x_hat = (alpha * x_real[:n] + (1 - alpha) * x_fake[:n]).requires_grad_(True)
-    grad = torch.autograd.grad(disc(x_hat).sum(), x_hat, create_graph=True)[0]
+    z_hat = (alpha * z_real[:n] + (1 - alpha) * z_fake[:n]).requires_grad_(True)
+    grad = torch.autograd.grad(net(z_hat).sum(), z_hat, create_graph=True)[0]
     return ((grad.norm(dim=1) - 1) ** 2).mean()
 
 
@@ -398,29 +424,37 @@ class Discriminators:
     def sample(self, split, n):
         return split[torch.randint(len(split), (n,), generator=self.gen)]
 
+    def loss(self, k, x_agent):
+        """GAIL: BCE with expert label 1, agent label 0. RIL-Co's classifier k: AP loss on its half's demonstrations
+        as positives, the agent's pairs and the other classifier's pseudo-negatives as negatives. Plus the GP."""
+        B, lam = len(x_agent), self.args.rilco_prior
+        g = lambda x: self.logits(x, k)  # noqa: E731
+        if self.args.algo == "gail":
+            x_exp = self.sample(self.splits[0], B)
+            loss = (F.binary_cross_entropy_with_logits(g(x_exp), torch.ones(B, 1))
+                    + F.binary_cross_entropy_with_logits(g(x_agent), torch.zeros(B, 1)))
+        else:
+            x_exp = self.sample(self.splits[k], B)  # true positives from this classifier's half
+            cand = self.sample(self.splits[1 - k], 5 * B)  # scored by the other classifier
+            x_pseudo = pseudo_negatives(lambda x: self.logits(x, 1 - k), cand, B)
+            loss = ap_loss(g(x_exp)).mean()
+            if len(x_pseudo) >= 2:
+                loss = loss + (1 - lam) * ap_loss(-g(x_agent)).mean() + lam * ap_loss(-g(x_pseudo)).mean()
+            else:
+                loss = loss + ap_loss(-g(x_agent)).mean()
+        z = lambda x: (x - self.mean) / self.std  # noqa: E731
+        return loss + self.args.grad_pen * gradient_penalty(self.nets[k], z(x_exp), z(x_agent))
+
     def update(self, agent):
-        """One epoch of minibatches over the agent's (s, a) of the last rollout."""
-        B, lam = self.args.disc_batch, self.args.rilco_prior
+        """One epoch of minibatches over the agent's (s, a) of the last rollout. Every classifier's loss is
+        computed before any of them steps (RIL-Co's code: g2's pseudo-labels come from the g1 of this batch)."""
+        B = self.args.disc_batch
         for lo in range(0, len(agent) - B + 1, B):
-            x_agent = agent[lo:lo + B]
-            for k, (disc, opt) in enumerate(zip(self.nets, self.opts)):
-                g = lambda x, k=k: self.logits(x, k)  # noqa: E731
-                if self.args.algo == "gail":
-                    x_exp = self.sample(self.splits[0], B)
-                    loss = (F.binary_cross_entropy_with_logits(g(x_exp), torch.ones(B, 1))
-                            + F.binary_cross_entropy_with_logits(g(x_agent), torch.zeros(B, 1)))
-                else:
-                    x_exp = self.sample(self.splits[k], B)  # true positives from this classifier's half
-                    cand = self.sample(self.splits[1 - k], 5 * B)  # scored by the other classifier
-                    x_pseudo = pseudo_negatives(lambda x, o=1 - k: self.logits(x, o), cand, B)
-                    loss = ap_loss(g(x_exp)).mean()
-                    if len(x_pseudo) >= 2:
-                        loss = loss + (1 - lam) * ap_loss(-g(x_agent)).mean() + lam * ap_loss(-g(x_pseudo)).mean()
-                    else:
-                        loss = loss + ap_loss(-g(x_agent)).mean()
-                loss = loss + self.args.grad_pen * gradient_penalty(g, x_exp, x_agent)
+            losses = [self.loss(k, agent[lo:lo + B]) for k in range(len(self.nets))]
+            for opt in self.opts:
                 opt.zero_grad()
-                loss.backward()
+            sum(losses).backward()
+            for opt in self.opts:
                 opt.step()
 
 
@@ -470,7 +504,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
     discs = Discriminators(args, demos, demos.mean(0), demos.std(0) + 1e-3, gen)
     venv = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed)  # Monitor inside: true returns
     venv = reward_wrapper_class()(venv, discs.reward)
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=True)
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=args.algo == "gail")  # RIL-Co's code: no reward scaling
     model = TRPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=128, gamma=0.99, gae_lambda=0.95,
                  cg_max_steps=25, cg_damping=0.1, n_critic_updates=20, learning_rate=1e-3, seed=args.seed,
                  device="cpu", target_kl=0.04 if args.env.startswith("HalfCheetah") else 0.01)
@@ -500,6 +534,9 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         def _on_rollout_end(self):
             discs.update(torch.cat(wrapper.pairs)[torch.randperm(sum(len(p) for p in wrapper.pairs), generator=gen)])
             wrapper.pairs.clear()
+            self.rollouts = getattr(self, "rollouts", 0) + 1
+            if args.algo == "rilco" and self.rollouts >= 10:  # RIL-Co's code freezes the observation filter
+                venv.training = False
 
     t0, status = time.time(), "finished"
     try:

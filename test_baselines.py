@@ -68,16 +68,25 @@ def test_each_method_writes_smiles_outputs(algo, demos, tmp_path):
     assert np.isfinite(summary["final_return_mean"])
 
 
-def test_bc_recovers_a_linear_policy(tmp_path):
+@pytest.mark.parametrize("clip", [False, True])
+def test_bc_recovers_a_linear_policy_on_the_actions_it_is_given(tmp_path, clip):
+    """BC fits the demonstrated a = W s + 0.1 z: by default the unclipped actions SMILE trains on (the fit is
+    W s, beyond the box where W s is); with --clip-actions the clipped ones (the fit is clip(W s))."""
     data = linear_demos(tmp_path / "bc.npz", noise_levels=(0.1,), n_traj=40)
-    run("bc", data, tmp_path / "run", "--num-samples", str(4000 * 256), "--eval-every-samples", str(10**9))
+    run("bc", data, tmp_path / "run", "--num-samples", str(4000 * 256), "--eval-every-samples", str(10**9),
+        *(["--clip-actions"] if clip else []))
     policy = baselines.GaussianPolicy(torch.zeros(OBS_DIM), torch.ones(OBS_DIM), ACT_DIM)
     policy.load_state_dict(torch.load(tmp_path / "run" / "model.pt")["policy"])
     obs = torch.randn(2000, OBS_DIM, generator=torch.Generator().manual_seed(5))
-    target = np.clip(obs.numpy() @ W, -1, 1)
-    err = np.sqrt(((policy(obs).detach().numpy() - target) ** 2).mean())
+    linear = obs.numpy() @ W
+    target, other = (np.clip(linear, -1, 1), linear) if clip else (linear, np.clip(linear, -1, 1))
+    fit = policy(obs).detach().numpy()
+    err = np.sqrt(((fit - target) ** 2).mean())
+    outside = np.abs(linear) > 1.3  # where clipping makes a difference
     assert err < 0.08, err  # the noise std is 0.1 per dimension; the fit is much closer than that
-    assert np.exp(policy.log_std.detach().numpy()).mean() == pytest.approx(0.1, abs=0.04)  # MLE std
+    assert np.abs(fit - target)[outside].mean() < 0.5 * np.abs(fit - other)[outside].mean()
+    if not clip:
+        assert np.exp(policy.log_std.detach().numpy()).mean() == pytest.approx(0.1, abs=0.04)  # MLE std
 
 
 def test_ileed_ranks_demonstrators_by_their_noise(demos, tmp_path):
