@@ -227,6 +227,22 @@ def coil_scores(log_prob_per_step, traj_id, n_traj):
     return scores
 
 
+def coil_select(scores, S, returns, args: Args):
+    """One COIL stage: the args.coil_traj_per_stage pool trajectories with the highest score (nearest the
+    policy) leave the pool and are imitated next; after every 4 stages (an epoch) the running mean of the
+    stages' lowest returns moves by tau, and the pool keeps only trajectories at or above it. S holds
+    pool, running_mean and stage_min_returns."""
+    pool = S["pool"]
+    chosen = torch.topk(scores.masked_fill(~pool.cpu(), -float("inf")), min(args.coil_traj_per_stage, int(pool.sum()))).indices
+    pool[chosen.to(pool.device)] = False
+    S["stage_min_returns"].append(float(returns[chosen].min()))
+    if len(S["stage_min_returns"]) == 4:  # an epoch = 4 stages, then the return filter
+        S["running_mean"] = args.coil_tau * S["running_mean"] + (1 - args.coil_tau) * min(S["stage_min_returns"])
+        pool &= (returns >= S["running_mean"]).to(pool.device)
+        S["stage_min_returns"] = []
+    return chosen
+
+
 def train_offline(args: Args, env, data, device, signals) -> dict:
     obs_all, act_all, traj_id = plumbing.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
     if args.clip_actions:
@@ -282,20 +298,11 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
         return torch.tanh(pi(obs)) if args.algo == "coil" else pi(obs)
 
     def coil_stage():
-        """One COIL stage: the trajectories nearest the current policy; every 4 stages the return filter."""
-        pool = S["pool"]
-        with torch.no_grad():
-            rows = torch.nonzero(pool[traj_id]).flatten()
-            lp = tanh_gaussian_log_prob(policy(obs_all[rows]), act_all[rows])
-            scores = coil_scores(lp.cpu(), traj_id[rows].cpu(), n_traj)
-        chosen = torch.topk(scores, min(args.coil_traj_per_stage, int(pool.sum()))).indices.to(device)
-        pool[chosen] = False
+        with torch.no_grad():  # scores of the pool's trajectories under the current policy
+            rows = torch.nonzero(S["pool"][traj_id]).flatten()
+            scores = coil_scores(tanh_gaussian_log_prob(policy(obs_all[rows]), act_all[rows]).cpu(), traj_id[rows].cpu(), n_traj)
+        chosen = coil_select(scores, S, returns, args).to(device)
         S["train_rows"] = torch.nonzero(torch.isin(traj_id, chosen)).flatten()
-        S["stage_min_returns"].append(float(returns[chosen.cpu()].min()))
-        if len(S["stage_min_returns"]) == 4:  # an epoch = 4 stages, then the return filter
-            S["running_mean"] = args.coil_tau * S["running_mean"] + (1 - args.coil_tau) * min(S["stage_min_returns"])
-            pool &= (returns >= S["running_mean"]).to(device)
-            S["stage_min_returns"] = []
 
     log = RunLog(args, env, act_fn, device, signals)
 

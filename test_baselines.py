@@ -1,6 +1,6 @@
 """Tests of baselines.py: each method end to end on a tiny budget, plus one behavioural check each."""
 
-import json
+import csv
 import subprocess
 import sys
 from pathlib import Path
@@ -176,3 +176,135 @@ def test_bad_input(demos, tmp_path):
     unlabelled = write_npz(tmp_path / "nl.npz", rng.normal(size=(100, OBS_DIM)), rng.normal(size=(100, ACT_DIM)), [50, 50])
     res = cli("--algo", "ileed", "--dataset", str(unlabelled))
     assert res.returncode != 0 and "ILEED needs the demonstrator" in res.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# The methods' rules, each against a hand-made case with a known answer
+# ---------------------------------------------------------------------------------------------
+def coil_state(n, returns, running_mean=None):
+    pool = torch.ones(n, dtype=torch.bool)
+    return {"pool": pool, "running_mean": min(0.0, float(min(returns))) if running_mean is None else running_mean,
+            "stage_min_returns": []}
+
+
+def test_coil_stage_takes_the_top_k_of_the_pool_and_removes_them():
+    args = baselines.Args(algo="coil", coil_traj_per_stage=2)
+    returns = torch.tensor([5.0, 6.0, 7.0, 8.0, 9.0])
+    S = coil_state(5, returns)
+    chosen = baselines.coil_select(torch.tensor([0.1, 0.9, 0.5, 0.7, 0.2]), S, returns, args)
+    assert sorted(chosen.tolist()) == [1, 3] and S["pool"].tolist() == [True, False, True, False, True]
+    chosen = baselines.coil_select(torch.tensor([0.1, 0.9, 0.5, 0.7, 0.2]), S, returns, args)  # 1, 3 are gone
+    assert sorted(chosen.tolist()) == [2, 4] and S["stage_min_returns"] == [6.0, 7.0]
+
+
+def test_coil_return_filter_after_an_epoch_of_four_stages():
+    """running_mean <- tau * running_mean + (1 - tau) * min(stage minima), then the pool keeps return >= it."""
+    args = baselines.Args(algo="coil", coil_traj_per_stage=1, coil_tau=0.5)
+    returns = torch.tensor([-100.0, -10.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0])
+    S = coil_state(8, returns)
+    assert S["running_mean"] == -100.0  # min(0, lowest return)
+    scores = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0])  # the stages take 7, 6, 5, 4
+    for _ in range(4):
+        baselines.coil_select(scores, S, returns, args)
+    assert S["running_mean"] == pytest.approx(0.5 * -100 + 0.5 * 60.0)  # -20
+    assert S["pool"].tolist() == [False, True, True, True, False, False, False, False]  # -100 < -20 dropped
+    assert S["stage_min_returns"] == []
+
+
+def test_gail_discriminator_labels_demonstrations_1_and_rewards_them():
+    """Demonstrations at a = +0.5, agent at a = -0.5: after training, D's logit is high on demonstrations and
+    the reward -log(1 - D) = softplus(logit) is higher there (a flipped label or reward sign fails)."""
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(2000, OBS_DIM, generator=gen)
+    demos = torch.cat([obs, 0.5 + 0.1 * torch.randn(2000, ACT_DIM, generator=gen)], -1)
+    discs = baselines.Discriminators(baselines.Args(algo="gail"), demos, demos.mean(0), demos.std(0) + 0.1, gen)
+    agent = torch.cat([torch.randn(1280, OBS_DIM, generator=gen), -0.5 + 0.1 * torch.randn(1280, ACT_DIM, generator=gen)], -1)
+    for _ in range(20):
+        discs.update(agent)
+    with torch.no_grad():
+        assert discs.logits(demos).mean() > 0.5 > -0.5 > discs.logits(agent).mean()
+    assert discs.reward(demos).mean() > discs.reward(agent).mean() + 0.5
+    assert (discs.reward(agent) >= 0).all()  # softplus: a positive reward, as -log(1 - D)
+
+
+def test_rilco_classifier_k_takes_pseudo_negatives_from_the_other_half_scored_by_the_other(monkeypatch):
+    gen = torch.Generator().manual_seed(1)
+    demos = torch.randn(400, OBS_DIM + ACT_DIM, generator=gen)
+    discs = baselines.Discriminators(baselines.Args(algo="rilco"), demos, demos.mean(0), demos.std(0), gen)
+    calls = []
+    real = baselines.pseudo_negatives
+
+    def spy(g_other, candidates, k):
+        calls.append((g_other, candidates))
+        return real(g_other, candidates, k)
+    monkeypatch.setattr(baselines, "pseudo_negatives", spy)
+    halves = [{tuple(x.tolist()) for x in split} for split in discs.splits]
+    probe = torch.randn(16, OBS_DIM + ACT_DIM, generator=gen)
+    for k in (0, 1):
+        calls.clear()
+        discs.loss(k, torch.randn(128, OBS_DIM + ACT_DIM, generator=gen))
+        g_other, cand = calls[0]
+        assert all(tuple(x.tolist()) in halves[1 - k] for x in cand)  # candidates from the other half
+        torch.testing.assert_close(g_other(probe), discs.logits(probe, 1 - k))  # scored by the other classifier
+
+
+def test_rilco_loss_weighs_agent_and_pseudo_negatives_by_lambda():
+    """RIL-Co's loss: AP(g(x_E)) + (1 - lambda) AP(-g(x_agent)) + lambda AP(-g(x_P)). With lambda = 1 (and no
+    gradient penalty) the agent's pairs drop out; with lambda = 0 the pseudo-negatives do. A loss without the
+    pseudo-negative term, or with the weights swapped, fails one of the two."""
+    gen = torch.Generator().manual_seed(2)
+    demos = torch.randn(400, OBS_DIM + ACT_DIM, generator=gen)
+    agents = [torch.randn(128, OBS_DIM + ACT_DIM, generator=gen) * s for s in (1.0, 3.0)]
+
+    def losses(lam):
+        discs = baselines.Discriminators(baselines.Args(algo="rilco", rilco_prior=lam, grad_pen=0.0), demos,
+                                         demos.mean(0), demos.std(0), torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            discs.nets[1][-1].bias.fill_(-10.0)  # the other classifier calls every candidate negative
+        out = []
+        for x_agent in agents:
+            discs.gen.manual_seed(7)  # the same x_E and candidates each time
+            out.append(float(discs.loss(0, x_agent)))
+        return out
+    one, zero = losses(1.0), losses(0.0)
+    assert one[0] == pytest.approx(one[1], abs=1e-6)  # lambda = 1: no agent term
+    assert abs(zero[0] - zero[1]) > 1e-3  # lambda = 0: the agent term is all the negatives
+
+
+def test_gradient_penalty_is_taken_in_the_standardised_space():
+    """For D(z) = w . z with ||w|| = 1 on standardised inputs the penalty is 0 whatever the raw scales."""
+    net = torch.nn.Linear(3, 1, bias=False)
+    with torch.no_grad():
+        net.weight.copy_(torch.tensor([[0.6, 0.8, 0.0]]))
+    z = torch.randn(64, 3)
+    assert baselines.gradient_penalty(net, z, z + 1).item() == pytest.approx(0.0, abs=1e-10)
+
+
+def test_offline_budget_is_updates_times_batch_and_evaluations_start_the_same(demos, tmp_path):
+    summary = run("bc", demos, tmp_path, "--num-samples", "12800", "--batch-size", "256",
+                  "--eval-every-samples", "6400")
+    rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
+    assert summary["iterations"] == 50 and summary["samples"] == 12800
+    assert [int(r["samples"]) for r in rows] == [0, 6400, 12800] and [int(r["iteration"]) for r in rows] == [0, 25, 50]
+    import plumbing
+
+    env = plumbing.make_eval_env("HalfCheetah-v4", 3, 30)
+    zero = plumbing.Actor(lambda o: torch.zeros(len(o), ACT_DIM), env.action_space, "cpu")
+    first, second = plumbing.evaluate(zero, env), plumbing.evaluate(zero, env)
+    assert (first == second).all() and len(set(first.tolist())) == 3  # the same 3 starts each time, 3 different ones
+
+
+@pytest.mark.parametrize("algo", ["bc", "coil"])
+def test_methods_without_labels_ignore_the_noise_labels(algo, tmp_path):
+    """BC and COIL never read traj_noise (COIL reads returns only): scrambled labels change nothing."""
+    budget = ["--num-samples", "6400", "--eval-every-samples", "3200", "--coil-pretrain", "5", "--coil-updates-per-stage", "5"]
+    a = linear_demos(tmp_path / "a.npz")
+    with np.load(a) as f:
+        d = dict(f)
+    d["traj_noise"] = d["traj_noise"][::-1].copy()
+    np.savez(tmp_path / "b.npz", **d)
+    ra = run(algo, a, tmp_path / "ra", *budget)
+    rb = run(algo, tmp_path / "b.npz", tmp_path / "rb", *budget)
+    assert ra["final_return_mean"] == rb["final_return_mean"]
+    strip = lambda p: [r[:-1] for r in csv.reader(open(p / "progress.csv"))]  # noqa: E731  (wall time aside)
+    assert strip(tmp_path / "ra") == strip(tmp_path / "rb")
