@@ -40,6 +40,7 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--report", action="store_true", help="only summarise the last run")
     a = p.parse_args()
+    commit = plumbing.git_commit()  # the code mutmut copies now
     if not a.report:
         subprocess.run(["mutmut", "run", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=plumbing.ROOT, check=False)
     status = results()
@@ -51,7 +52,7 @@ if __name__ == "__main__":
         print(f"{f:28s} " + "  ".join(f"{k} {v}" for k, v in sorted(by_function[f].items())))
     print("total:", dict(total))
     survivors = sorted(k for k, s in status.items() if s == "survived")
-    out = {"command": "python mutation_test.py", "git_commit": plumbing.git_commit(), "tests": "test_smile.py",
+    out = {"command": "python mutation_test.py", "git_commit": commit, "tests": "test_smile.py",
            "counts": dict(total), "by_function": {k: dict(v) for k, v in by_function.items()}, "survived": survivors}
     Path(plumbing.ROOT / "results" / "mutation_smile.json").write_text(json.dumps(out, indent=1) + "\n")
     print(f"{len(survivors)} survivors: `mutmut show NAME` prints each diff")
