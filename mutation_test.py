@@ -22,7 +22,7 @@ import plumbing
 
 METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
           "x_posterior_mean", "x_policy_loss", "x_conditioned_q", "x_predicted_steps", "x_self_motivated_filter",
-          "x_naive_spl_filter", "x_reverse_sample", "xǁEMAǁstep", "xǁDenoiserǁforward", "x_update_denoiser",
+          "x_naive_spl_filter", "x_reverse_sample", "x_ema_step", "xǁDenoiserǁforward", "x_update_denoiser",
           "x_update_policy", "x_acting_policy", "x_train"]
 
 
