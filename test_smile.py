@@ -2,6 +2,9 @@
 
 Run with `python -m pytest -q test_smile.py` (under a minute on one core; the command-line tests are in test_cli.py)."""
 
+import hashlib
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -111,10 +114,18 @@ def clean_policy(obs):
 
 
 def train_denoiser(obs, act, iterations=2500, seed=0):
-    """eps_theta trained exactly as smile.main trains it (Eq. 8, L1, Adam 1e-3, fused passes)."""
+    """eps_theta trained exactly as smile.main trains it (Eq. 8, L1, Adam 1e-3, fused passes). The weights are
+    cached in the temp folder under a hash of smile.py, this file and the inputs, so a rerun (or a mutation
+    run, whose smile.py is fixed while mutants are switched on one by one) trains each model once."""
+    key = hashlib.sha256(Path(smile.__file__).read_bytes() + Path(__file__).read_bytes() + obs.numpy().tobytes()
+                         + act.numpy().tobytes() + f"{iterations},{seed}".encode()).hexdigest()[:20]
+    cache = Path(tempfile.gettempdir()) / f"smile_test_denoiser_{key}.pt"
+    den = smile.Denoiser(OBS_DIM, ACT_DIM, 10, hidden=64)
+    if cache.exists():
+        den.load_state_dict(torch.load(cache))
+        return den
     torch.manual_seed(seed)
     _, sigmas = schedule()
-    den = smile.Denoiser(OBS_DIM, ACT_DIM, 10, hidden=64)
     opt = torch.optim.Adam(den.parameters(), lr=1e-3)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(iterations):
@@ -123,6 +134,9 @@ def train_denoiser(obs, act, iterations=2500, seed=0):
         opt.zero_grad()
         smile.denoiser_loss(den, obs[idx].repeat(4, 1), act[idx].repeat(4, 1), t, eps, sigmas).backward()
         opt.step()
+    tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+    torch.save(den.state_dict(), tmp)
+    os.replace(tmp, cache)
     return den
 
 
