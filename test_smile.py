@@ -2,9 +2,12 @@
 
 Run with `python -m pytest -q test_smile.py` (under a minute on one core; the command-line tests are in test_cli.py)."""
 
+import copy
 import hashlib
+import math
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -502,6 +505,10 @@ def test_naive_spl_filter_drops_the_samples_the_policy_fits():
     kept = torch.tensor([True, True, True, True, True, False])
     pol = lambda o: torch.zeros(len(o), 1)  # noqa: E731  per-sample loss a^2: 0, .0025, .01, .04, 1, 1
     assert smile.naive_spl_filter(pol, obs, act, kept, 0.01).tolist() == [False, False, True, True, True, False]
+    # a policy away from 0 (so that pi(s) - a is not pi(s) + a), and a loss exactly at the threshold is kept
+    pol = lambda o: torch.full((len(o), 1), 0.5)  # noqa: E731  losses .25, .2025, .16, .09, .25, 2.25
+    assert smile.naive_spl_filter(pol, obs, act, torch.ones(6, dtype=torch.bool), 0.25).tolist() == [
+        True, False, False, False, True, True]
 
 
 def test_ema_blends_from_ema_start_on_with_the_decay():
@@ -608,3 +615,131 @@ def test_filtering_happens_every_filter_every_iterations_and_not_at_the_end(monk
     assert sorted({row[0] for row in state.filter_log}) == [25, 50, 75]
     _, _ = run_train(monkeypatch, iterations=100, filter_every=25, filter=False)
     assert len(calls) == 3  # --no-filter: no pass
+
+
+class CountingBar:
+    n = 0
+
+    def update(self, k):
+        self.n += k
+
+
+def train_with(monkeypatch=None, seed_global=None, **kw):
+    """smile.train on tiny_problem; returns (state, status, evaluated iterations, checkpointed iterations, bar)."""
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(**{"batch_size": 16, "hidden": 16, "eval_every": 10**6, **kw})
+    torch.manual_seed(0)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    if seed_global is not None:
+        torch.manual_seed(seed_global)  # only state.gen may drive training
+    evaluated, saved, bar = [], [], CountingBar()
+
+    def evaluate(st):
+        assert st is state
+        st.evals[st.iteration] = np.zeros(1)
+        evaluated.append(st.iteration)
+
+    def checkpoint(st):
+        assert st is state
+        saved.append(st.iteration)
+    status = smile.train(args, state, obs, act, traj_id, evaluate, checkpoint, bar)
+    return state, status, evaluated, saved, bar
+
+
+def test_train_evaluates_and_saves_at_0_every_eval_every_and_at_the_end():
+    state, status, evaluated, saved, bar = train_with(iterations=45, eval_every=20, filter=False)
+    assert status == "finished" and state.iteration == 45 and bar.n == 45
+    assert evaluated == [0, 20, 40, 45] and saved == [0, 20, 40, 45]
+    state, _, evaluated, _, _ = train_with(iterations=40, eval_every=20, filter=False)
+    assert evaluated == [0, 20, 40]  # the last iteration is not evaluated twice
+
+
+def test_train_is_driven_by_its_own_generator_only():
+    """Batches, t and eps come from state.gen (saved for a resume), never from torch's global generator."""
+    a, *_ = train_with(seed_global=1, iterations=30, filter_every=10, min_trajectories=1)
+    b, *_ = train_with(seed_global=2, iterations=30, filter_every=10, min_trajectories=1)
+    for p, q in zip((*a.policy.parameters(), *a.denoiser.parameters()), (*b.policy.parameters(), *b.denoiser.parameters())):
+        assert torch.equal(p, q)
+
+
+def test_train_logs_the_losses_every_100_iterations_and_counts_its_time():
+    t0 = time.perf_counter()
+    state, *_ = train_with(iterations=250, filter=False)
+    wall = time.perf_counter() - t0
+    assert len(state.losses) == 2 and all(len(x) == 2 and all(math.isfinite(v) for v in x) for x in state.losses)
+    assert 0.3 * wall < state.train_s <= wall
+
+
+def test_train_naive_spl_drops_samples_and_stops_on_an_empty_data_set():
+    state, status, evaluated, _, _ = train_with(iterations=100, filter_every=20, naive_spl=True, spl_threshold=0.5)
+    assert status == "finished" and 0 < int(state.kept_rows.sum()) < 120  # some samples dropped, not all
+    rows = [r for r in state.filter_log if r[0] == 20]
+    assert len(rows) == 4 and all(r[2] == "" and r[4] == 1 for r in rows)
+    alive = torch.bincount(torch.arange(4).repeat_interleave(30)[state.kept_rows], minlength=4) > 0
+    assert torch.equal(state.kept_traj, alive)  # a trajectory stays while any of its samples does
+    state, status, evaluated, _, _ = train_with(iterations=100, filter_every=20, naive_spl=True, spl_threshold=100.0)
+    assert status == "stopped: naive SPL dropped every sample" and state.iteration == 20
+    assert not state.kept_traj.any() and evaluated == [0, 20]
+
+
+@pytest.mark.parametrize("which", ["policy", "denoiser"])
+def test_train_stops_as_diverged_on_either_non_finite_loss(monkeypatch, capsys, which):
+    real = getattr(smile, f"update_{which}")
+
+    def nan_at_5(state, o, a, args):
+        loss = real(state, o, a, args)
+        return loss * float("nan") if state.iteration == 5 else loss
+    monkeypatch.setattr(smile, f"update_{which}", nan_at_5)
+    state, status, *_ = train_with(iterations=20, filter=False)
+    assert status == "diverged" and state.iteration == 5
+    assert "diverged at iteration 5" in capsys.readouterr().err
+
+
+def test_update_steps_use_the_configured_loss_and_weight():
+    """update_denoiser computes Eq. 8 with args.denoiser_loss and update_policy Eq. 10 with args.posterior_weight,
+    on t and eps drawn from state.gen (recomputed here from the same generator state)."""
+    obs, act, _ = tiny_problem()
+    obs, act = obs[:16], act[:16]
+    for kw in ({"denoiser_loss": "l2"}, {"posterior_weight": True}):
+        args = smile.Args(batch_size=16, hidden=16, **kw)
+        state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
+        g = state.gen.get_state()
+        den = copy.deepcopy(state.denoiser)
+        d_loss = smile.update_denoiser(state, obs, act, args)
+        gen = torch.Generator().set_state(g)
+        t, eps = smile.draw_t_eps(10 * 16, ACT_DIM, 10, gen, "cpu")
+        expected = smile.denoiser_loss(den, obs.repeat(10, 1), act.repeat(10, 1), t, eps, state.sigmas, args.denoiser_loss)
+        assert d_loss.item() == pytest.approx(expected.item(), rel=1e-5)
+        pol, den = copy.deepcopy(state.policy), copy.deepcopy(state.denoiser)
+        p_loss = smile.update_policy(state, obs, act, args)
+        t, eps = smile.draw_t_eps(16, ACT_DIM, 10, gen, "cpu")
+        expected = smile.policy_loss(pol, den, obs, act, t, eps, state.betas, state.sigmas, args.posterior_weight)
+        assert p_loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_acting_policy_is_the_ema_policy_or_naive_reverse():
+    obs = torch.randn(8, OBS_DIM)
+    args = smile.Args(hidden=16)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
+    assert smile.acting_policy(args, state) is state.ema_policy
+    args = smile.Args(hidden=16, naive_reverse=True)
+    act_fn = smile.acting_policy(args, state)
+    state.gen_eval.manual_seed(3)
+    got = act_fn(obs)
+    expected = smile.reverse_sample(state.ema_denoiser, obs, state.betas, state.sigmas, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(got, expected)
+
+
+def test_reverse_sample_is_the_exact_t_step_posterior_mean_chain():
+    """For the ideal eps_theta of N(m(s), v I) every step is linear: a_{t-1} = m + g_t (a_t - m), so T steps from
+    the a_T the sampler draws give m + (prod g_t)(a_T - m) exactly; T - 1 steps are 2.7% off."""
+    betas, sigmas = schedule()
+    v = S0**2
+    g = (sigmas[:-1] ** 2 + betas[1:] ** 2 * v / (v + sigmas[1:] ** 2)) / sigmas[1:] ** 2
+    obs = torch.rand(1000, OBS_DIM, generator=torch.Generator().manual_seed(8)) * 4 - 2
+    den = GaussianIdeal(sigmas, v)
+    den.act_dim = ACT_DIM
+    act = smile.reverse_sample(den, obs, betas, sigmas, torch.Generator().manual_seed(0))
+    a_T = sigmas[-1] * torch.randn(1000, ACT_DIM, generator=torch.Generator().manual_seed(0))
+    m = clean_policy(obs)
+    torch.testing.assert_close(act, m + torch.prod(g) * (a_T - m), rtol=1e-4, atol=1e-5)
