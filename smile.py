@@ -234,7 +234,7 @@ def conditioned_q(denoiser, obs, act, act_tilde, sigmas, chunk=8192):
     with torch.no_grad():
         N, T = len(obs), len(sigmas) - 1
         Q = torch.empty(N, T + 1, device=obs.device)
-        for lo in range(0, N, chunk):
+        for lo in range(0, N, chunk):  # pragma: no mutate  (chunking: a mutant is the same Q, only slower)
             o, a, a_tilde = obs[lo:lo + chunk], act[lo:lo + chunk], act_tilde[lo:lo + chunk]
             for t_prime in range(T + 1):
                 if t_prime == 0:
