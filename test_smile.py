@@ -327,6 +327,8 @@ def test_denoiser_loss_is_eq_8_on_a_t_equal_a_0_plus_sigma_t_eps():
         (eps - c).abs().mean().item(), rel=1e-6)
     assert smile.denoiser_loss(const, obs, act_0, t, eps, sigmas, "l2").item() == pytest.approx(
         (eps - c).pow(2).sum(-1).mean().item(), rel=1e-6)
+    assert smile.denoiser_loss(const, obs, act_0, t, eps, sigmas).item() == pytest.approx(  # L1 by default (App.)
+        (eps - c).abs().mean().item(), rel=1e-6)
 
 
 def test_posterior_mean_with_a_nonzero_a_0():
@@ -668,6 +670,7 @@ def test_train_logs_the_losses_every_100_iterations_and_counts_its_time():
     wall = time.perf_counter() - t0
     assert len(state.losses) == 2 and all(len(x) == 2 and all(math.isfinite(v) for v in x) for x in state.losses)
     assert 0.3 * wall < state.train_s <= wall
+    assert [len(train_with(iterations=n, filter=False)[0].losses) for n in (99, 100)] == [0, 1]  # at 100 exactly
 
 
 def test_train_naive_spl_drops_samples_and_stops_on_an_empty_data_set():
@@ -675,6 +678,9 @@ def test_train_naive_spl_drops_samples_and_stops_on_an_empty_data_set():
     assert status == "finished" and 0 < int(state.kept_rows.sum()) < 120  # some samples dropped, not all
     rows = [r for r in state.filter_log if r[0] == 20]
     assert len(rows) == 4 and all(r[2] == "" and r[4] == 1 for r in rows)
+    assert sorted({r[0] for r in state.filter_log}) == [20, 40, 60, 80]  # naive SPL goes on while D is not empty
+    last = [r for r in state.filter_log if r[0] == 80]
+    assert [r[3] for r in last] == [int(state.kept_traj[r[1]]) for r in last]  # the kept column is the new D
     alive = torch.bincount(torch.arange(4).repeat_interleave(30)[state.kept_rows], minlength=4) > 0
     assert torch.equal(state.kept_traj, alive)  # a trajectory stays while any of its samples does
     state, status, evaluated, _, _ = train_with(iterations=100, filter_every=20, naive_spl=True, spl_threshold=100.0)
@@ -743,3 +749,24 @@ def test_reverse_sample_is_the_exact_t_step_posterior_mean_chain():
     a_T = sigmas[-1] * torch.randn(1000, ACT_DIM, generator=torch.Generator().manual_seed(0))
     m = clean_policy(obs)
     torch.testing.assert_close(act, m + torch.prod(g) * (a_T - m), rtol=1e-4, atol=1e-5)
+
+
+def test_naive_spl_keeps_a_trajectory_while_one_of_its_samples_remains(monkeypatch):
+    keep_one = torch.zeros(120, dtype=torch.bool)
+    keep_one[7] = True  # one sample of trajectory 0
+    monkeypatch.setattr(smile, "naive_spl_filter", lambda pol, obs, act, kept, thr: keep_one.clone())
+    state, status, *_ = train_with(iterations=30, filter_every=10, naive_spl=True)
+    assert status == "finished" and state.kept_traj.tolist() == [True, False, False, False]
+    assert int(state.kept_rows.sum()) == 1
+
+
+def test_filter_log_records_each_pass_decision(monkeypatch):
+    """filter.csv's rows: (iteration, trajectory, t(tau), kept, applied) for the trajectories in D before the pass;
+    kept is the new D when applied, and everything stays (applied 0) on the pass that stops filtering."""
+    decisions = iter([(torch.tensor([3, 0, 5, 1]), torch.tensor([True, False, True, False]), False),
+                      (torch.tensor([0, 9, 0, 9]), torch.tensor([True, False, True, False]), True)])
+    monkeypatch.setattr(smile, "self_motivated_filter", lambda *a, **kw: next(decisions))
+    state, *_ = train_with(iterations=30, filter_every=10)
+    assert state.filter_log == [[10, 0, 3, 1, 1], [10, 1, 0, 0, 1], [10, 2, 5, 1, 1], [10, 3, 1, 0, 1],
+                                [20, 0, 0, 1, 0], [20, 2, 0, 1, 0]]
+    assert not state.filtering
