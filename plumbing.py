@@ -5,6 +5,8 @@
     load_dataset ...... the collect_demos.py .npz, checked at load before anything is written
     Actor, evaluate ... deterministic evaluation episodes with SB3's evaluate_policy
     RunFolder ......... a run's folder: refuse to overwrite (--force), resume, atomic files
+    run_config, summary, progress_row  what config.json, summary.json and progress.csv hold
+    launch ............ the frame of one smile.py run: seeds, env, data, folder, signals, summary
     StopSignals ....... SIGINT / SIGTERM become an exception, held back while a save is in progress
 """
 
