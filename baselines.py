@@ -124,9 +124,9 @@ class RunLog:
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
 
     def __init__(self, args: Args, env, act_fn, device, signals):
-        self.args, self.signals, self.commit = args, signals, plumbing.git_commit()
         config = plumbing.run_config(args, args.algo, device, samples_are="environment steps" if args.algo in (
             "gail", "rilco") else "updates x batch size")
+        self.args, self.signals, self.commit = args, signals, config["git_commit"]
         with signals.held():
             self.folder = plumbing.RunFolder(args.out, config, args.force)
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
