@@ -26,7 +26,7 @@ import smile
 def rowwise_forward(den, obs, act_t, t):
     """smile.Denoiser.forward the straightforward way: the time path computed once per row, not per step value."""
     t_emb = den.time_mlp(den.t_sinusoid[t])  # (B, in_dim)
-    h = torch.cat([obs, act_t], -1)
+    h = torch.cat([smile.standardise(den, obs), act_t], -1)
     for i, (proj, norm, linear) in enumerate(zip(den.time_proj, den.norms, den.linears)):
         h = linear(norm(h + proj(t_emb)))
         if i < len(den.linears) - 1:

@@ -74,6 +74,11 @@ class Args:
     hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)", ">=1")
     # one-step generator (Sec. 3.2)
     posterior_weight: bool = arg(False, "Eq. 10 as written: distance of the posterior means, i.e. weight (beta_t^2/sigma_t^2)^2")
+    policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of a_0) or "
+                             "'action' (the demonstrated a_0 of the kept data, as BC does; ours, issue 12)",
+                             choices=("one-shot", "action"))
+    normalize_obs: bool = arg(False, "standardise observations with the data set's mean and std inside both networks "
+                              "(as the BC baseline does; the paper and the authors' code feed raw observations)")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
     lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)", ">0")
@@ -134,8 +139,9 @@ class Denoiser(nn.Module):
     The time path depends on t alone, and t takes T+1 values: it is computed once per forward for
     the whole table of steps and indexed, instead of once per row."""
 
-    def __init__(self, obs_dim: int, act_dim: int, T: int, hidden: int = 128):
+    def __init__(self, obs_dim: int, act_dim: int, T: int, hidden: int = 128, obs_stats=None):
         super().__init__()
+        add_obs_stats(self, obs_stats)
         self.act_dim, in_dim, half = act_dim, obs_dim + act_dim, (obs_dim + act_dim) // 2
         freqs = torch.exp(-torch.arange(half) * math.log(10000) / max(half - 1, 1))
         steps = torch.arange(T + 1, dtype=torch.float32)[:, None] * freqs[None]  # (T+1, half)
@@ -150,7 +156,7 @@ class Denoiser(nn.Module):
     def forward(self, obs, act_t, t):
         """(B, obs_dim), (B, act_dim), (B,) long -> predicted noise (B, act_dim)."""
         t_emb = self.time_mlp(self.t_sinusoid)  # (T+1, in_dim), indexed by t below
-        h = torch.cat([obs, act_t], -1)  # (B, in_dim)
+        h = torch.cat([standardise(self, obs), act_t], -1)  # (B, in_dim)
         for i, (proj, norm, linear) in enumerate(zip(self.time_proj, self.norms, self.linears)):
             h = linear(norm(h + proj(t_emb)[t]))  # (B, dims[i+1])
             if i < len(self.linears) - 1:
@@ -163,8 +169,9 @@ class Policy(nn.Module):
     NOTE: the authors' policy has a Gaussian head whose log-std never gets a gradient and whose mean
     is always used (note Sec. 1), so we keep the mean network only."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 128):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 128, obs_stats=None):
         super().__init__()
+        add_obs_stats(self, obs_stats)
         self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
                                  nn.Linear(hidden, act_dim))
         for layer, gain in zip(self.net[::2], (math.sqrt(2), math.sqrt(2), 1.0)):
@@ -172,7 +179,19 @@ class Policy(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def forward(self, obs):
-        return self.net(obs)  # (B, act_dim)
+        return self.net(standardise(self, obs))  # (B, act_dim)
+
+
+def add_obs_stats(net: nn.Module, obs_stats):
+    """--normalize-obs: keep the data set's (mean, std) of s as buffers (saved with the weights). None: raw s."""
+    if obs_stats is not None:
+        net.register_buffer("obs_mean", obs_stats[0].clone())
+        net.register_buffer("obs_std", obs_stats[1].clone())
+
+
+def standardise(net: nn.Module, obs):
+    """(s - mean) / std under --normalize-obs, else s unchanged (the paper's raw observations)."""
+    return (obs - net.obs_mean) / net.obs_std if hasattr(net, "obs_mean") else obs
 
 
 # === Losses (Eq. 8, Eq. 10) =========================================================================
@@ -202,14 +221,15 @@ def posterior_mean(act_t, act_0, t, betas, sigmas):
     return (s2_prev * act_t + b2 * act_0) / s2  # Eq. 10's mu_t
 
 
-def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_weight=False):
+def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_weight=False, target="one-shot"):
     """Eq. 10: || mu_t(a_t, pi_phi(s)) - mu_t(a_t, a_t - sigma_t sg[eps_theta(s, a_t, t)]) ||^2.
     mu_t is linear in a_0, so this is (beta_t^2/sigma_t^2)^2 || pi_phi(s) - hat a_0 ||^2.
     NOTE: like the authors we drop that weight by default (an L_simple-style MSE onto hat a_0);
-    --posterior-weight computes Eq. 10 as written."""
+    --posterior-weight computes Eq. 10 as written. --policy-target action puts the demonstrated a_0
+    in place of hat a_0 (ours: BC's target inside SMILE, for the ablation of issue 12)."""
     act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7
     with torch.no_grad():  # stop-gradient on eps_theta (Sec. 3.2)
-        act_0_hat = one_shot_estimate(denoiser, obs, act_t, t, sigmas)  # (B, act_dim)
+        act_0_hat = one_shot_estimate(denoiser, obs, act_t, t, sigmas) if target == "one-shot" else act_0  # (B, act_dim)
     act_0_pi = policy(obs)  # the one-step generator's a_0
     diff = (posterior_mean(act_t, act_0_pi, t, betas, sigmas) - posterior_mean(act_t, act_0_hat, t, betas, sigmas)  # Eq. 10
             if posterior_weight else act_0_pi - act_0_hat)  # Eq. 10 without its weight (authors)
@@ -296,10 +316,10 @@ class TrainState:
     the current data set D (trajectories, and samples for naive SPL), the filter and freeze flags,
     and the logs. state_dict() / load_state_dict() save and resume a run exactly."""
 
-    def __init__(self, args: Args, obs_dim: int, act_dim: int, n_traj: int, n_rows: int, device):
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, n_traj: int, n_rows: int, device, obs_stats=None):
         self.betas, self.sigmas = (x.to(device) for x in diffusion_schedule(args))  # Eq. 6-7
-        self.denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden).to(device)  # eps_theta
-        self.policy = Policy(obs_dim, act_dim, args.hidden).to(device)  # pi_phi
+        self.denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden, obs_stats).to(device)  # eps_theta
+        self.policy = Policy(obs_dim, act_dim, args.hidden, obs_stats).to(device)  # pi_phi
         self.opt_denoiser = torch.optim.Adam(self.denoiser.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
         self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
         self.ema_denoiser, self.ema_policy = (copy.deepcopy(m).requires_grad_(False) for m in (self.denoiser, self.policy))
@@ -353,7 +373,8 @@ def update_policy(state: TrainState, obs, act_0, args: Args):
     """Alg. 1: one pass of Eq. 10 and an Adam step on pi_phi (non-finite: no step)."""
     state.opt_policy.zero_grad(set_to_none=True)
     t, eps = draw_t_eps(args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
-    loss = policy_loss(state.policy, state.denoiser, obs, act_0, t, eps, state.betas, state.sigmas, args.posterior_weight)
+    loss = policy_loss(state.policy, state.denoiser, obs, act_0, t, eps, state.betas, state.sigmas, args.posterior_weight,
+                       args.policy_target)
     return step_if_finite(state.opt_policy, loss)
 
 
@@ -442,7 +463,8 @@ def summary_of(args: Args, saved: dict | None, status: str) -> dict:
 def run(args: Args, folder, signals, env, data, device) -> tuple:
     """Build (or resume) the TrainState, train with evaluation and saves; returns (status, state_dict)."""
     obs_all, act_all, traj_id = plumbing.as_tensors(data, device)  # (N, obs_dim), (N, act_dim), (N,)
-    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device)
+    obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None  # as the BC baseline
+    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device, obs_stats)
     if folder.resume and (saved := folder.load_state()) is not None:
         state.load_state_dict(saved)
         print(f"resuming {folder.out} from iteration {state.iteration}", file=sys.stderr)
@@ -487,7 +509,9 @@ def load_run(run_dir, device="cpu") -> tuple:
     flags a newer version dropped are ignored."""
     w = torch.load(Path(run_dir) / "model.pt", map_location=device)
     args = Args(**{k: v for k, v in w["args"].items() if k in {f.name for f in fields(Args)} and k != "device"})
-    denoiser, policy = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden), Policy(w["obs_dim"], w["act_dim"], args.hidden)
+    stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below
+    denoiser = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats)
+    policy = Policy(w["obs_dim"], w["act_dim"], args.hidden, stats)
     denoiser.load_state_dict(w["denoiser"]), policy.load_state_dict(w["policy"])
     return args, denoiser, policy
 

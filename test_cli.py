@@ -109,6 +109,23 @@ def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
     assert a["final_return_mean"] == pytest.approx(b["final_return_mean"], rel=1e-2, abs=1.0)
 
 
+def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, tmp_path):
+    """--normalize-obs end to end: model.pt carries the data set's mean and std (+1e-3, as BC), load_run rebuilds
+    the standardising networks, and the run differs from the raw-observation one."""
+    out = tmp_path / "n"
+    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), "--normalize-obs", *TINY]))
+    obs = torch.as_tensor(np.load(tiny_dataset)["observations"])
+    w = torch.load(out / "model.pt")
+    torch.testing.assert_close(w["policy"]["obs_mean"], obs.mean(0))
+    torch.testing.assert_close(w["denoiser"]["obs_std"], obs.std(0) + 1e-3)
+    args, den, pol = smile.load_run(out)
+    assert args.normalize_obs and torch.equal(pol.obs_mean, w["policy"]["obs_mean"])
+    raw = tmp_path / "r"
+    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(raw), *TINY]))
+    assert read_progress(out) != read_progress(raw)
+    assert "obs_mean" not in torch.load(raw / "model.pt")["policy"]
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad input
 # ---------------------------------------------------------------------------------------------

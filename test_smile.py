@@ -367,6 +367,63 @@ def test_policy_loss_regresses_pi_onto_the_one_shot_estimate():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in pol.parameters())
 
 
+def test_policy_target_action_regresses_pi_onto_the_demonstrated_action():
+    """--policy-target action (issue 12): the loss is ||pi(s) - a_0||^2 whatever eps_theta says; the default
+    one-shot target follows eps_theta (a random one gives another number)."""
+    betas, sigmas = schedule()
+    gen = torch.Generator().manual_seed(6)
+    obs, act_0 = torch.randn(256, 4, generator=gen), torch.randn(256, 2, generator=gen)
+    pol = smile.Policy(4, 2, hidden=16)
+    t, eps = smile.draw_t_eps(256, 2, 10, gen, "cpu")
+    with torch.no_grad():
+        sq = (pol(obs) - act_0).pow(2).sum(-1).mean().item()
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        den = smile.Denoiser(4, 2, 10, hidden=16)
+        loss = smile.policy_loss(pol, den, obs, act_0, t, eps, betas, sigmas, target="action")
+        assert loss.item() == pytest.approx(sq, rel=1e-6)
+        assert smile.policy_loss(pol, den, obs, act_0, t, eps, betas, sigmas).item() != pytest.approx(sq, rel=1e-2)
+    args = smile.Args(batch_size=16, hidden=16, policy_target="action")  # update_policy passes the flag on
+    state = smile.TrainState(args, 4, 2, 1, 16, torch.device("cpu"))
+    before = copy.deepcopy(state.policy)
+    with torch.no_grad():
+        expected = (before(obs[:16]) - act_0[:16]).pow(2).sum(-1).mean().item()
+    assert smile.update_policy(state, obs[:16], act_0[:16], args).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_normalize_obs_standardises_what_both_networks_see():
+    """--normalize-obs (issue 12): both networks see (s - mean) / std, their EMA copies too, and the
+    statistics are saved with the weights; without the flag they see s itself."""
+    gen = torch.Generator().manual_seed(7)
+    obs, act = 5 + 3 * torch.randn(64, 4, generator=gen), torch.randn(64, 2, generator=gen)
+    t = torch.randint(1, 11, (64,), generator=gen)
+    mean, std = obs.mean(0), obs.std(0)
+    for make in (lambda st: smile.Policy(4, 2, 16, st), lambda st: smile.Denoiser(4, 2, 10, 16, st)):
+        torch.manual_seed(0)
+        raw = make(None)
+        torch.manual_seed(0)
+        norm = make((mean, std))
+        z = (obs - mean) / std
+        call = (lambda net, o: net(o)) if isinstance(raw, smile.Policy) else (lambda net, o: net(o, act, t))
+        torch.testing.assert_close(call(norm, obs), call(raw, z))
+        assert not torch.allclose(call(norm, obs), call(raw, obs))
+        assert "obs_mean" in norm.state_dict() and "obs_mean" not in raw.state_dict()
+    args = smile.Args(hidden=16)
+    state = smile.TrainState(args, 4, 2, 1, 64, torch.device("cpu"), (mean, std))
+    for net in (state.policy, state.ema_policy, state.denoiser, state.ema_denoiser):
+        torch.testing.assert_close(net.obs_mean, mean)
+        torch.testing.assert_close(net.obs_std, std)
+
+
+def test_ema_decay_0_every_iteration_is_the_live_networks(monkeypatch):
+    """The no-EMA arm of the issue-12 ablation is --ema-decay 0 --ema-every 1: the EMA copies equal the live
+    weights after every iteration."""
+    state, _ = run_train(monkeypatch, iterations=37, ema_every=1, ema_start=5, ema_decay=0.0, filter=False)
+    for ema, live in ((state.ema_policy, state.policy), (state.ema_denoiser, state.denoiser)):
+        for a, b in zip(ema.parameters(), live.parameters()):
+            assert torch.equal(a, b)
+
+
 def test_one_shot_estimate_inverts_eq_7():
     _, sigmas = schedule()
     act_0, eps = torch.randn(10, 2), torch.randn(10, 2)
