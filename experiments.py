@@ -5,8 +5,11 @@
     python experiments.py --profile quick --aggregate # (re)write results/quick/ from finished runs
 
 A run is a command line of smile.py or baselines.py with its own --out folder under
-runs/<profile>/. A run whose summary.json says "finished" is never redone, so a profile can be
-completed over several sittings; an interrupted run is started again from scratch. Finished runs
+runs/<profile>/. The launcher dispatches the runs as Ray tasks, one CPU each (`--jobs N` on this
+machine; `--address` joins a Ray cluster). A run whose summary.json says "finished" is never redone,
+so a profile can be completed over several sittings; an unfinished one (interrupted, killed, or with a
+file that does not parse) is launched again and resumes from its last save, and a run whose process
+dies is retried once. The launcher exits 1 if a run failed, and prints its log tail. Finished runs
 are reduced to small JSON files under results/<profile>/runs/ (summarize_runs.summarize: command,
 seed, commit, learning curve, filter log); the notebook draws every figure from those, so a fresh
 clone renders the committed quick profile without the raw runs.
@@ -21,11 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +34,10 @@ ROOT = Path(__file__).resolve().parent
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
                   "naive_reverse": ["--naive-reverse"]}
+# Issue 12's ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
+SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],
+                   "smile_action_target": ["--policy-target", "action"], "smile_batch256": ["--batch-size", "256"],
+                   "smile_no_ema": ["--ema-decay", "0", "--ema-every", "1"]}
 BASELINES = ["bc", "gail", "rilco", "ileed", "coil"]
 ONLINE = {"gail", "rilco"}
 
@@ -61,6 +66,9 @@ class Profile:
     data_dir: str | None  # None: the default data/<env>/; else a folder of this profile's own data sets
     task_seeds: dict | None = None  # env -> its seeds for Fig. 2 / Tab. 2 where fewer than `seeds`
     reverse_seeds: list | None = None  # seeds of the naive reverse runs (default: `seeds`)
+    ablation_tasks: list = field(default_factory=list)  # issue 12: (env, setup) ...
+    ablation_methods: list = field(default_factory=list)  # ... x these methods (SMILE_ABLATIONS, smile, bc) x seeds
+    ablation_long: list = field(default_factory=list)  # (env, setup, method): seed 0 at the default budget (2e7)
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -94,6 +102,15 @@ PROFILES = {
         smile_budget=["--num-samples", "2e6"], baseline_budget=["--num-samples", "2e6"], online_budget=[],
         fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None,
         task_seeds={"Walker2d-v4": [0], "Ant-v4": [0], "Humanoid-v4": [0], "Reacher-v4": [0]}, reverse_seeds=[0]),
+    # ABLATION (issue 12): SMILE vs BC at 2e6 samples, 3 seeds, one of BC's choices switched on at a time
+    "ablation": Profile(
+        tasks=[], seeds=[0, 1, 2], offline=[], online=[], online_tasks=[], online_seeds=[], reverse_tasks=[],
+        ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="HalfCheetah-v4",
+        smile_budget=["--num-samples", "2e6"], baseline_budget=["--num-samples", "2e6"], online_budget=[],
+        fraction_online_budget=[], data_flags=[], data_dir=None,
+        ablation_tasks=[("HalfCheetah-v4", "noise"), ("Walker2d-v4", "noise"), ("Hopper-v4", "checkpoints")],
+        ablation_methods=["smile", *SMILE_ABLATIONS, "bc"],
+        ablation_long=[("HalfCheetah-v4", "noise", "smile"), ("HalfCheetah-v4", "noise", "smile_normalize_obs")]),
     "paper": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],
@@ -121,9 +138,7 @@ class Run:
         return f"{self.group}/{self.env}/{self.method}_seed{self.seed}"
 
     def finished(self) -> bool:
-        s = self.out / "summary.json"
-        # "finished", "finished: COIL's pool is empty", "stopped: empty data set (naive SPL)"; not "interrupted"
-        return s.exists() and json.loads(s.read_text()).get("status", "").startswith(("finished", "stopped"))
+        return run_state(self.out) == "finished"
 
 
 def dataset_path(profile: str, env: str, setup: str = "noise", fraction: float | None = None) -> Path:
@@ -143,13 +158,13 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
     p = PROFILES[profile]
     out = ROOT / "runs" / profile / group / env / method / f"seed{seed}"
     common = ["--env", env, "--seed", str(seed), "--dataset", str(dataset), "--out", str(out)]
-    if group == "long" and profile != "smoke":  # the default (paper) budget, the user's plain command
+    if group in ("long", "ablation_long") and profile != "smoke":  # the default (paper) budget, the user's plain command
         budget_smile, budget_base, budget_online = [], [], []
     else:
         budget_smile, budget_base = p.smile_budget, p.baseline_budget
         budget_online = p.online_budget if online_budget is None else online_budget
-    if method in SMILE_VARIANTS:
-        argv = [sys.executable, "smile.py", *common, *SMILE_VARIANTS[method], *budget_smile]
+    if method in SMILE_VARIANTS or method in SMILE_ABLATIONS:
+        argv = [sys.executable, "smile.py", *common, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
     else:
         argv = [sys.executable, "baselines.py", "--algo", method, *common,
                 *(budget_online if method in ONLINE else budget_base)]
@@ -178,6 +193,11 @@ def plan(profile: str) -> list[Run]:
                 runs += [make_run(profile, f"fraction{f:g}", env, m, seed, dataset_path(profile, env, "noise", f),
                                   online_budget=p.fraction_online_budget) for m in p.fraction_methods]
     runs += [make_run(profile, "long", env, m, 0, dataset_path(profile, env)) for env, m in p.long_runs]
+    for seed in p.seeds if p.ablation_tasks else []:
+        runs += [make_run(profile, f"ablation_{setup}", env, m, seed, dataset_path(profile, env, setup))
+                 for env, setup in p.ablation_tasks for m in p.ablation_methods]
+    runs += [make_run(profile, "ablation_long", env, m, 0, dataset_path(profile, env, setup))
+             for env, setup, m in p.ablation_long]
     return runs
 
 
@@ -195,68 +215,117 @@ def datasets(profile: str) -> list[tuple[Path, list]]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Launching (subprocesses of the CLIs; a lock file keeps two launchers off the same run)
+# Launching: every missing run is a Ray task (one CPU each) that runs the CLI's command line
 # ---------------------------------------------------------------------------------------------
-def _lock(path: Path) -> bool:
-    path.parent.mkdir(parents=True, exist_ok=True)
+def run_state(out: Path) -> str:
+    """What a run folder's summary.json says: 'finished' (also "finished: COIL's pool is empty" and "stopped: ...",
+    the normal ends), 'diverged' (a rerun is refused: the run failed), or 'unfinished' (no summary, "interrupted",
+    "running", or a file that does not parse: such a run is launched, and resumes from its last save)."""
     try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        try:
-            pid = int(path.read_text() or 0)
-            os.kill(pid, 0)  # the other launcher is alive: leave the run to it
-            return False
-        except (ValueError, ProcessLookupError):  # stale lock of a launcher that died
-            path.unlink(missing_ok=True)
-            return _lock(path)
-    os.write(fd, str(os.getpid()).encode())
-    os.close(fd)
-    return True
+        status = json.loads((Path(out) / "summary.json").read_text()).get("status", "")
+    except (OSError, ValueError, AttributeError):
+        return "unfinished"
+    if status.startswith(("finished", "stopped")):
+        return "finished"
+    return "diverged" if status == "diverged" else "unfinished"
 
 
-def launch(run: Run, log_dir: Path) -> str:
-    """Run one command to its end; 'done' if it finished, 'skipped' if another launcher has it."""
-    lock = run.out.parent / f".{run.out.name}.lock"
-    if run.finished():
-        return "done"
-    if not _lock(lock):
-        return "skipped"
+def aggregated(profile: str, run: Run) -> bool:
+    """The run's reduced JSON under results/<profile>/runs/ is there and parses (the raw run may be gone)."""
     try:
-        log = log_dir / (run.name.replace("/", "_") + ".log")
-        log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "w") as f:
-            rc = subprocess.run(run.argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT).returncode
-        if rc != 0 or not run.finished():
-            return f"FAILED (exit {rc}), see {log.relative_to(ROOT)}"
-        return "done"
-    finally:
-        lock.unlink(missing_ok=True)
+        return isinstance(json.loads((results_dir(profile) / "runs" / f"{run.name}.json").read_text()), dict)
+    except (OSError, ValueError):
+        return False
 
 
-def run_profile(profile: str, jobs: int = 1, only: str | None = None) -> dict:
-    """Make the missing data sets, then every missing run, `jobs` at a time. Returns {run name: status}."""
-    res = results_dir(profile) / "runs"
-    runs = [r for r in plan(profile) if only is None or only in r.name]
-    todo = [r for r in runs if not r.finished() and not (res / f"{r.name}.json").exists()]  # never redo a run
-    needed = {r.dataset for r in todo}
+def log_tail(log: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def make_datasets(profile: str, runs: list) -> None:
+    """collect_demos.py for every data set a run of `runs` reads and that is missing (here, before dispatch)."""
+    needed = {r.dataset for r in runs}
     for path, cmd in datasets(profile):
         if str(path) in needed and not path.exists():
             print("making", path.relative_to(ROOT), flush=True)
             r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             if r.returncode != 0:
                 print(f"  could not make it: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+
+
+def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: str | None = None,
+                gpus_per_run: float = 0.0, runs: list | None = None) -> dict:
+    """Make the missing data sets, then run every unfinished run of the plan as a Ray task: `ray.init` on this
+    machine with `jobs` CPUs, or join the cluster at `address`. A run whose process ends with the run still
+    unfinished (killed, out of memory, the machine went away) is retried once; the retry resumes from its last
+    save. Returns {run name: "done" | "FAILED ...with its log tail"}."""
+    import ray
+    from tqdm import tqdm
+
+    runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
+    todo = [r for r in runs if run_state(r.out) != "finished" and not aggregated(profile, r)]  # never redo a run
+    make_datasets(profile, todo)
     print(f"{profile}: {len(runs) - len(todo)} of {len(runs)} runs finished, {len(todo)} to go", flush=True)
-    status, log_dir, t0 = {}, ROOT / "runs" / profile / "logs", time.time()
+    if not todo:
+        return {}
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=jobs, num_gpus=None if gpus_per_run else 0, include_dashboard=False, log_to_driver=False,
+                 object_store_memory=100 * 2**20)
 
-    def one(r):
+    def execute(argv, cwd, log):  # in a Ray worker; a nested function, so Ray ships it by value
+        import ctypes
+        import signal
+        import subprocess
+
+        def die_with_worker():  # Linux: the CLI gets SIGTERM (saves, exits "interrupted") if this worker dies
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        with open(log, "a") as f:
+            f.write(f"$ {' '.join(argv)}\n")
+            f.flush()
+            return subprocess.run(argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=die_with_worker).returncode
+
+    task = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=1)(execute)  # max_retries: the worker died
+    log_dir, status, tries, pending = ROOT / "runs" / profile / "logs", {}, {}, {}
+
+    def submit(r):
+        log = log_dir / (r.name.replace("/", "_") + ".log")
+        log.parent.mkdir(parents=True, exist_ok=True)
         if not Path(r.dataset).exists():
-            return r, "FAILED: no data set " + str(Path(r.dataset).relative_to(ROOT))
-        return r, launch(r, log_dir)
+            return False
+        tries[r.name] = tries.get(r.name, 0) + 1
+        pending[task.remote(r.argv, str(ROOT), str(log))] = (r, log)
+        return True
 
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        for k, (r, s) in enumerate(pool.map(one, todo), 1):
-            status[r.name] = s
-            print(f"[{k}/{len(todo)} {(time.time() - t0) / 60:.1f} min] {r.name}: {s}", flush=True)
+    bar = tqdm(total=len(todo), desc=f"{profile} runs", unit="run", smoothing=0)
+    try:
+        for r in todo:
+            if not submit(r):
+                status[r.name] = "FAILED: no data set " + str(Path(r.dataset).relative_to(ROOT))
+                bar.update(1)
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            r, log = pending.pop(ref)
+            try:
+                rc = ray.get(ref)
+            except ray.exceptions.RayError as e:  # the worker died twice
+                rc = type(e).__name__
+            state = run_state(r.out)
+            if state == "unfinished" and tries[r.name] < 2:
+                bar.write(f"{r.name}: ended unfinished (exit {rc}); retrying once, from its last save")
+                submit(r)
+                continue
+            status[r.name] = "done" if state == "finished" else (
+                f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{log_tail(log)}")
+            bar.update(1)
+            bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
+    finally:
+        bar.close()
+        ray.shutdown()
     return status
 
 
@@ -280,8 +349,13 @@ def aggregate(profile: str) -> dict:
     for r in plan(profile):
         target = res / "runs" / f"{r.name}.json"
         if r.finished():
+            try:
+                reduced = summarize(r.out)
+            except (OSError, ValueError, KeyError) as e:  # a damaged run file: the run counts as unfinished
+                print(f"not aggregated, a file of {r.name} does not parse: {e}")
+                continue
             target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(json.dumps(summarize(r.out), separators=(",", ":")) + "\n")
+            target.write_text(json.dumps(reduced, separators=(",", ":")) + "\n")
         done += target.exists()
     p = PROFILES[profile]
     fig5_run = make_run(profile, "main", p.fig5_task, "smile", p.seeds[0], dataset_path(profile, p.fig5_task))
@@ -330,26 +404,31 @@ def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--profile", choices=list(PROFILES), default="quick")
-    ap.add_argument("--jobs", type=int, default=1, help="runs at a time (one per core)")
+    ap.add_argument("--jobs", type=int, default=1, help="CPUs of the local Ray instance: runs at a time, one per core")
+    ap.add_argument("--address", default=None, help="join this Ray cluster (e.g. auto, or ray://host:10001) instead; "
+                    "the workers need the repository at the same path (a shared file system)")
+    ap.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs each run asks Ray for (the CLIs' --device "
+                    "auto then uses it)")
     ap.add_argument("--only", default=None, help="only runs whose name contains this, e.g. main/Hopper-v4")
     ap.add_argument("--list", action="store_true", help="print the plan with each run's state and exit")
     ap.add_argument("--aggregate", action="store_true", help="only (re)write results/<profile>/ from finished runs")
     a = ap.parse_args(argv)
-    if a.jobs < 1:
-        ap.error("--jobs must be positive")
+    if a.jobs < 1 or a.gpus_per_run < 0:
+        ap.error("--jobs must be positive and --gpus-per-run not negative")
     if a.list:
         for r in plan(a.profile):
-            state = "finished" if r.finished() else ("running" if (r.out.parent / f".{r.out.name}.lock").exists()
-                                                     else "missing")
-            print(f"{state:9s} {r.name:55s} {' '.join(r.argv[1:])}")
-        return
+            state = "aggregated" if run_state(r.out) != "finished" and aggregated(a.profile, r) else run_state(r.out)
+            print(f"{state:10s} {r.name:55s} {' '.join(r.argv[1:])}")
+        return 0
+    failed = {}
     if not a.aggregate:
-        status = run_profile(a.profile, a.jobs, a.only)
+        status = run_profile(a.profile, a.jobs, a.only, a.address, a.gpus_per_run)
         failed = {k: v for k, v in status.items() if v.startswith("FAILED")}
         for k, v in failed.items():
             print("failed:", k, v)
     aggregate(a.profile)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -2,8 +2,8 @@
 real CLIs on tiny budgets) and writes every figure and table; the plans and the resume logic behave."""
 
 import json
-import os
 import shutil
+import sys
 import time
 
 import nbformat
@@ -69,21 +69,62 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
 
 
-def test_finished_runs_are_never_redone_and_stale_locks_are_cleared(tmp_path, monkeypatch):
-    run = ex.plan("smoke")[0]
-    monkeypatch.setattr(run, "out", tmp_path / "run" / "seed0")
-    run.out.mkdir(parents=True)
-    (run.out / "summary.json").write_text(json.dumps({"status": "interrupted"}))
-    assert not run.finished()
-    for status in ("finished", "finished: COIL's pool is empty", "stopped: empty data set (naive SPL)"):
-        (run.out / "summary.json").write_text(json.dumps({"status": status}))
-        assert run.finished()
-    run.argv = ["false"]  # would fail if it were launched
-    assert ex.launch(run, tmp_path / "logs") == "done"
-    lock = tmp_path / "x.lock"
-    lock.write_text("999999999")  # a launcher that no longer exists
-    assert ex._lock(lock) and lock.read_text() == str(os.getpid())
-    assert not ex._lock(lock)  # held by a live process (this one)
+def test_run_state_reads_the_summary_and_counts_damaged_files_as_unfinished(tmp_path):
+    out = tmp_path / "run"
+    assert ex.run_state(out) == "unfinished"  # no folder yet
+    out.mkdir()
+    for text, state in [('{"status": "interrupted"}', "unfinished"), ('{"status": "finished"}', "finished"),
+                        ('{"status": "finished: COIL\'s pool is empty"}', "finished"),
+                        ('{"status": "stopped: naive SPL dropped every sample"}', "finished"),
+                        ('{"status": "diverged"}', "diverged"), ('{"status": "fini', "unfinished"), ("", "unfinished"),
+                        ("[1, 2]", "unfinished"), ("\x00\x01", "unfinished")]:
+        (out / "summary.json").write_text(text)
+        assert ex.run_state(out) == state, text
+
+
+FAKE_RUN = """import json, os, signal, sys, pathlib
+out = pathlib.Path(sys.argv[1]); out.mkdir(parents=True, exist_ok=True); mode = sys.argv[2]
+tries = out / "tries"; tries.write_text(tries.read_text() + "x" if tries.exists() else "x")
+if mode == "die_once" and len(tries.read_text()) == 1:
+    (out / "summary.json").write_text('{"status": "runn')  # a truncated file, as a kill mid-write would leave
+    os.kill(os.getpid(), signal.SIGKILL)
+if mode == "fail":
+    print("error: something the user must fix"); sys.exit(1)
+if mode == "diverge":
+    (out / "summary.json").write_text('{"status": "diverged"}'); sys.exit(1)
+(out / "summary.json").write_text('{"status": "finished"}')
+"""
+
+
+def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, monkeypatch, capsys):
+    """Through Ray on this machine: a finished run is not launched, a run killed by SIGKILL (leaving a truncated
+    summary) is retried once and finishes, a failing run is retried once then reported with its log tail, a
+    diverged run is reported without a retry; main exits 1 when a run failed."""
+    script = tmp_path / "fake_run.py"
+    script.write_text(FAKE_RUN)
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+    monkeypatch.setattr(ex, "make_datasets", lambda profile, runs: None)
+    (tmp_path / "data.npz").write_text("")
+    runs = []
+    for mode in ("done_before", "die_once", "fail", "diverge", "ok"):
+        out = tmp_path / "runs" / mode
+        runs.append(ex.Run("main", "Fake-v0", mode, 0, str(tmp_path / "data.npz"),
+                           [sys.executable, str(script), str(out), mode], out))
+    runs[0].out.mkdir(parents=True)
+    (runs[0].out / "summary.json").write_text('{"status": "finished"}')
+    status = ex.run_profile("smoke", jobs=2, runs=runs)
+    assert set(status) == {r.name for r in runs[1:]}  # the finished one was not launched
+    assert status[runs[1].name] == "done" and (runs[1].out / "tries").read_text() == "xx"
+    assert status[runs[4].name] == "done" and (runs[4].out / "tries").read_text() == "x"
+    assert status[runs[2].name].startswith("FAILED (unfinished, exit 1)") and (runs[2].out / "tries").read_text() == "xx"
+    assert "error: something the user must fix" in status[runs[2].name]  # the log tail
+    assert status[runs[3].name].startswith("FAILED (diverged") and (runs[3].out / "tries").read_text() == "x"
+    monkeypatch.setattr(ex, "plan", lambda profile: runs)
+    monkeypatch.setattr(ex, "aggregate", lambda profile: None)
+    assert ex.main(["--profile", "smoke", "--list"]) == 0
+    listed = capsys.readouterr().out
+    assert "finished   main/Fake-v0/die_once_seed0" in listed and "diverged   main/Fake-v0/diverge_seed0" in listed
+    assert ex.main(["--profile", "smoke", "--jobs", "1"]) == 1  # the failing run fails again
 
 
 def test_bad_profile_is_refused():
