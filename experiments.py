@@ -14,25 +14,32 @@ are reduced to small JSON files under results/<profile>/runs/ (summarize_runs.su
 seed, commit, learning curve, filter log); the notebook draws every figure from those, so a fresh
 clone renders the committed quick profile without the raw runs.
 
-Profiles (the issue's names):
-  smoke  one task, one seed, tiny budgets and tiny data sets (CI runs it; a few minutes)
-  quick  our reduced budgets for 2 CPU cores (see QUICK below and the README for what and why)
-  paper  six tasks, five seeds, 2e7 samples / 1e6 env steps, every method on every setup
+Profiles:
+  smoke     one task, one seed, tiny budgets and tiny data sets (CI runs it; a few minutes)
+  quick     a tenth of the budget, one or two seeds, for 2 CPU cores (see QUICK below and the README)
+  main3     the main claims at the full budget, 3 seeds, six tasks; the rest at reduced budgets (MAIN3 below)
+  ablation  issue 12: SMILE with one of BC's choices at a time, vs BC, 3 seeds at 2e6 samples
+  paper     six tasks, five seeds, 2e7 samples / 1e6 env steps, every method on every setup (a Ray cluster:
+            python experiments.py --profile paper --address auto)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
+                  "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (README)
                   "naive_reverse": ["--naive-reverse"]}
 # Issue 12's ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
 SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],
@@ -69,12 +76,13 @@ class Profile:
     ablation_tasks: list = field(default_factory=list)  # issue 12: (env, setup) ...
     ablation_methods: list = field(default_factory=list)  # ... x these methods (SMILE_ABLATIONS, smile, bc) x seeds
     ablation_long: list = field(default_factory=list)  # (env, setup, method): seed 0 at the default budget (2e7)
+    reduced: dict = field(default_factory=dict)  # method or group prefix -> budget flags of its offline runs
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
 PROFILES = {
     "smoke": Profile(
-        tasks=["HalfCheetah-v4"], seeds=[0], offline=["smile", "smile_no_filter", "naive_spl", "bc", "ileed", "coil"],
+        tasks=["HalfCheetah-v4"], seeds=[0], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=["HalfCheetah-v4"], online_seeds=[0],
         reverse_tasks=["HalfCheetah-v4"], ckpt_tasks=["HalfCheetah-v4"], ckpt_methods=["smile", "bc"],
         fraction_tasks=["HalfCheetah-v4"], fraction_methods=["smile", "rilco"], long_runs=[("HalfCheetah-v4", "smile")],
@@ -91,7 +99,7 @@ PROFILES = {
     # experts), seed 0 elsewhere; the online baselines only on HalfCheetah at their full 1e6 steps (20 min each);
     # Fig. 3 / Tab. 1 from full-budget seed-0 SMILE runs.
     "quick": Profile(
-        tasks=TASKS, seeds=[0, 1], offline=["smile", "smile_no_filter", "naive_spl", "bc", "ileed", "coil"],
+        tasks=TASKS, seeds=[0, 1], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=[], online_seeds=[],  # GAIL, RIL-Co: the long runs below
         reverse_tasks=["HalfCheetah-v4", "Hopper-v4"], ckpt_tasks=["Hopper-v4"],
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
@@ -111,8 +119,20 @@ PROFILES = {
         ablation_tasks=[("HalfCheetah-v4", "noise"), ("Walker2d-v4", "noise"), ("Hopper-v4", "checkpoints")],
         ablation_methods=["smile", *SMILE_ABLATIONS, "bc"],
         ablation_long=[("HalfCheetah-v4", "noise", "smile"), ("HalfCheetah-v4", "noise", "smile_normalize_obs")]),
+    # MAIN3 (issue 13): the paper's main claims at the full budget on this machine, 3 seeds; the rest reduced where
+    # the full budget does not fit (README, "Profiles and core-hours": about 44 core-hours by measured run times)
+    "main3": Profile(
+        tasks=TASKS, seeds=[0, 1, 2], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed",
+                                              "coil"],
+        online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2],
+        reverse_tasks=["HalfCheetah-v4", "Hopper-v4"], ckpt_tasks=["Hopper-v4", "HalfCheetah-v4"],
+        ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
+        fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], long_runs=[],
+        fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=["--env-steps", "300000"],
+        fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None,
+        reduced={m: ["--num-samples", "2e6"] for m in ("naive_spl", "reverse", "checkpoints", "fraction")}),
     "paper": Profile(
-        tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "bc", "ileed", "coil"],
+        tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],
         reverse_tasks=TASKS, ckpt_tasks=TASKS, ckpt_methods=["smile", "smile_no_filter", "bc", "gail", "rilco",
                                                              "ileed", "coil"],
@@ -163,6 +183,9 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
     else:
         budget_smile, budget_base = p.smile_budget, p.baseline_budget
         budget_online = p.online_budget if online_budget is None else online_budget
+        for key, flags in p.reduced.items():  # a reduced budget for this method or group (main3)
+            if method == key or group.startswith(key):
+                budget_smile = budget_base = flags
     if method in SMILE_VARIANTS or method in SMILE_ABLATIONS:
         argv = [sys.executable, "smile.py", *common, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
     else:
@@ -187,7 +210,7 @@ def plan(profile: str) -> list[Run]:
             runs += [make_run(profile, "checkpoints", env, m, seed, dataset_path(profile, env, "checkpoints"))
                      for m in p.ckpt_methods]
         for f in FRACTIONS:
-            if profile != "paper" and seed != p.seeds[0]:  # Fig. 7: one seed in smoke and quick
+            if profile in ("smoke", "quick") and seed != p.seeds[0]:  # Fig. 7: one seed in smoke and quick
                 continue
             for env in p.fraction_tasks:
                 runs += [make_run(profile, f"fraction{f:g}", env, m, seed, dataset_path(profile, env, "noise", f),
@@ -259,9 +282,9 @@ def make_datasets(profile: str, runs: list) -> None:
 def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: str | None = None,
                 gpus_per_run: float = 0.0, runs: list | None = None) -> dict:
     """Make the missing data sets, then run every unfinished run of the plan as a Ray task: `ray.init` on this
-    machine with `jobs` CPUs, or join the cluster at `address`. A run whose process ends with the run still
-    unfinished (killed, out of memory, the machine went away) is retried once; the retry resumes from its last
-    save. Returns {run name: "done" | "FAILED ...with its log tail"}."""
+    machine with `jobs` CPUs, or join the cluster at `address`. A run whose process dies with the run still
+    unfinished (a signal: killed, out of memory; or its Ray worker was lost twice) is retried once, and the retry
+    resumes from its last save; a run that exits with an error (1, or 2 for a refused folder or flag) is not. Returns {run name: "done" | "FAILED ...with its log tail"}."""
     import ray
     from tqdm import tqdm
 
@@ -273,7 +296,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         return {}
     if address:
         ray.init(address=address, log_to_driver=False)
-    else:
+    else:  # Ray nices its workers to 15, which starves a run next to any other job on the machine
+        os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(num_cpus=jobs, num_gpus=None if gpus_per_run else 0, include_dashboard=False, log_to_driver=False,
                  object_store_memory=100 * 2**20)
 
@@ -314,8 +338,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                 rc = ray.get(ref)
             except ray.exceptions.RayError as e:  # the worker died twice
                 rc = type(e).__name__
-            state = run_state(r.out)
-            if state == "unfinished" and tries[r.name] < 2:
+            state, died = run_state(r.out), not isinstance(rc, int) or rc < 0 or rc in (137, 143)  # a signal, or Ray
+            if state == "unfinished" and died and tries[r.name] < 2:
                 bar.write(f"{r.name}: ended unfinished (exit {rc}); retrying once, from its last save")
                 submit(r)
                 continue
@@ -337,7 +361,8 @@ def results_dir(profile: str) -> Path:
 
 
 def figures_dir(profile: str) -> Path:
-    return {"quick": ROOT / "figures", "paper": ROOT / "figures" / "paper"}.get(profile, ROOT / "runs" / "smoke" / "figures")
+    return {"quick": ROOT / "figures", "main3": ROOT / "figures" / "main3", "paper": ROOT / "figures" / "paper",
+            "ablation": ROOT / "figures" / "ablation"}.get(profile, ROOT / "runs" / "smoke" / "figures")
 
 
 def aggregate(profile: str) -> dict:
@@ -370,6 +395,46 @@ def aggregate(profile: str) -> dict:
                             "--decisions", decisions], cwd=ROOT, check=True, capture_output=True)
     print(f"{profile}: {done} of {len(plan(profile))} runs aggregated under {res.relative_to(ROOT)}")
     return {"aggregated": done, "planned": len(plan(profile))}
+
+
+def budget_of(run: Run) -> float:
+    """Samples (offline) or environment steps (GAIL, RIL-Co) the run's command asks for (the CLIs' defaults else)."""
+    a = run.argv
+    if "--env-steps" in a:
+        return float(a[a.index("--env-steps") + 1])
+    if "--num-samples" in a:
+        return float(a[a.index("--num-samples") + 1])
+    if "--iterations" in a:
+        return float(a[a.index("--iterations") + 1]) * 128
+    return 1e6 if run.method in ONLINE else 2e7
+
+
+def estimate(profile: str, measured: str = "quick") -> dict:
+    """Core-hours of the profile's unfinished runs, from the wall time per sample of the runs measured in
+    results/<measured>/runs/ (this machine, one core per run): same method and task, else the method's mean over
+    tasks, else SMILE's (a SMILE variant) or BC's (a baseline). An upper bound where a run stops early (COIL,
+    naive SPL's median rule)."""
+    rate, by_method = {}, {}
+    for f in (results_dir(measured) / "runs").glob("*/*/*.json"):
+        try:
+            s = json.loads(f.read_text())["summary"]
+        except (OSError, ValueError, KeyError):
+            continue
+        if s.get("samples") and s.get("wall_s"):
+            method = f.stem.rsplit("_seed", 1)[0]
+            rate.setdefault((method, f.parent.name), []).append(s["wall_s"] / s["samples"])
+            by_method.setdefault(method, []).append(s["wall_s"] / s["samples"])
+    hours, per_method = 0.0, {}
+    for r in plan(profile):
+        if r.finished() or aggregated(profile, r):
+            continue
+        base = r.method if r.method in by_method else (
+            "naive_spl" if r.method.startswith("naive_spl") else "smile" if r.method.startswith("smile") else "bc")
+        x = rate.get((base, r.env)) or by_method.get(base) or [float("nan")]
+        h = float(np.mean(x)) * budget_of(r) / 3600
+        hours += h
+        per_method[r.method] = per_method.get(r.method, 0.0) + h
+    return {"core_hours": hours, "per_method": per_method, "measured_on": f"results/{measured}/runs"}
 
 
 def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
@@ -412,9 +477,16 @@ def main(argv=None):
     ap.add_argument("--only", default=None, help="only runs whose name contains this, e.g. main/Hopper-v4")
     ap.add_argument("--list", action="store_true", help="print the plan with each run's state and exit")
     ap.add_argument("--aggregate", action="store_true", help="only (re)write results/<profile>/ from finished runs")
+    ap.add_argument("--estimate", action="store_true", help="print the core-hours of the unfinished runs and exit")
     a = ap.parse_args(argv)
     if a.jobs < 1 or a.gpus_per_run < 0:
         ap.error("--jobs must be positive and --gpus-per-run not negative")
+    if a.estimate:
+        e = estimate(a.profile)
+        for m, h in sorted(e["per_method"].items(), key=lambda kv: -kv[1]):
+            print(f"{m:24s} {h:6.1f} core-hours")
+        print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs (rates measured in {e['measured_on']})")
+        return 0
     if a.list:
         for r in plan(a.profile):
             state = "aggregated" if run_state(r.out) != "finished" and aggregated(a.profile, r) else run_state(r.out)

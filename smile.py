@@ -65,6 +65,8 @@ class Args:
     naive_reverse: bool = arg(False, "act by T-step denoising with eps_theta instead of pi_phi (App., Fig. 4)")
     naive_spl: bool = arg(False, "naive self-paced learning: drop samples with loss below --spl-threshold (Tab. 2)")
     spl_threshold: float = arg(0.01, "naive SPL: per-dimension MSE ||pi(s)-a||^2/|A| under which a sample is dropped (ours)", ">=0")
+    spl_rule: str = arg("fixed", "naive SPL's threshold: 'fixed' (--spl-threshold) or 'median': the median per-sample "
+                        "loss over D at the first pass, then fixed (ours; the paper gives no value)", choices=("fixed", "median"))
     # policy-wise diffusion (Sec. 3.1, Appendix "Hyperparameters")
     T: int = arg(10, "T, number of diffusion steps (App.: 10)", ">=1")
     beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)", ">0")
@@ -290,10 +292,14 @@ def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas
     return t_tau, (kept_traj if stop else keep), stop
 
 
+def spl_loss(policy, obs, act):
+    """Naive SPL's per-sample loss ||pi(s)-a||^2/|A| (N,); the EMA policy needs no gradient."""
+    return (policy(obs) - act).pow(2).mean(-1)
+
+
 def naive_spl_filter(policy, obs, act, kept_rows, threshold):
     """Naive SPL (App.): drop the samples the policy already fits, ||pi(s)-a||^2/|A| < threshold."""
-    loss = (policy(obs) - act).pow(2).mean(-1)  # (N,), the EMA policy needs no gradient
-    return kept_rows & (loss >= threshold)
+    return kept_rows & (spl_loss(policy, obs, act) >= threshold)
 
 
 def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
@@ -326,6 +332,7 @@ class TrainState:
         self.gen = torch.Generator(device=device).manual_seed(args.seed)  # data sampling, t, eps
         self.gen_eval = torch.Generator(device=device)  # naive reverse's a_T, reseeded at each evaluation
         self.iteration, self.filtering, self.train_denoiser = 0, args.filter, True
+        self.spl_threshold = args.spl_threshold if args.spl_rule == "fixed" else None  # 'median': set at the first pass
         self.kept_traj = torch.ones(n_traj, dtype=torch.bool, device=device)  # D: trajectories
         self.kept_rows = torch.ones(n_rows, dtype=torch.bool, device=device)  # D: samples (naive SPL)
         self.progress, self.filter_log, self.evals = [], [], {}  # rows of progress.csv / filter.csv; returns
@@ -426,7 +433,9 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, ch
         if state.filtering and it % args.filter_every == 0 and it < args.iterations:  # Alg. 1: filter every 2500
             before = torch.nonzero(state.kept_traj).flatten().tolist()
             if args.naive_spl:
-                state.kept_rows = naive_spl_filter(act_fn, obs_all, act_all, state.kept_rows, args.spl_threshold)
+                if state.spl_threshold is None:  # --spl-rule median: the median loss over D at the first pass
+                    state.spl_threshold = float(spl_loss(act_fn, obs_all[rows], act_all[rows]).median())
+                state.kept_rows = naive_spl_filter(act_fn, obs_all, act_all, state.kept_rows, state.spl_threshold)
                 alive = torch.bincount(traj_id[state.kept_rows], minlength=len(state.kept_traj)) > 0
                 state.filter_log += [[it, k, "", int(bool(alive[k])), 1] for k in before]
                 state.kept_traj.copy_(alive)
@@ -457,7 +466,7 @@ def summary_of(args: Args, saved: dict | None, status: str) -> dict:
     kept = None if saved["kept_traj"] is None else torch.nonzero(saved["kept_traj"]).flatten().tolist()
     return plumbing.summary(args, args.variant, status, saved["evals"], saved["iteration"], saved["iteration"] * args.batch_size,
                             saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
-                            kept_trajectories=kept)
+                            kept_trajectories=kept, **({"spl_threshold": saved.get("spl_threshold")} if args.naive_spl else {}))
 
 
 def run(args: Args, folder, signals, env, data, device) -> tuple:

@@ -54,7 +54,7 @@ def test_notebook_smoke_profile(monkeypatch):
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
-    for profile in ex.PROFILES:
+    for profile in [p for p in ex.PROFILES if p != "ablation"]:
         plan = ex.plan(profile)
         assert len({r.out for r in plan}) == len(plan), profile  # no two runs share a folder
         groups = {r.group for r in plan}
@@ -67,6 +67,31 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert len(smile_runs) == 30 and all("--num-samples" not in r.argv for r in smile_runs)  # the paper's 2e7
     quick = [r for r in ex.plan("quick") if r.group == "main" and r.method == "smile"]
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
+
+
+def test_main3_and_ablation_plans():
+    """main3: SMILE, w/o filtering, BC, ILEED at the full budget, 3 seeds, six tasks; the reduced groups at 2e6;
+    ablation: every arm x 3 seeds x 3 setups, each arm's flag on its command line."""
+    main3 = ex.plan("main3")
+    for m in ("smile", "smile_no_filter", "bc", "ileed"):
+        rs = [r for r in main3 if r.group == "main" and r.method == m]
+        assert {(r.env, r.seed) for r in rs} == {(e, s) for e in ex.TASKS for s in (0, 1, 2)}
+        assert all(ex.budget_of(r) == 2e7 for r in rs), m
+    assert all(ex.budget_of(r) == 2e6 for r in main3 if r.group.startswith(("checkpoints", "reverse", "fraction"))
+               and r.method not in ex.ONLINE)
+    assert {r.env for r in main3 if r.group == "checkpoints"} == {"Hopper-v4", "HalfCheetah-v4"}
+    assert {(r.env, r.seed) for r in main3 if r.group == "fraction0.05"} == {
+        (e, s) for e in ("HalfCheetah-v4", "Walker2d-v4") for s in (0, 1, 2)}
+    ab = ex.plan("ablation")
+    arms = ["smile", *ex.SMILE_ABLATIONS, "bc"]
+    assert len([r for r in ab if not r.group.endswith("long")]) == len(arms) * 3 * 3
+    for r in ab:
+        assert ex.budget_of(r) == (2e7 if r.group == "ablation_long" else 2e6)
+        for flag in ex.SMILE_ABLATIONS.get(r.method, []):
+            assert flag in r.argv
+    assert any("checkpoints.npz" in r.dataset for r in ab)
+    est = ex.estimate("main3")
+    assert est["core_hours"] > 0 and set(est["per_method"]) >= {"smile", "bc", "gail"}
 
 
 def test_run_state_reads_the_summary_and_counts_damaged_files_as_unfinished(tmp_path):
@@ -98,8 +123,8 @@ if mode == "diverge":
 
 def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, monkeypatch, capsys):
     """Through Ray on this machine: a finished run is not launched, a run killed by SIGKILL (leaving a truncated
-    summary) is retried once and finishes, a failing run is retried once then reported with its log tail, a
-    diverged run is reported without a retry; main exits 1 when a run failed."""
+    summary) is retried once and finishes, a run that exits with an error is reported with its log tail and not
+    retried, nor is a diverged run; main exits 1 when a run failed."""
     script = tmp_path / "fake_run.py"
     script.write_text(FAKE_RUN)
     monkeypatch.setattr(ex, "ROOT", tmp_path)
@@ -116,7 +141,7 @@ def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, mon
     assert set(status) == {r.name for r in runs[1:]}  # the finished one was not launched
     assert status[runs[1].name] == "done" and (runs[1].out / "tries").read_text() == "xx"
     assert status[runs[4].name] == "done" and (runs[4].out / "tries").read_text() == "x"
-    assert status[runs[2].name].startswith("FAILED (unfinished, exit 1)") and (runs[2].out / "tries").read_text() == "xx"
+    assert status[runs[2].name].startswith("FAILED (unfinished, exit 1)") and (runs[2].out / "tries").read_text() == "x"
     assert "error: something the user must fix" in status[runs[2].name]  # the log tail
     assert status[runs[3].name].startswith("FAILED (diverged") and (runs[3].out / "tries").read_text() == "x"
     monkeypatch.setattr(ex, "plan", lambda profile: runs)

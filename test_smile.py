@@ -745,6 +745,39 @@ def test_train_naive_spl_drops_samples_and_stops_on_an_empty_data_set():
     assert not state.kept_traj.any() and evaluated == [0, 20]
 
 
+def test_naive_spl_median_rule_halves_d_at_the_first_pass_then_keeps_its_threshold(monkeypatch):
+    """--spl-rule median: the threshold is the median per-sample loss over D at the first pass (so about half of
+    the samples go), computed with the EMA policy of that moment, and fixed from then on (saved in the state)."""
+    seen = []
+    real = smile.naive_spl_filter
+    monkeypatch.setattr(smile, "naive_spl_filter", lambda *a: seen.append(a[-1]) or real(*a))
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(batch_size=16, hidden=16, eval_every=10**6, iterations=70, filter_every=20, naive_spl=True,
+                      spl_rule="median")
+    torch.manual_seed(0)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    assert state.spl_threshold is None
+    snapshot = {}
+    real_update = smile.update_policy
+
+    def update(st, o, a, ar):
+        loss = real_update(st, o, a, ar)
+        if st.iteration == 19:  # the EMA policy the first pass (after iteration 20's EMA step) uses
+            snapshot["policy"] = copy.deepcopy(st.ema_policy)
+        return loss
+    monkeypatch.setattr(smile, "update_policy", update)
+    smile.train(args, state, obs, act, traj_id, lambda st: st.evals.__setitem__(st.iteration, np.zeros(1)),
+                lambda st: None, tqdm(disable=True))
+    assert len(seen) == 3 and seen[0] == seen[1] == seen[2] == state.spl_threshold  # fixed after the first pass
+    first = [r for r in state.filter_log if r[0] == 20]
+    assert len(first) == 4
+    with torch.no_grad():
+        loss = (snapshot["policy"](obs) - act).pow(2).mean(-1)
+    assert state.spl_threshold == pytest.approx(float(loss.median()), rel=1e-5)
+    fixed = smile.TrainState(smile.Args(naive_spl=True, spl_threshold=0.3), OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
+    assert fixed.spl_threshold == 0.3
+
+
 @pytest.mark.parametrize("which", ["policy", "denoiser"])
 def test_train_stops_as_diverged_on_either_non_finite_loss(monkeypatch, capsys, which):
     real = getattr(smile, f"update_{which}")
