@@ -47,64 +47,53 @@ class Args:
     algo: str = arg("bc", f"one of {', '.join(ALGOS)}")
     env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id")
     dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz)")
-    seed: int = arg(0, "random seed")
+    seed: int = arg(0, "random seed", ">=0")
     out: str | None = arg(None, "run folder (default runs/<env>/<algo>/seed<k>)")
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto', 'cpu' or 'cuda'")
-    threads: int = arg(1, "torch CPU threads")
-    eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)")
-    eval_episodes: int = arg(10, "deterministic evaluation episodes")
-    max_episode_steps: int = arg(1000, "evaluation episode limit")
+    threads: int = arg(1, "torch CPU threads", ">=1")
+    eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)", ">=1")
+    eval_episodes: int = arg(10, "deterministic evaluation episodes", ">=1")
+    max_episode_steps: int = arg(1000, "evaluation episode limit", ">=1")
     # offline (bc, ileed, coil)
-    num_samples: float = arg(2e7, "offline budget in samples = updates x batch size (SMILE's 2e7)")
-    batch_size: int = arg(256, "offline minibatch (notes: 256)")
-    lr: float = arg(1e-3, "Adam lr of the offline policies (BC, ILEED; COIL uses --coil-lr)")
-    hidden: int = arg(128, "width of the 2-layer tanh policy MLP of BC and ILEED (SMILE's policy)")
+    num_samples: float = arg(2e7, "offline budget in samples = updates x batch size (SMILE's 2e7)", ">0")
+    batch_size: int = arg(256, "offline minibatch (notes: 256)", ">=1")
+    lr: float = arg(1e-3, "Adam lr of the offline policies (BC, ILEED; COIL uses --coil-lr)", ">0")
+    hidden: int = arg(128, "width of the 2-layer tanh policy MLP of BC and ILEED (SMILE's policy)", ">=1")
     clip_actions: bool = arg(False, "offline: clip the demonstrations' actions to the action box (default: train on "
                                     "the unclipped actions, the data SMILE trains on)")
     ema: bool = arg(True, "offline: evaluate the EMA of the policy's weights with SMILE's schedule (the one rule "
                           "for SMILE, BC, ILEED and COIL); --no-ema evaluates the raw weights")
-    ema_decay: float = arg(0.995, "EMA decay (SMILE's)")
-    ema_every: int = arg(10, "updates between EMA steps (SMILE's)")
-    ema_start: int = arg(1000, "before this update the EMA copy follows the raw weights (SMILE's)")
+    ema_decay: float = arg(0.995, "EMA decay (SMILE's)", "[0,1)")
+    ema_every: int = arg(10, "updates between EMA steps (SMILE's)", ">=1")
+    ema_start: int = arg(1000, "before this update the EMA copy follows the raw weights (SMILE's)", ">=0")
     # ILEED (notes Sec. 4, adaptation (b): precision scaling)
     ileed_embed_dim: int = arg(8, "ILEED: dimension of f(s) and of each demonstrator embedding omega_i (official: 2, "
-                                  "sized for MiniGrid; with 2 one of two seeds stalled at expertise 1 for all here)")
+                                  "sized for MiniGrid; with 2 one of two seeds stalled at expertise 1 for all here)", ">=1")
     ileed_balance: bool = arg(True, "ILEED: weight the loss so every demonstrator counts equally (the official data "
                                     "has equal counts; ours not where noisy episodes end early)")
-    ileed_omega_lr: float = arg(1e-2, "ILEED: Adam lr of the embeddings omega_i (official code: 1e-2)")
+    ileed_omega_lr: float = arg(1e-2, "ILEED: Adam lr of the embeddings omega_i (official code: 1e-2)", ">0")
     # COIL (notes Sec. 5, the medium-expert rows)
-    coil_traj_per_stage: int = arg(2, "COIL: trajectories selected per stage")
-    coil_updates_per_stage: int = arg(200, "COIL: BC updates per stage")
-    coil_tau: float = arg(0.9, "COIL: running-mean factor of the return filter")
-    coil_pretrain: int = arg(20_000, "COIL: BC updates on the whole data set first")
-    coil_lr: float = arg(1e-4, "COIL: Adam lr (betas 0.25, 0.999)")
-    coil_hidden: int = arg(256, "COIL: width of its 2-layer ReLU policy MLP (official: 256)")
+    coil_traj_per_stage: int = arg(2, "COIL: trajectories selected per stage", ">=1")
+    coil_updates_per_stage: int = arg(200, "COIL: BC updates per stage", ">=1")
+    coil_tau: float = arg(0.9, "COIL: running-mean factor of the return filter", "[0,1)")
+    coil_pretrain: int = arg(20_000, "COIL: BC updates on the whole data set first", ">=0")
+    coil_lr: float = arg(1e-4, "COIL: Adam lr (betas 0.25, 0.999)", ">0")
+    coil_hidden: int = arg(256, "COIL: width of its 2-layer ReLU policy MLP (official: 256)", ">=1")
     # online (gail, rilco): sb3-contrib TRPO with rl-zoo's MuJoCo settings
-    env_steps: int = arg(1_000_000, "online budget in environment steps (rl-zoo TRPO MuJoCo: 1e6)")
-    n_envs: int = arg(2, "TRPO parallel envs (rl-zoo: 2)")
-    n_steps: int = arg(1024, "TRPO steps per env per rollout (rl-zoo: 1024)")
-    disc_lr: float = arg(1e-3, "discriminator Adam lr (ikostrikov, RIL-Co)")
-    disc_hidden: int = arg(100, "discriminator 2-layer tanh width (Ho, ikostrikov, RIL-Co)")
-    disc_batch: int = arg(128, "discriminator minibatch (RIL-Co: 128)")
-    grad_pen: float = arg(10.0, "gradient penalty weight (ikostrikov, RIL-Co)")
-    rilco_prior: float = arg(0.5, "RIL-Co: lambda, weight of the pseudo-negatives")
+    env_steps: int = arg(1_000_000, "online budget in environment steps (rl-zoo TRPO MuJoCo: 1e6)", ">=1")
+    n_envs: int = arg(2, "TRPO parallel envs (rl-zoo: 2)", ">=1")
+    n_steps: int = arg(1024, "TRPO steps per env per rollout (rl-zoo: 1024)", ">=1")
+    disc_lr: float = arg(1e-3, "discriminator Adam lr (ikostrikov, RIL-Co)", ">0")
+    disc_hidden: int = arg(100, "discriminator 2-layer tanh width (Ho, ikostrikov, RIL-Co)", ">=1")
+    disc_batch: int = arg(128, "discriminator minibatch (RIL-Co: 128)", ">=1")
+    grad_pen: float = arg(10.0, "gradient penalty weight (ikostrikov, RIL-Co)", ">=0")
+    rilco_prior: float = arg(0.5, "RIL-Co: lambda, weight of the pseudo-negatives", "[0,1]")
 
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
-        for name in ("batch_size", "eval_every_samples", "eval_episodes", "env_steps", "n_envs", "n_steps", "hidden",
-                     "max_episode_steps", "threads", "ileed_embed_dim", "coil_traj_per_stage", "coil_updates_per_stage",
-                     "disc_hidden", "disc_batch", "ema_every", "coil_hidden"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be positive")
-        for name in ("num_samples", "lr", "ileed_omega_lr", "coil_lr", "disc_lr"):
-            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
-                raise ValueError(f"--{name.replace('_', '-')} must be > 0")
-        if not (0 <= self.coil_tau < 1 and 0 <= self.rilco_prior <= 1 and self.grad_pen >= 0 and self.coil_pretrain >= 0
-                and 0 <= self.ema_decay < 1 and self.ema_start >= 0):
-            raise ValueError("need 0 <= --coil-tau < 1, 0 <= --rilco-prior <= 1, --grad-pen >= 0, --coil-pretrain >= 0, "
-                             "0 <= --ema-decay < 1, --ema-start >= 0")
+        plumbing.check_ranges(self)
         plumbing.check_env_id(self.env)
         plumbing.check_device(self.device)
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))

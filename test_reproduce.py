@@ -14,10 +14,10 @@ import experiments as ex
 
 FIGURES = ["fig1_one_step_generator.png", "fig2_mujoco_learning_curves.png", "fig2_full_budget_HalfCheetah.png",
            "fig3_filter_stages.png", "fig4_naive_reverse.png", "fig5_conditioned_q.png", "fig6_checkpoints.png",
-           "fig7_expert_fraction.png", "fig_aggregate_intervals.png"]
+           "fig7_expert_fraction.png", "fig_aggregate_intervals.png", "ablation_curves.png"]
 TABLES = ["fig2_final_returns.md", "table1_predicted_steps.md", "table1_predicted_steps.csv", "table2_naive_spl.md",
           "table2_naive_spl.csv", "results_table.md", "claims.md", "fig3_filter_stages.json",
-          "fig5_conditioned_q.json", "bench_decisions_HalfCheetah-v4.json", "aggregate_intervals.json"]
+          "fig5_conditioned_q.json", "bench_decisions_HalfCheetah-v4.json", "aggregate_intervals.json", "ablation_table.md"]
 
 
 def test_notebook_smoke_profile(monkeypatch):
