@@ -510,11 +510,28 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         return torch.as_tensor(model.predict(obs_norm, deterministic=True)[0])
 
     log = RunLog(args, env, act_fn, device, signals)
-    wrapper = venv.venv
+    wrapper, S = venv.venv, {"rollouts": 0, "save_due": False}
+
+    def state():  # what a resume needs, taken at a rollout boundary (the discriminators just updated)
+        return {"trpo": model.get_parameters(), "num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
+                "obs_rms": venv.obs_rms, "ret_rms": venv.ret_rms, "venv_training": venv.training,
+                "discs": [d.state_dict() for d in discs.nets], "disc_opts": [o.state_dict() for o in discs.opts],
+                "gen": gen.get_state(), "S": dict(S)}
+
+    def restore(saved):
+        model.set_parameters(saved["trpo"])
+        model.num_timesteps, model._n_updates = saved["num_timesteps"], saved["n_updates"]
+        venv.obs_rms, venv.ret_rms, venv.training = saved["obs_rms"], saved["ret_rms"], saved["venv_training"]
+        for d, o, sd, so in zip(discs.nets, discs.opts, saved["discs"], saved["disc_opts"]):
+            d.load_state_dict(sd)
+            o.load_state_dict(so)
+        gen.set_state(saved["gen"])
+        S.update(saved["S"])
 
     class Loop(BaseCallback):
         def _on_training_start(self):
-            self.bar = tqdm(total=args.env_steps, desc=f"{args.algo} {args.env}", unit="step", mininterval=2)
+            self.bar = tqdm(total=args.env_steps, initial=self.model.num_timesteps, desc=f"{args.algo} {args.env}",
+                            unit="step", mininterval=2)
 
         def _on_training_end(self):
             self.bar.close()
@@ -525,22 +542,31 @@ def train_online(args: Args, env, data, device, signals) -> dict:
             if n // args.eval_every_samples > (n - args.n_envs) // args.eval_every_samples:
                 log.eval(n // (args.n_envs * args.n_steps), n, len(data["traj_lengths"]), len(demos))
                 log.save()
+                S["save_due"] = True  # the training state follows at the end of this rollout
             return True
 
         def _on_rollout_end(self):
             discs.update(torch.cat(wrapper.pairs)[torch.randperm(sum(len(p) for p in wrapper.pairs), generator=gen)])
             wrapper.pairs.clear()
-            self.rollouts = getattr(self, "rollouts", 0) + 1
-            if args.algo == "rilco" and self.rollouts >= 10:  # RIL-Co's code freezes the observation filter
+            S["rollouts"] += 1
+            if args.algo == "rilco" and S["rollouts"] >= 10:  # RIL-Co's code freezes the observation filter
                 venv.training = False
+            if S["save_due"]:
+                S["save_due"] = False
+                log.save(state=state())
 
     t0, status = time.time(), "finished"
     try:
-        log.eval(0, 0, len(data["traj_lengths"]), len(demos))
-        log.save()
-        model.learn(args.env_steps, callback=Loop())
-    except plumbing.Interrupted as stop:  # online runs are not resumable: a rerun starts over
-        print(f"\ninterrupted ({stop}); progress so far is in {args.out}", file=sys.stderr)
+        saved = log.resume_state()  # an unfinished run resumes at the rollout that followed its last evaluation
+        if saved is not None:
+            restore(saved)
+        else:
+            log.eval(0, 0, len(data["traj_lengths"]), len(demos))
+            log.save(state=state())
+        model.learn(args.env_steps - model.num_timesteps, callback=Loop(), reset_num_timesteps=saved is None)
+    except plumbing.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
+        print(f"\ninterrupted ({stop}); rerun the same command to resume; progress so far is in {args.out}",
+              file=sys.stderr)
         log.finish("interrupted", len(data["traj_lengths"]), time.time() - t0,
                    model.num_timesteps // (args.n_envs * args.n_steps))
         raise SystemExit(stop.exit_code)

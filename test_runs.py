@@ -3,6 +3,7 @@ overwrite (--force), checks of data and flags at load, divergence, atomic files,
 offline methods of baselines.py; collect_demos.py's early check of --out."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -276,6 +277,29 @@ def test_baselines_check_flags_and_folders(tiny_dataset, tmp_path, capsys):
                                              "--out", str(tmp_path / "never")]))
     assert e.value.code == 1 and "non-finite" in capsys.readouterr().err and not (tmp_path / "never").exists()
     assert baselines.main(baselines.parse_args([*argv, "--force"]))["status"] == "finished"
+
+
+@pytest.mark.parametrize("algo", ["gail", "rilco"])
+def test_online_run_resumes_after_sigkill(tiny_dataset, tmp_path, algo):
+    """GAIL / RIL-Co: SIGKILL after a few evaluations, rerun the same command: it resumes from the state saved at
+    the rollout after its last evaluation (TRPO, VecNormalize, discriminators, generator) and ends at the budget
+    with every evaluation once."""
+    argv = ["--algo", algo, "--dataset", str(tiny_dataset), "--out", str(tmp_path / "o"), "--env-steps", "16384",
+            "--n-steps", "256", "--eval-every-samples", "1024", "--eval-episodes", "1", "--max-episode-steps", "5"]
+    proc = start("baselines.py", *argv)
+    wait_for(lambda: n_rows(tmp_path / "o") >= 4, timeout=300)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert not (tmp_path / "o" / "summary.json").exists(), "the run finished before it was killed: make it longer"
+    res = run_cli(*argv, script="baselines.py")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "resuming" in res.stderr
+    redone = [float(x) for x in re.findall(r"samples ([0-9.e+]+) return", res.stdout)]
+    assert redone and min(redone) > 0 and len(redone) < 17  # the rerun evaluated only what followed the resume
+    samples = [int(r["samples"]) for r in read_progress(tmp_path / "o")]
+    assert samples == list(range(0, 16384 + 1, 1024))  # no evaluation lost or repeated
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["samples"] == 16384
 
 
 def test_baselines_sigterm_is_clean(tiny_dataset, tmp_path):
