@@ -402,7 +402,8 @@ def run_config(args, variant: str, device, **extra) -> dict:
     import torch
 
     return {**asdict(args), "dataset": repo_path(args.dataset), "out": repo_path(args.out),
-            "dataset_sha256": file_sha256(args.dataset), "variant": variant, "argv": sys.argv, "git_commit": git_commit(),
+            "dataset_sha256": file_sha256(args.dataset), "variant": variant,
+            "argv": [repo_path(a) if os.path.isabs(a) else a for a in sys.argv], "git_commit": git_commit(),
             "device_used": str(device), "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
                                                      "stable_baselines3": stable_baselines3.__version__}, **extra}
 

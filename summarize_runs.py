@@ -9,11 +9,14 @@ given for that env, the expert's return as a line."""
 
 import csv
 import json
+import os
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+
+from plumbing import repo_path
 
 ROOT = Path(__file__).resolve().parent
 
@@ -24,9 +27,10 @@ def summarize(run: Path) -> dict:
     with open(run / "progress.csv") as f:
         curve = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
     out = {"run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
-           "command": " ".join(["python"] + config["argv"]), "seed": config["seed"],
+           "command": " ".join(["python"] + [repo_path(a) if os.path.isabs(a) else a for a in config["argv"]]),
+           "seed": config["seed"],
            "git_commit": config["git_commit"], "summary": summary, "progress": curve}
-    data = np.load(config["dataset"])
+    data = np.load(ROOT / config["dataset"])  # recorded relative to the repository
     out["expert_return"] = float(data["expert_return"]) if "expert_return" in data else None
     out["traj_returns"] = data["traj_returns"].tolist()  # the data set's labels (Fig. 3, Tab. 1)
     out["traj_noise"] = [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]
