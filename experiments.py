@@ -284,7 +284,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     """Make the missing data sets, then run every unfinished run of the plan as a Ray task: `ray.init` on this
     machine with `jobs` CPUs, or join the cluster at `address`. A run whose process dies with the run still
     unfinished (a signal: killed, out of memory; or its Ray worker was lost twice) is retried once, and the retry
-    resumes from its last save; a run that exits with an error (1, or 2 for a refused folder or flag) is not. Returns {run name: "done" | "FAILED ...with its log tail"}."""
+    resumes from its last save; a run that exits with an error (1, or 2 for a refused folder or flag) is not.
+    Returns {run name: "done" | "FAILED ... with its log tail"}."""
     import ray
     from tqdm import tqdm
 
@@ -306,7 +307,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         import signal
         import subprocess
 
-        def die_with_worker():  # Linux: the CLI gets SIGTERM (saves, exits "interrupted") if this worker dies
+        def die_with_worker():  # Linux: the CLI gets SIGTERM if this worker dies (Ray may SIGKILL it first; either
+            # way no run outlives its launcher, and a rerun resumes it from its last save)
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
         with open(log, "a") as f:
             f.write(f"$ {' '.join(argv)}\n")
