@@ -13,7 +13,7 @@ Every "A beats B" and "reaches the expert" verdict in results/<profile>/claims.m
                        the interval of P(A > B) lies above 0.5, does not hold if below, else inconclusive.
                        Fewer than MIN_SEEDS seeds: inconclusive whatever the numbers.
 
-    python stats.py --profile quick     # the random policies' returns, results/random_returns.json (cached)
+    python stats.py                     # the random policies' returns, results/random_returns.json (cached)
 """
 
 from __future__ import annotations
@@ -105,11 +105,9 @@ def verdict(lo: float, hi: float, threshold: float, n_seeds: int) -> str:
 
 def reaches_expert(runs: list, env: str) -> dict:
     """Claim "SMILE reaches the expert" on one task from its runs' aggregates."""
-    expert = runs[0]["expert_return"]
-    x = normalised([run_score(r) for r in runs], env, expert)[:, None]
-    a = aggregate_intervals({"m": x})["m"]
-    mean, lo, hi = a["mean"]
-    return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean([run_score(r) for r in runs])),
+    expert, scores = runs[0]["expert_return"], [run_score(r) for r in runs]
+    mean, lo, hi = aggregate_intervals({"m": normalised(scores, env, expert)[:, None]})["m"]["mean"]
+    return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean(scores)),
             "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
 
 
