@@ -82,14 +82,16 @@ class Args:
     """SAC implementation for --train-expert: 'sb3' (PyTorch) or 'sbx' (JAX, `pip install sbx-rl`, ~2x faster)"""
     steps: int = 300_000
     """SAC environment steps for --train-expert"""
+    learning_starts: int = 100
+    """SAC steps of uniform random actions before learning (SB3's default 100; rl-zoo uses 10000 on MuJoCo)"""
     n_checkpoints: int = 10
     """checkpoints saved along --train-expert"""
     eval_episodes: int = 10
     """episodes of evaluate_policy for the expert card"""
     import_run: str | None = None
+    """folder of SB3 SAC zips (sac_<steps>_steps.zip) to convert into experts/<env>/ (actor only)"""
     import_sb3: str | None = None
     """an SB3 SAC model file (.zip, SB3 1.x or 2.x; or a bare policy state dict) to ship as this env's expert"""
-    """folder of SB3 SAC zips (sac_<steps>_steps.zip) to convert into experts/<env>/ (actor only)"""
 
 
 def parse_args(argv=None) -> Args:
@@ -110,6 +112,8 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--backend", default=d.backend, choices=["sb3", "sbx"],
                    help="SAC for --train-expert: sb3 (PyTorch) or sbx (JAX; optional `pip install sbx-rl`)")
     p.add_argument("--steps", type=int, default=d.steps, help="SAC steps for --train-expert")
+    p.add_argument("--learning-starts", type=int, default=d.learning_starts,
+                   help="random-action steps before SAC learns (SB3 default 100; rl-zoo's MuJoCo setting 10000)")
     p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints during training")
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
     p.add_argument("--import-run", default=None, help="folder of SB3 SAC .zip checkpoints to ship as this env's expert")
@@ -123,6 +127,8 @@ def parse_args(argv=None) -> Args:
         p.error("--expert-fraction must lie strictly between 0 and 1")
     if args.n_per_level < 1 or args.max_steps < 1 or args.steps < 1:
         p.error("--n-per-level, --max-steps and --steps must be positive")
+    if args.learning_starts < 0:
+        p.error("--learning-starts must be >= 0")
     return args
 
 
@@ -250,8 +256,8 @@ def train_expert(args: Args) -> None:
         model.load_replay_buffer(train_dir / "replay_buffer.pkl")
         print(f"resuming {args.env} SAC from {model.num_timesteps} steps")
     else:
-        model = SAC("MlpPolicy", env, seed=args.seed, device="cpu", verbose=0)
-        state = {"wall_s": 0.0}
+        model = SAC("MlpPolicy", env, seed=args.seed, learning_starts=args.learning_starts, device="cpu", verbose=0)
+        state = {"wall_s": 0.0, "learning_starts": args.learning_starts}
     state.update(target_steps=args.steps, seed=state.get("seed", args.seed), backend=args.backend)
     t_start, wall_before = time.time(), state["wall_s"]
 
@@ -290,12 +296,17 @@ def train_expert(args: Args) -> None:
     print(f"{args.env} expert after {model.num_timesteps} steps: {mean:.1f} +- {std:.1f} "
           f"({args.eval_episodes} deterministic episodes)")
     actor.save(str(out_dir / "expert.pt"))
-    backend = " --backend sbx" if args.backend == "sbx" else ""
+    flags = " --backend sbx" if args.backend == "sbx" else ""
+    flags += f" --seed {state['seed']}" if state["seed"] != Args.seed else ""
+    ls = state.get("learning_starts", Args.learning_starts)
+    flags += f" --learning-starts {ls}" if ls != Args.learning_starts else ""
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=state["seed"], wall_s=wall,
                mean=mean, std=std, episodes=args.eval_episodes,
-               source=f"python collect_demos.py --env {args.env} --train-expert{backend} --steps {args.steps}",
-               algorithm=("sbx SAC (JAX), MlpPolicy, SB3 defaults; actor exported to SB3 format"
-                          if args.backend == "sbx" else None))
+               source=f"python collect_demos.py --env {args.env} --train-expert{flags} --steps {args.steps}",
+               algorithm=("sbx SAC (JAX), MlpPolicy, SB3 defaults" if args.backend == "sbx" else
+                          "SB3 SAC, MlpPolicy, SB3 defaults")
+               + (f" but learning_starts {ls}" if ls != Args.learning_starts else "")
+               + ("; actor exported to SB3 format" if args.backend == "sbx" else ""))
 
 
 def import_run(args: Args) -> None:

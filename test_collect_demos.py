@@ -109,6 +109,28 @@ def test_train_expert_smoke_and_resume(tmp_path):
     assert len(list((tmp_path / "Reacher-v4" / "checkpoints").glob("actor_*.pt"))) >= 2
 
 
+def test_train_expert_learning_starts(tmp_path, monkeypatch):
+    """--learning-starts reaches SAC (no gradient step before it) and the card's command remakes the run."""
+    import stable_baselines3
+    seen = {}
+    learn = stable_baselines3.SAC.learn
+
+    def spy(self, *a, **k):
+        seen["learning_starts"] = self.learning_starts
+        out = learn(self, *a, **k)
+        seen["n_updates"] = self._n_updates
+        return out
+
+    monkeypatch.setattr(stable_baselines3.SAC, "learn", spy)
+    collect_demos.main(["--env", "Reacher-v4", "--train-expert", "--n-checkpoints", "1", "--eval-episodes", "1",
+                        "--expert-dir", str(tmp_path), "--steps", "150", "--learning-starts", "200"])
+    assert seen == {"learning_starts": 200, "n_updates": 0}  # 150 steps < 200: SAC never updated
+    card = json.loads((tmp_path / "Reacher-v4" / "card.json").read_text())
+    assert "--learning-starts 200" in card["made_by"] and "learning_starts 200" in card["algorithm"]
+    with pytest.raises(SystemExit):
+        collect_demos.parse_args(["--learning-starts", "-1"])
+
+
 def run_cli(*argv):
     return subprocess.run([sys.executable, str(ROOT / "collect_demos.py"), *argv], capture_output=True, text=True,
                           timeout=300, cwd=ROOT)
