@@ -268,10 +268,26 @@ def log_tail(log: Path, lines: int = 15) -> str:
         return "(no log)"
 
 
+def stale(path: Path) -> bool:
+    """A data set is stale when the expert card it recorded (expert_return) is not the shipped card's."""
+    card = ROOT / "experts" / path.parent.name / "card.json"
+    try:
+        made_from = float(np.load(path)["expert_return"])
+        now = json.loads(card.read_text())["eval_return_mean"]
+    except (OSError, KeyError, ValueError):
+        return False  # no card to compare with (a custom expert dir), or a file smile.py will report
+    return not np.isclose(made_from, now, rtol=0, atol=0.01)
+
+
 def make_datasets(profile: str, runs: list) -> None:
     """collect_demos.py for every data set a run of `runs` reads and that is missing (here, before dispatch)."""
     needed = {r.dataset for r in runs}
     for path, cmd in datasets(profile):
+        if str(path) in needed and path.exists() and stale(path):
+            raise SystemExit(f"error: {path.relative_to(ROOT)} was made from an older expert than "
+                             f"experts/{path.parent.name}/ (its expert_return differs from the card's): remake it with\n"
+                             f"  {' '.join(['python', *cmd[1:]])} --force\n"
+                             f"and rerun the runs that read it, so that no result mixes old and new experts")
         if str(path) in needed and not path.exists():
             print("making", path.relative_to(ROOT), flush=True)
             r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)

@@ -155,3 +155,24 @@ def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, mon
 def test_bad_profile_is_refused():
     with pytest.raises(SystemExit):
         ex.main(["--profile", "nope", "--list"])
+
+
+def test_launcher_refuses_data_made_from_an_older_expert(tmp_path, monkeypatch):
+    """A data set whose recorded expert_return is not the shipped card's was made from an older expert: the launcher
+    stops with the command that remakes it, rather than mixing old and new experts in one profile."""
+    import numpy as np
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+    (tmp_path / "experts" / "Hopper-v4").mkdir(parents=True)
+    card = tmp_path / "experts" / "Hopper-v4" / "card.json"
+    path = tmp_path / "data" / "Hopper-v4" / "noise.npz"
+    path.parent.mkdir(parents=True)
+    np.savez(path, expert_return=np.array(3053.9))
+    monkeypatch.setattr(ex, "datasets", lambda profile: [(path, [sys.executable, "collect_demos.py", "--env",
+                                                                 "Hopper-v4", "--out", str(path)])])
+    run = ex.Run("main", "Hopper-v4", "smile", 0, str(path), ["true"], tmp_path / "runs" / "x")
+    card.write_text(json.dumps({"eval_return_mean": 3053.9}))
+    ex.make_datasets("quick", [run])  # the same expert: nothing to do
+    card.write_text(json.dumps({"eval_return_mean": 3391.2}))
+    with pytest.raises(SystemExit, match="older expert") as e:
+        ex.make_datasets("quick", [run])
+    assert "collect_demos.py --env Hopper-v4" in str(e.value) and "--force" in str(e.value)
