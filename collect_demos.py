@@ -233,20 +233,27 @@ def train_expert(args: Args) -> None:
             from sbx import SAC
         except ImportError:
             raise SystemExit("error: --backend sbx needs the optional package sbx-rl: pip install sbx-rl") from None
-        export = lambda model: sbx_to_sb3_actor(model, env)  # noqa: E731
+        export = lambda model: sbx_to_sb3_actor(model, make_env(args.env))  # noqa: E731  (the task's own spaces)
     else:
         from stable_baselines3 import SAC
 
         export = lambda model: model.actor  # noqa: E731
-    env = make_env(args.env)
     out_dir = Path(args.expert_dir) / args.env
     ckpt_dir, train_dir = out_dir / "checkpoints", out_dir / "_train"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     train_dir.mkdir(parents=True, exist_ok=True)
     every = max(1, args.steps // args.n_checkpoints)
     state_file = train_dir / "state.json"
-    if (train_dir / "model.zip").exists() and state_file.exists():
-        state = json.loads(state_file.read_text())
+    resume = (train_dir / "model.zip").exists() and state_file.exists()
+    state = json.loads(state_file.read_text()) if resume else {"wall_s": 0.0, "obs_float32": True}
+    # The replay buffer stores observations as float32 (the networks see float32 anyway): a 1M-transition
+    # Humanoid buffer is then 3 GB, not 6. Runs begun before this option resume with the task's float64.
+    env = make_env(args.env)
+    if state.get("obs_float32", False):
+        import gymnasium as gym
+
+        env = gym.wrappers.DtypeObservation(env, np.float32)
+    if resume:
         if state.get("backend", "sb3") != args.backend:
             raise SystemExit(f"error: {train_dir} holds a --backend {state.get('backend', 'sb3')} run; "
                              f"resume it with that backend or remove the folder")
@@ -257,7 +264,7 @@ def train_expert(args: Args) -> None:
         print(f"resuming {args.env} SAC from {model.num_timesteps} steps")
     else:
         model = SAC("MlpPolicy", env, seed=args.seed, learning_starts=args.learning_starts, device="cpu", verbose=0)
-        state = {"wall_s": 0.0, "learning_starts": args.learning_starts}
+        state["learning_starts"] = args.learning_starts
     state.update(target_steps=args.steps, seed=state.get("seed", args.seed), backend=args.backend)
     t_start, wall_before = time.time(), state["wall_s"]
 

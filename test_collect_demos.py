@@ -105,6 +105,11 @@ def test_train_expert_smoke_and_resume(tmp_path):
     collect_demos.main([*base, "--steps", "300"])  # resumes from the 200-step state
     card = json.loads((tmp_path / "Reacher-v4" / "card.json").read_text())
     assert card["steps_trained"] == 300
+    state = json.loads((tmp_path / "Reacher-v4" / "_train" / "state.json").read_text())
+    assert state["obs_float32"]  # the replay buffer holds float32 observations: half the memory
+    import pickle
+    with open(tmp_path / "Reacher-v4" / "_train" / "replay_buffer.pkl", "rb") as f:
+        assert pickle.load(f).observations.dtype == np.float32
     assert (tmp_path / "Reacher-v4" / "expert.pt").exists()
     assert len(list((tmp_path / "Reacher-v4" / "checkpoints").glob("actor_*.pt"))) >= 2
 
