@@ -131,6 +131,14 @@ PROFILES = {
         fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=["--env-steps", "300000"],
         fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None,
         reduced={m: ["--num-samples", "2e6"] for m in ("naive_spl", "reverse", "checkpoints", "fraction")}),
+    # ONLINE5E6 (issue 14): GAIL and RIL-Co on HalfCheetah at 5e6 env steps (5x their default), to show where the
+    # 1e6 numbers are heading; about 1.7 core-hours a run, resumable
+    "online5e6": Profile(
+        tasks=["HalfCheetah-v4"], seeds=[0, 1, 2], offline=[], online=["gail", "rilco"],
+        online_tasks=["HalfCheetah-v4"], online_seeds=[0, 1, 2], reverse_tasks=[], ckpt_tasks=[], ckpt_methods=[],
+        fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="HalfCheetah-v4", smile_budget=[],
+        baseline_budget=[], online_budget=["--env-steps", "5000000"], fraction_online_budget=[], data_flags=[],
+        data_dir=None),
     "paper": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],

@@ -54,7 +54,7 @@ def test_notebook_smoke_profile(monkeypatch):
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
-    for profile in [p for p in ex.PROFILES if p != "ablation"]:
+    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6")]:  # the two single studies
         plan = ex.plan(profile)
         assert len({r.out for r in plan}) == len(plan), profile  # no two runs share a folder
         groups = {r.group for r in plan}
@@ -67,6 +67,13 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert len(smile_runs) == 30 and all("--num-samples" not in r.argv for r in smile_runs)  # the paper's 2e7
     quick = [r for r in ex.plan("quick") if r.group == "main" and r.method == "smile"]
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
+
+
+def test_online5e6_plan():
+    """Issue 14: GAIL and RIL-Co, HalfCheetah, 3 seeds, 5e6 env steps each, nothing else."""
+    runs = ex.plan("online5e6")
+    assert sorted((r.method, r.seed) for r in runs) == [(m, s) for m in ("gail", "rilco") for s in (0, 1, 2)]
+    assert all(r.env == "HalfCheetah-v4" and r.argv[r.argv.index("--env-steps") + 1] == "5000000" for r in runs)
 
 
 def test_main3_and_ablation_plans():
