@@ -85,7 +85,7 @@ class Args:
     learning_starts: int = 100
     """SAC steps of uniform random actions before learning (SB3's default 100; rl-zoo uses 10000 on MuJoCo)"""
     n_checkpoints: int = 10
-    """checkpoints saved along --train-expert"""
+    """checkpoints saved along --train-expert, and drawn from for --setup checkpoints (evenly spread)"""
     eval_episodes: int = 10
     """episodes of evaluate_policy for the expert card"""
     import_run: str | None = None
@@ -114,7 +114,8 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--steps", type=int, default=d.steps, help="SAC steps for --train-expert")
     p.add_argument("--learning-starts", type=int, default=d.learning_starts,
                    help="random-action steps before SAC learns (SB3 default 100; rl-zoo's MuJoCo setting 10000)")
-    p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints during training")
+    p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints saved by --train-expert; "
+                   "--setup checkpoints draws this many, evenly spread over the training")
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
     p.add_argument("--import-run", default=None, help="folder of SB3 SAC .zip checkpoints to ship as this env's expert")
     p.add_argument("--import-sb3", default=None, metavar="FILE",
@@ -440,6 +441,19 @@ def level_counts(args: Args) -> list[int]:
     return counts
 
 
+def spread(ckpts: list, n: int) -> list:
+    """At most n of the checkpoints, evenly spread over the training: for k = n..1 the one nearest to k/n of the
+    last one's step count, each taken once (a run resumed to more steps keeps its earlier, denser checkpoints)."""
+    steps = np.array([int(p.stem.split("_")[1]) for p in ckpts])
+    if len(ckpts) <= n:
+        return ckpts
+    chosen = set()
+    for k in range(n, 0, -1):  # from the last one down, each target takes the nearest checkpoint not yet taken
+        chosen.add(next(int(i) for i in np.argsort(np.abs(steps - steps[-1] * k / n), kind="stable")
+                        if int(i) not in chosen))
+    return [ckpts[i] for i in sorted(chosen)]
+
+
 def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
     """Run one episode per entry in lockstep: a = actor(s) + noise_std * z (executed and stored).
     The actor is evaluated batched over all running episodes that share it."""
@@ -506,8 +520,8 @@ def collect(args: Args) -> Path:
     else:
         if args.expert_fraction is not None:
             raise SystemExit("error: --expert-fraction applies to --setup noise only")
-        ckpts = sorted((expert_path(args).parent / "checkpoints").glob("actor_*.pt"),
-                       key=lambda p: int(p.stem.split("_")[1]))
+        ckpts = spread(sorted((expert_path(args).parent / "checkpoints").glob("actor_*.pt"),
+                              key=lambda p: int(p.stem.split("_")[1])), args.n_checkpoints)
         if not ckpts:
             raise SystemExit(f"error: no checkpoints in {expert_path(args).parent / 'checkpoints'}")
         loaded = [load_actor(p, env) for p in ckpts]

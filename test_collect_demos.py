@@ -82,8 +82,10 @@ def test_checkpoint_setup(tmp_path):
          "--out", str(out)]))
     card = json.loads((ROOT / "experts" / "HalfCheetah-v4" / "card.json").read_text())
     with np.load(out) as d:
-        assert d["traj_checkpoint"].tolist() == card["checkpoints"]
+        drawn = d["traj_checkpoint"].tolist()
         assert np.isnan(d["traj_noise"]).all()
+    assert len(drawn) == min(10, len(card["checkpoints"])) and set(drawn) <= set(card["checkpoints"])
+    assert drawn[-1] == card["checkpoints"][-1]  # the final expert is among them
 
 
 @pytest.mark.parametrize("env_id", SHIPPED)
@@ -228,3 +230,15 @@ def test_sbx_actor_exports_to_the_sb3_format():
     obs = np.random.default_rng(1).normal(size=(20, 11)).astype(np.float32)
     np.testing.assert_allclose(actor.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
                                atol=1e-5)
+
+
+def test_checkpoint_setup_draws_ten_checkpoints_spread_over_training():
+    """A run resumed to more steps has dense early checkpoints; the checkpoint setup takes n of them, distinct,
+    the last included, one near each k/n of the training."""
+    steps = [30_000 * i for i in range(1, 11)] + [400_000, 500_000, 600_000, 700_000, 800_000, 900_000, 1_000_000]
+    ckpts = [Path(f"actor_{s}.pt") for s in steps]
+    got = [int(p.stem.split("_")[1]) for p in collect_demos.spread(ckpts, 10)]
+    assert got == [90_000, 210_000, 300_000, 400_000, 500_000, 600_000, 700_000, 800_000, 900_000, 1_000_000]
+    assert collect_demos.spread(ckpts[:5], 10) == ckpts[:5]  # fewer than n: all of them
+    crowded = [Path(f"actor_{s}.pt") for s in [10, 20, 30, 40, 1000]]  # targets collide: still 3 distinct
+    assert len(set(collect_demos.spread(crowded, 3))) == 3 and collect_demos.spread(crowded, 3)[-1] == crowded[-1]
