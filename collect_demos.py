@@ -8,6 +8,7 @@
     python collect_demos.py --env HalfCheetah-v4 --setup checkpoints # data/.../checkpoints.npz
     python collect_demos.py --env Hopper-v4 --expert-fraction 0.05   # data/.../noise_expert0.05.npz
     python collect_demos.py --env Hopper-v4 --train-expert --steps 300000
+    python collect_demos.py --env Hopper-v4 --ship-checkpoint 500000  # a checkpoint of that run as the expert
 
 Noise model (Sec. 4.1, the authors' SAC_collect.py): for each noise level sigma in
 {0, .05, .1, .2, .3, .4, .6, .7, .8, .9, 1.0} we record 10 trajectories of at most 1000 steps with
@@ -38,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -90,6 +92,8 @@ class Args:
     """episodes of evaluate_policy for the expert card"""
     import_run: str | None = None
     """folder of SB3 SAC zips (sac_<steps>_steps.zip) to convert into experts/<env>/ (actor only)"""
+    ship_checkpoint: int | None = None
+    """ship this checkpoint (its step count) of the --train-expert run in --expert-dir as the expert"""
     import_sb3: str | None = None
     """an SB3 SAC model file (.zip, SB3 1.x or 2.x; or a bare policy state dict) to ship as this env's expert"""
 
@@ -118,6 +122,9 @@ def parse_args(argv=None) -> Args:
                    "--setup checkpoints draws this many, evenly spread over the training")
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
     p.add_argument("--import-run", default=None, help="folder of SB3 SAC .zip checkpoints to ship as this env's expert")
+    p.add_argument("--ship-checkpoint", type=int, default=None, metavar="STEP",
+                   help="ship checkpoint STEP of the --train-expert run in --expert-dir as the expert (later "
+                        "checkpoints move to checkpoints_after_expert/)")
     p.add_argument("--import-sb3", default=None, metavar="FILE",
                    help="one SB3 SAC model (.zip of SB3 1.x or 2.x, e.g. the authors' experts) to ship as this env's "
                         "expert; only its policy.pth is read (its pickled gym spaces are never unpickled)")
@@ -304,17 +311,56 @@ def train_expert(args: Args) -> None:
     print(f"{args.env} expert after {model.num_timesteps} steps: {mean:.1f} +- {std:.1f} "
           f"({args.eval_episodes} deterministic episodes)")
     actor.save(str(out_dir / "expert.pt"))
-    flags = " --backend sbx" if args.backend == "sbx" else ""
-    flags += f" --seed {state['seed']}" if state["seed"] != Args.seed else ""
-    ls = state.get("learning_starts", Args.learning_starts)
-    flags += f" --learning-starts {ls}" if ls != Args.learning_starts else ""
+    state["steps_done"] = int(model.num_timesteps)
+    atomic(state_file, lambda p: p.write_text(json.dumps(state)))
+    made_by, algorithm = recipe(args.env, state)
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=state["seed"], wall_s=wall,
-               mean=mean, std=std, episodes=args.eval_episodes,
-               source=f"python collect_demos.py --env {args.env} --train-expert{flags} --steps {args.steps}",
-               algorithm=("sbx SAC (JAX), MlpPolicy, SB3 defaults" if args.backend == "sbx" else
-                          "SB3 SAC, MlpPolicy, SB3 defaults")
-               + (f" but learning_starts {ls}" if ls != Args.learning_starts else "")
-               + ("; actor exported to SB3 format" if args.backend == "sbx" else ""))
+               mean=mean, std=std, episodes=args.eval_episodes, source=made_by, algorithm=algorithm)
+
+
+def recipe(env_id: str, state: dict) -> tuple[str, str]:
+    """The command that remakes a --train-expert run, and its algorithm, from the run's state.json."""
+    backend, seed = state.get("backend", "sb3"), state.get("seed", Args.seed)
+    ls = state.get("learning_starts", Args.learning_starts)
+    flags = " --backend sbx" if backend == "sbx" else ""
+    flags += f" --seed {seed}" if seed != Args.seed else ""
+    flags += f" --learning-starts {ls}" if ls != Args.learning_starts else ""
+    algorithm = (("sbx SAC (JAX), MlpPolicy, SB3 defaults" if backend == "sbx" else "SB3 SAC, MlpPolicy, SB3 defaults")
+                 + (f" but learning_starts {ls}" if ls != Args.learning_starts else "")
+                 + ("; actor exported to SB3 format" if backend == "sbx" else ""))
+    return f"python collect_demos.py --env {env_id} --train-expert{flags} --steps {state['target_steps']}", algorithm
+
+
+def ship_checkpoint(args: Args) -> None:
+    """Ship checkpoint STEP of a --train-expert run as the expert (SAC on Hopper peaks and then falls: the final
+    model need not be the best). The later checkpoints move to checkpoints_after_expert/, so that the checkpoint
+    setup draws from the expert's own training, up to it."""
+    out_dir = Path(args.expert_dir) / args.env
+    ckpt_dir, step = out_dir / "checkpoints", args.ship_checkpoint
+    state_file = out_dir / "_train" / "state.json"
+    if not state_file.exists():
+        raise SystemExit(f"error: {state_file} is missing: --ship-checkpoint ships a checkpoint of a --train-expert run")
+    have = sorted(int(p.stem.split("_")[1]) for p in ckpt_dir.glob("actor_*.pt"))
+    if step not in have:
+        raise SystemExit(f"error: no checkpoint {step} in {ckpt_dir}; there are: {', '.join(map(str, have)) or 'none'}")
+    env = make_env(args.env)
+    actor = load_actor(ckpt_dir / f"actor_{step}.pt", env)
+    later = [s for s in have if s > step]
+    if later:
+        (out_dir / "checkpoints_after_expert").mkdir(exist_ok=True)
+        for s in later:
+            os.replace(ckpt_dir / f"actor_{s}.pt", out_dir / "checkpoints_after_expert" / f"actor_{s}.pt")
+    shutil.copyfile(ckpt_dir / f"actor_{step}.pt", out_dir / "expert.pt")
+    mean, std = evaluate_actor(actor, args.env, args.eval_episodes)
+    print(f"{args.env} expert = checkpoint {step}: {mean:.1f} +- {std:.1f} ({args.eval_episodes} deterministic episodes)")
+    state = json.loads(state_file.read_text())
+    made_by, algorithm = recipe(args.env, state)
+    trained = max([step, *later, state.get("steps_done", 0)])
+    write_card(out_dir, args.env, steps=step, seed=state.get("seed"), wall_s=state.get("wall_s", 0.0), mean=mean,
+               std=std, episodes=args.eval_episodes, algorithm=algorithm,
+               source=f"{made_by} && python collect_demos.py --env {args.env} --ship-checkpoint {step}",
+               note=f"checkpoint {step} of a run trained to {trained} steps (wall_s covers the whole run); its "
+                    f"{len(later)} later checkpoints are in checkpoints_after_expert/")
 
 
 def import_run(args: Args) -> None:
@@ -568,6 +614,8 @@ def main(argv=None):
         import_sb3(args)
     elif args.import_run:
         import_run(args)
+    elif args.ship_checkpoint is not None:
+        ship_checkpoint(args)
     elif args.train_expert:
         train_expert(args)
     else:

@@ -242,3 +242,19 @@ def test_checkpoint_setup_draws_ten_checkpoints_spread_over_training():
     assert collect_demos.spread(ckpts[:5], 10) == ckpts[:5]  # fewer than n: all of them
     crowded = [Path(f"actor_{s}.pt") for s in [10, 20, 30, 40, 1000]]  # targets collide: still 3 distinct
     assert len(set(collect_demos.spread(crowded, 3))) == 3 and collect_demos.spread(crowded, 3)[-1] == crowded[-1]
+
+
+def test_ship_checkpoint(tmp_path):
+    """--ship-checkpoint makes checkpoint STEP the expert, moves the later ones aside, and the card says so."""
+    base = ["--env", "Reacher-v4", "--eval-episodes", "1", "--expert-dir", str(tmp_path)]
+    collect_demos.main([*base, "--train-expert", "--n-checkpoints", "3", "--steps", "300"])
+    with pytest.raises(SystemExit, match="there are: 100, 200, 300"):
+        collect_demos.main([*base, "--ship-checkpoint", "150"])
+    collect_demos.main([*base, "--ship-checkpoint", "200"])
+    d = tmp_path / "Reacher-v4"
+    assert (d / "expert.pt").read_bytes() == (d / "checkpoints" / "actor_200.pt").read_bytes()
+    assert [p.name for p in (d / "checkpoints_after_expert").iterdir()] == ["actor_300.pt"]
+    card = json.loads((d / "card.json").read_text())
+    assert card["steps_trained"] == 200 and card["checkpoints"] == [100, 200]
+    assert card["made_by"].endswith("--train-expert --steps 300 && python collect_demos.py --env Reacher-v4 "
+                                    "--ship-checkpoint 200") and "trained to 300 steps" in card["note"]
