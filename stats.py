@@ -71,26 +71,37 @@ def normalised(score, env: str, expert: float):
 
 
 # === Intervals (rliable) ============================================================================
+def bootstrap(scores: dict, fn):
+    """rliable's stratified bootstrap, the same on every call: its StratifiedBootstrap draws the run indices from
+    numpy's global RNG (np.random.choice), not from the random_state it is given, so that RNG is seeded here and
+    restored after."""
+    from rliable import library as rly
+
+    saved = np.random.get_state()
+    np.random.seed(0)
+    try:
+        return rly.get_interval_estimates(scores, fn, reps=REPS, confidence_interval_size=CONFIDENCE,
+                                          random_state=np.random.RandomState(0))
+    finally:
+        np.random.set_state(saved)
+
+
 def aggregate_intervals(scores: dict) -> dict:
     """{method: (n_runs, n_tasks) normalised scores} -> {method: {"iqm": (point, lo, hi), "mean": (...), "n": n_runs}},
     stratified bootstrap over runs within each task."""
-    from rliable import library as rly
     from rliable import metrics
 
     fn = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
-    point, ci = rly.get_interval_estimates(scores, fn, reps=REPS, confidence_interval_size=CONFIDENCE,
-                                           random_state=np.random.RandomState(0))
+    point, ci = bootstrap(scores, fn)
     return {m: {"iqm": (point[m][0], *ci[m][:, 0]), "mean": (point[m][1], *ci[m][:, 1]), "n": scores[m].shape[0]}
             for m in scores}
 
 
 def improvement(x: np.ndarray, y: np.ndarray) -> tuple:
     """P(X > Y) with its interval, X and Y (n_runs, n_tasks) (Agarwal et al. 2021, rliable)."""
-    from rliable import library as rly
     from rliable import metrics
 
-    point, ci = rly.get_interval_estimates({"xy": (x, y)}, metrics.probability_of_improvement, reps=REPS,
-                                           confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(0))
+    point, ci = bootstrap({"xy": (x, y)}, metrics.probability_of_improvement)
     lo, hi = np.ravel(ci["xy"])
     return float(point["xy"]), float(lo), float(hi)
 
