@@ -516,7 +516,9 @@ def main(argv=None):
     if a.list:
         for r in plan(a.profile):
             state = "aggregated" if run_state(r.out) != "finished" and aggregated(a.profile, r) else run_state(r.out)
-            cmd = [str(Path(x).relative_to(ROOT)) if x.startswith(str(ROOT) + os.sep) else x for x in r.argv[1:]]
+            from plumbing import repo_path
+
+            cmd = [repo_path(x) if os.path.isabs(x) else x for x in r.argv[1:]]  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {' '.join(cmd)}")
         return 0
     failed = {}
