@@ -514,10 +514,10 @@ def main(argv=None):
         print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs (rates measured in {e['measured_on']})")
         return 0
     if a.list:
+        from plumbing import repo_path
+
         for r in plan(a.profile):
             state = "aggregated" if run_state(r.out) != "finished" and aggregated(a.profile, r) else run_state(r.out)
-            from plumbing import repo_path
-
             cmd = [repo_path(x) if os.path.isabs(x) else x for x in r.argv[1:]]  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {' '.join(cmd)}")
         return 0
