@@ -195,7 +195,9 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
             if method == key or group.startswith(key):
                 budget_smile = budget_base = flags
     if method in SMILE_VARIANTS or method in SMILE_ABLATIONS:
-        argv = [sys.executable, "smile.py", *common, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
+        # issue 12's arms switch one of BC's choices on at a time, on top of the paper's raw observations
+        raw = ["--no-normalize-obs"] if group.startswith("ablation") else []
+        argv = [sys.executable, "smile.py", *common, *raw, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
     else:
         argv = [sys.executable, "baselines.py", "--algo", method, *common,
                 *(budget_online if method in ONLINE else budget_base)]

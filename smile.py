@@ -79,8 +79,9 @@ class Args:
     policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of a_0) or "
                              "'action' (the demonstrated a_0 of the kept data, as BC does; ours, issue 12)",
                              choices=("one-shot", "action"))
-    normalize_obs: bool = arg(False, "standardise observations with the data set's mean and std inside both networks "
-                              "(as the BC baseline does; the paper and the authors' code feed raw observations)")
+    normalize_obs: bool = arg(True, "standardise observations with the data set's mean and std inside both networks, "
+                              "as the BC baseline does (ours, issue 12: the paper does not say; the authors' code feeds "
+                              "raw observations, --no-normalize-obs)")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
     lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)", ">0")
@@ -518,6 +519,7 @@ def load_run(run_dir, device="cpu") -> tuple:
     flags a newer version dropped are ignored."""
     w = torch.load(Path(run_dir) / "model.pt", map_location=device)
     args = Args(**{k: v for k, v in w["args"].items() if k in {f.name for f in fields(Args)} and k != "device"})
+    args.normalize_obs = "obs_mean" in w["policy"]  # from the weights: runs saved before the flag existed are raw
     stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below
     denoiser = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats)
     policy = Policy(w["obs_dim"], w["act_dim"], args.hidden, stats)

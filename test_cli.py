@@ -110,10 +110,12 @@ def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
 
 
 def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, tmp_path):
-    """--normalize-obs end to end: model.pt carries the data set's mean and std (+1e-3, as BC), load_run rebuilds
-    the standardising networks, and the run differs from the raw-observation one."""
+    """Standardised observations, the default since issue 12, end to end: model.pt carries the data set's mean and
+    std (+1e-3, as BC), load_run rebuilds the standardising networks, and the run differs from the one on the
+    paper's raw observations (--no-normalize-obs), which load_run rebuilds raw even from a model saved before the
+    flag existed."""
     out = tmp_path / "n"
-    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), "--normalize-obs", *TINY]))
+    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
     obs = torch.as_tensor(np.load(tiny_dataset)["observations"])
     w = torch.load(out / "model.pt")
     torch.testing.assert_close(w["policy"]["obs_mean"], obs.mean(0))
@@ -121,9 +123,16 @@ def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, t
     args, den, pol = smile.load_run(out)
     assert args.normalize_obs and torch.equal(pol.obs_mean, w["policy"]["obs_mean"])
     raw = tmp_path / "r"
-    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(raw), *TINY]))
+    smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(raw), "--no-normalize-obs", *TINY]))
     assert read_progress(out) != read_progress(raw)
-    assert "obs_mean" not in torch.load(raw / "model.pt")["policy"]
+    w_raw = torch.load(raw / "model.pt")
+    assert "obs_mean" not in w_raw["policy"] and not json.loads((raw / "config.json").read_text())["normalize_obs"]
+    del w_raw["args"]["normalize_obs"]  # as saved before the flag existed
+    torch.save(w_raw, raw / "model.pt")
+    args, den, pol = smile.load_run(raw)
+    assert not args.normalize_obs and not hasattr(pol, "obs_mean")
+    s = torch.as_tensor(obs[:5])
+    torch.testing.assert_close(pol(s), pol.net(s))  # raw: the network sees s itself
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import pytest
 from nbclient import NotebookClient
 
 import experiments as ex
+import smile
 
 FIGURES = ["fig1_one_step_generator.png", "fig2_mujoco_learning_curves.png", "fig2_full_budget_HalfCheetah.png",
            "fig3_filter_stages.png", "fig4_naive_reverse.png", "fig5_conditioned_q.png", "fig6_checkpoints.png",
@@ -96,6 +97,9 @@ def test_main3_and_ablation_plans():
         assert ex.budget_of(r) == (2e7 if r.group == "ablation_long" else 2e6)
         for flag in ex.SMILE_ABLATIONS.get(r.method, []):
             assert flag in r.argv
+        if r.argv[1] == "smile.py":  # issue 12's arms sit on the paper's raw observations, but for the one arm
+            assert smile.parse_args(r.argv[2:]).normalize_obs == (r.method == "smile_normalize_obs"), r.name
+    assert all(smile.parse_args(r.argv[2:]).normalize_obs for r in main3 if r.argv[1] == "smile.py")  # the default
     assert any("checkpoints.npz" in r.dataset for r in ab)
     est = ex.estimate("main3")
     assert est["core_hours"] > 0 and set(est["per_method"]) >= {"smile", "bc", "gail"}
