@@ -271,6 +271,47 @@ def aggregated(profile: str, run: Run) -> bool:
         return False
 
 
+def data_changed(run: Run) -> bool:
+    """The run folder's config.json records another data set than the file at run.dataset now (remade from a new
+    expert): its results no longer belong to that data set, and the run is redone with --force."""
+    try:
+        made_on = json.loads((run.out / "config.json").read_text())["dataset_sha256"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
+
+
+def from_old_expert(profile: str, run: Run) -> bool:
+    """The run's aggregate under results/<profile>/runs/ records another expert return than the shipped card's."""
+    card = ROOT / "experts" / run.env / "card.json"
+    try:
+        made_from = json.loads((results_dir(profile) / "runs" / f"{run.name}.json").read_text())["expert_return"]
+        now = json.loads(card.read_text())["eval_return_mean"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False  # no aggregate, or no card to compare with (a custom expert dir)
+    return made_from is not None and not np.isclose(made_from, now, rtol=0, atol=0.01)
+
+
+def up_to_date(profile: str, run: Run) -> bool:
+    """Done, and on the data sets of the shipped experts: a finished folder on the data set there now, or (no
+    finished folder) an aggregate made from the shipped expert. Everything else is (re)run."""
+    if run_state(run.out) == "finished":
+        return not data_changed(run)
+    return aggregated(profile, run) and not from_old_expert(profile, run)
+
+
+_SHA = {}
+
+
+def sha256_of(path) -> str:
+    from plumbing import file_sha256
+
+    key = (str(path), os.stat(path).st_mtime_ns)
+    if key not in _SHA:
+        _SHA[key] = file_sha256(path)
+    return _SHA[key]
+
+
 def log_tail(log: Path, lines: int = 15) -> str:
     try:
         return "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
@@ -316,7 +357,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     from tqdm import tqdm
 
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
-    todo = [r for r in runs if run_state(r.out) != "finished" and not aggregated(profile, r)]  # never redo a run
+    todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
     make_datasets(profile, todo)
     print(f"{profile}: {len(runs) - len(todo)} of {len(runs)} runs finished, {len(todo)} to go", flush=True)
     if not todo:
@@ -350,7 +391,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         if not Path(r.dataset).exists():
             return False
         tries[r.name] = tries.get(r.name, 0) + 1
-        pending[task.remote(r.argv, str(ROOT), str(log))] = (r, log)
+        argv = [*r.argv, "--force"] if data_changed(r) else r.argv  # its folder holds a run on the old data: redo
+        pending[task.remote(argv, str(ROOT), str(log))] = (r, log)
         return True
 
     bar = tqdm(total=len(todo), desc=f"{profile} runs", unit="run", smoothing=0)
@@ -401,7 +443,9 @@ def aggregate(profile: str) -> dict:
     res, done = results_dir(profile), 0
     for r in plan(profile):
         target = res / "runs" / f"{r.name}.json"
-        if r.finished():
+        if r.finished() and data_changed(r):
+            print(f"not aggregated, {r.name} ran on an older {Path(r.dataset).relative_to(ROOT)}: rerun it")
+        elif r.finished():
             try:
                 reduced = summarize(r.out)
             except (OSError, ValueError, KeyError) as e:  # a damaged run file: the run counts as unfinished
@@ -454,7 +498,7 @@ def estimate(profile: str, measured: str = "quick") -> dict:
             by_method.setdefault(method, []).append(s["wall_s"] / s["samples"])
     hours, per_method = 0.0, {}
     for r in plan(profile):
-        if r.finished() or aggregated(profile, r):
+        if up_to_date(profile, r):
             continue
         base = r.method if r.method in by_method else (
             "naive_spl" if r.method.startswith("naive_spl") else "smile" if r.method.startswith("smile") else "bc")
@@ -519,7 +563,11 @@ def main(argv=None):
         from plumbing import repo_path
 
         for r in plan(a.profile):
-            state = "aggregated" if run_state(r.out) != "finished" and aggregated(a.profile, r) else run_state(r.out)
+            state = run_state(r.out)
+            if (state == "finished" and data_changed(r)) or (state != "finished" and from_old_expert(a.profile, r)):
+                state = "old expert"
+            elif state != "finished" and aggregated(a.profile, r):
+                state = "aggregated"
             cmd = [repo_path(x) if os.path.isabs(x) else x for x in r.argv[1:]]  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {' '.join(cmd)}")
         return 0

@@ -187,3 +187,37 @@ def test_launcher_refuses_data_made_from_an_older_expert(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="older expert") as e:
         ex.make_datasets("quick", [run])
     assert "collect_demos.py --env Hopper-v4" in str(e.value) and "--force" in str(e.value)
+
+
+def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
+    """Once the data set is remade from a new expert, a finished folder on the old data set and an aggregate that
+    records the old expert's return are both out of date: the launcher reruns them (the folder with --force);
+    runs on the shipped expert's data are left alone."""
+    import numpy as np
+    from plumbing import file_sha256
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+    monkeypatch.setattr(ex, "make_datasets", lambda profile, runs: None)
+    (tmp_path / "experts" / "Hopper-v4").mkdir(parents=True)
+    (tmp_path / "experts" / "Hopper-v4" / "card.json").write_text(json.dumps({"eval_return_mean": 3307.2}))
+    data = tmp_path / "noise.npz"
+    np.savez(data, expert_return=np.array(3053.9))
+    script = tmp_path / "fake_run.py"
+    script.write_text(FAKE_RUN)
+    folder, agg = (ex.Run("main", "Hopper-v4", m, 0, str(data), [sys.executable, str(script), str(tmp_path / m), "ok"],
+                          tmp_path / m) for m in ("folder", "agg"))
+    folder.out.mkdir()
+    (folder.out / "summary.json").write_text('{"status": "finished"}')
+    (folder.out / "config.json").write_text(json.dumps({"dataset_sha256": file_sha256(data)}))
+    target = ex.results_dir("smoke") / "runs" / f"{agg.name}.json"
+    target.parent.mkdir(parents=True)
+    target.write_text(json.dumps({"expert_return": 3307.2}))
+    assert ex.up_to_date("smoke", folder) and ex.up_to_date("smoke", agg)
+    assert ex.run_profile("smoke", runs=[folder, agg]) == {}  # nothing to do
+    np.savez(data, expert_return=np.array(3307.2))  # the data set remade from the new expert
+    target.write_text(json.dumps({"expert_return": 3053.9}))  # an aggregate of a run on the old one
+    assert ex.data_changed(folder) and not ex.up_to_date("smoke", folder)
+    assert ex.from_old_expert("smoke", agg) and not ex.up_to_date("smoke", agg)
+    status = ex.run_profile("smoke", runs=[folder, agg])
+    assert status == {folder.name: "done", agg.name: "done"}
+    logs = {p.name: p.read_text() for p in (tmp_path / "runs" / "smoke" / "logs").iterdir()}
+    assert "--force" in logs["main_Hopper-v4_folder_seed0.log"] and "--force" not in logs["main_Hopper-v4_agg_seed0.log"]
