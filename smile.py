@@ -186,14 +186,14 @@ class Policy(nn.Module):
 
 
 def add_obs_stats(net: nn.Module, obs_stats):
-    """--normalize-obs: keep the data set's (mean, std) of s as buffers (saved with the weights). None: raw s."""
+    """--normalize-obs (the default): keep the data set's (mean, std) of s as buffers, saved with the weights. None: raw s."""
     if obs_stats is not None:
         net.register_buffer("obs_mean", obs_stats[0].clone())
         net.register_buffer("obs_std", obs_stats[1].clone())
 
 
 def standardise(net: nn.Module, obs):
-    """(s - mean) / std under --normalize-obs, else s unchanged (the paper's raw observations)."""
+    """(s - mean) / std under --normalize-obs, else s unchanged (--no-normalize-obs: the paper's raw observations)."""
     return (obs - net.obs_mean) / net.obs_std if hasattr(net, "obs_mean") else obs
 
 
