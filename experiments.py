@@ -461,7 +461,8 @@ def aggregate(profile: str) -> dict:
     for env in p.reverse_tasks:
         r = make_run(profile, "main", env, "smile", p.seeds[0], dataset_path(profile, env))
         out = res / f"bench_decisions_{env}.json"
-        if r.finished() and not out.exists():
+        newer = out.exists() and r.finished() and (r.out / "model.pt").stat().st_mtime > out.stat().st_mtime  # rerun
+        if r.finished() and (not out.exists() or newer):
             decisions = "50" if profile == "smoke" else "1000"
             subprocess.run([sys.executable, "bench_decisions.py", "--run", str(r.out), "--out", str(out),
                             "--decisions", decisions], cwd=ROOT, check=True, capture_output=True)
