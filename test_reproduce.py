@@ -49,6 +49,7 @@ def test_notebook_smoke_profile(monkeypatch):
     assert all(len(c) == q["T"] + 1 for c in q["curves"].values())
     bench = json.loads((res / "bench_decisions_HalfCheetah-v4.json").read_text())
     assert bench["ratio"] > 2  # T = 10 denoiser passes cannot be as cheap as one policy pass
+    assert str(ex.ROOT) not in json.dumps(bench) and bench["run"].startswith("runs/")  # repo-relative paths
     # Table 2 has a row per task and the smoke task's numbers
     t2 = (res / "table2_naive_spl.csv").read_text().splitlines()
     assert t2[1].startswith("HalfCheetah-v4,") or any(l.startswith("HalfCheetah-v4,") for l in t2)
