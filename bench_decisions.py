@@ -50,7 +50,7 @@ best = {k: min(v) for k, v in times.items()}
 names = list(actors)
 result = {"env": args.env, "decisions": a.decisions, "seconds": best, "all_runs": times,
           "ratio": best[names[1]] / best[names[0]], "run": plumbing.repo_path(a.run),
-          "command": " ".join(["python"] + [plumbing.repo_path(x) if Path(x).is_absolute() else x for x in sys.argv]),
+          "command": " ".join(["python"] + plumbing.recorded_argv(sys.argv)),
           "seed": 0, "git_commit": commit, "T": args.T}
 out = Path(a.out) if a.out else plumbing.ROOT / "results" / f"bench_decisions_{args.env}.json"
 out.parent.mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,7 @@ Profiles:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
@@ -283,13 +284,11 @@ def data_changed(run: Run) -> bool:
 
 def from_old_expert(profile: str, run: Run) -> bool:
     """The run's aggregate under results/<profile>/runs/ records another expert return than the shipped card's."""
-    card = ROOT / "experts" / run.env / "card.json"
     try:
         made_from = json.loads((results_dir(profile) / "runs" / f"{run.name}.json").read_text())["expert_return"]
-        now = json.loads(card.read_text())["eval_return_mean"]
     except (OSError, ValueError, KeyError, TypeError):
-        return False  # no aggregate, or no card to compare with (a custom expert dir)
-    return made_from is not None and not np.isclose(made_from, now, rtol=0, atol=0.01)
+        return False  # no aggregate
+    return replaced_expert(run.env, made_from)
 
 
 def up_to_date(profile: str, run: Run) -> bool:
@@ -300,16 +299,16 @@ def up_to_date(profile: str, run: Run) -> bool:
     return aggregated(profile, run) and not from_old_expert(profile, run)
 
 
-_SHA = {}
+@functools.lru_cache(maxsize=None)
+def _sha256(path: str, mtime_ns: int) -> str:
+    from plumbing import file_sha256
+
+    return file_sha256(path)
 
 
 def sha256_of(path) -> str:
-    from plumbing import file_sha256
-
-    key = (str(path), os.stat(path).st_mtime_ns)
-    if key not in _SHA:
-        _SHA[key] = file_sha256(path)
-    return _SHA[key]
+    """The file's sha256, hashed once per version of the file (many runs share one data set)."""
+    return _sha256(str(path), os.stat(path).st_mtime_ns)
 
 
 def log_tail(log: Path, lines: int = 15) -> str:
@@ -319,15 +318,22 @@ def log_tail(log: Path, lines: int = 15) -> str:
         return "(no log)"
 
 
+def replaced_expert(env: str, made_from) -> bool:
+    """An expert return recorded by a data set or a run is not the shipped card's: that expert was replaced."""
+    try:
+        now = json.loads((ROOT / "experts" / env / "card.json").read_text())["eval_return_mean"]
+    except (OSError, KeyError, ValueError):
+        return False  # no card to compare with (a custom expert dir)
+    return made_from is not None and not np.isclose(float(made_from), now, rtol=0, atol=0.01)
+
+
 def stale(path: Path) -> bool:
     """A data set is stale when the expert card it recorded (expert_return) is not the shipped card's."""
-    card = ROOT / "experts" / path.parent.name / "card.json"
     try:
-        made_from = float(np.load(path)["expert_return"])
-        now = json.loads(card.read_text())["eval_return_mean"]
+        made_from = np.load(path)["expert_return"]
     except (OSError, KeyError, ValueError):
-        return False  # no card to compare with (a custom expert dir), or a file smile.py will report
-    return not np.isclose(made_from, now, rtol=0, atol=0.01)
+        return False  # a file smile.py will report
+    return replaced_expert(path.parent.name, made_from)
 
 
 def make_datasets(profile: str, runs: list) -> None:
@@ -461,8 +467,7 @@ def aggregate(profile: str) -> dict:
     for env in p.reverse_tasks:
         r = make_run(profile, "main", env, "smile", p.seeds[0], dataset_path(profile, env))
         out = res / f"bench_decisions_{env}.json"
-        newer = out.exists() and r.finished() and (r.out / "model.pt").stat().st_mtime > out.stat().st_mtime  # rerun
-        if r.finished() and (not out.exists() or newer):
+        if r.finished() and (not out.exists() or (r.out / "model.pt").stat().st_mtime > out.stat().st_mtime):
             decisions = "50" if profile == "smoke" else "1000"
             subprocess.run([sys.executable, "bench_decisions.py", "--run", str(r.out), "--out", str(out),
                             "--decisions", decisions], cwd=ROOT, check=True, capture_output=True)
@@ -561,7 +566,7 @@ def main(argv=None):
         print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs (rates measured in {e['measured_on']})")
         return 0
     if a.list:
-        from plumbing import repo_path
+        from plumbing import recorded_argv
 
         for r in plan(a.profile):
             state = run_state(r.out)
@@ -569,7 +574,7 @@ def main(argv=None):
                 state = "old expert"
             elif state != "finished" and aggregated(a.profile, r):
                 state = "aggregated"
-            cmd = [repo_path(x) if os.path.isabs(x) else x for x in r.argv[1:]]  # as the runs record it
+            cmd = recorded_argv(r.argv[1:])  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {' '.join(cmd)}")
         return 0
     failed = {}

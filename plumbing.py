@@ -209,6 +209,11 @@ def file_sha256(path) -> str:
         return hashlib.sha256(f.read()).hexdigest()
 
 
+def recorded_argv(argv) -> list:
+    """A command line as runs record it: absolute paths made repo-relative."""
+    return [repo_path(a) if os.path.isabs(a) else a for a in argv]
+
+
 def repo_path(path) -> str:
     """A path as it is recorded: relative to the repository where it lies inside it."""
     p = Path(path).resolve()
@@ -403,7 +408,7 @@ def run_config(args, variant: str, device, **extra) -> dict:
 
     return {**asdict(args), "dataset": repo_path(args.dataset), "out": repo_path(args.out),
             "dataset_sha256": file_sha256(args.dataset), "variant": variant,
-            "argv": [repo_path(a) if os.path.isabs(a) else a for a in sys.argv], "git_commit": git_commit(),
+            "argv": recorded_argv(sys.argv), "git_commit": git_commit(),
             "device_used": str(device), "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
                                                      "stable_baselines3": stable_baselines3.__version__}, **extra}
 

@@ -9,14 +9,13 @@ given for that env, the expert's return as a line."""
 
 import csv
 import json
-import os
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from plumbing import repo_path
+from plumbing import recorded_argv
 
 ROOT = Path(__file__).resolve().parent
 
@@ -27,7 +26,7 @@ def summarize(run: Path) -> dict:
     with open(run / "progress.csv") as f:
         curve = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
     out = {"run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
-           "command": " ".join(["python"] + [repo_path(a) if os.path.isabs(a) else a for a in config["argv"]]),
+           "command": " ".join(["python"] + recorded_argv(config["argv"])),
            "seed": config["seed"],
            "git_commit": config["git_commit"], "summary": summary, "progress": curve}
     data = np.load(ROOT / config["dataset"])  # recorded relative to the repository
