@@ -421,6 +421,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                 continue
             status[r.name] = "done" if state == "finished" else (
                 f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{log_tail(log)}")
+            if state == "finished":
+                aggregate_run(profile, r)  # results/<profile>/runs/: ready to commit as each run lands
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
     finally:
@@ -441,25 +443,32 @@ def figures_dir(profile: str) -> Path:
             "ablation": ROOT / "figures" / "ablation"}.get(profile, ROOT / "runs" / "smoke" / "figures")
 
 
+def aggregate_run(profile: str, r: Run) -> bool:
+    """Write results/<profile>/runs/<name>.json for one finished run (the launcher calls it as each run ends, so
+    an interrupted profile keeps every aggregate it made). Returns whether the aggregate exists."""
+    from plumbing import write_text
+    from summarize_runs import summarize
+
+    target = results_dir(profile) / "runs" / f"{r.name}.json"
+    if r.finished() and data_changed(r):
+        print(f"not aggregated, {r.name} ran on an older {Path(r.dataset).relative_to(ROOT)}: rerun it")
+    elif r.finished():
+        try:
+            reduced = summarize(r.out)
+        except (OSError, ValueError, KeyError) as e:  # a damaged run file: the run counts as unfinished
+            print(f"not aggregated, a file of {r.name} does not parse: {e}")
+            return target.exists()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_text(target, json.dumps(reduced, separators=(",", ":")) + "\n")  # atomic: a kill leaves no half file
+    return target.exists()
+
+
 def aggregate(profile: str) -> dict:
     """results/<profile>/runs/<group>/<env>/<method>_seed<k>.json for every finished run (kept if the raw run
     is gone), results/<profile>/fig5_conditioned_q.json and bench_decisions_<env>.json."""
-    from summarize_runs import summarize
-
     res, done = results_dir(profile), 0
     for r in plan(profile):
-        target = res / "runs" / f"{r.name}.json"
-        if r.finished() and data_changed(r):
-            print(f"not aggregated, {r.name} ran on an older {Path(r.dataset).relative_to(ROOT)}: rerun it")
-        elif r.finished():
-            try:
-                reduced = summarize(r.out)
-            except (OSError, ValueError, KeyError) as e:  # a damaged run file: the run counts as unfinished
-                print(f"not aggregated, a file of {r.name} does not parse: {e}")
-                continue
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(json.dumps(reduced, separators=(",", ":")) + "\n")
-        done += target.exists()
+        done += aggregate_run(profile, r)
     p = PROFILES[profile]
     fig5_run = make_run(profile, "main", p.fig5_task, "smile", p.seeds[0], dataset_path(profile, p.fig5_task))
     if fig5_run.finished():
