@@ -440,7 +440,8 @@ def results_dir(profile: str) -> Path:
 
 def figures_dir(profile: str) -> Path:
     return {"quick": ROOT / "figures", "main3": ROOT / "figures" / "main3", "paper": ROOT / "figures" / "paper",
-            "ablation": ROOT / "figures" / "ablation"}.get(profile, ROOT / "runs" / "smoke" / "figures")
+            "ablation": ROOT / "figures" / "ablation", "online5e6": ROOT / "figures" / "online5e6"}.get(
+        profile, ROOT / "runs" / "smoke" / "figures")
 
 
 def aggregate_run(profile: str, r: Run) -> bool:

@@ -167,6 +167,14 @@ def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, mon
     assert ex.main(["--profile", "smoke", "--jobs", "1"]) == 1  # the failing run fails again
 
 
+def test_every_profile_but_smoke_draws_into_the_committed_figures_folder():
+    """The notebook's figures of a real profile land under figures/ (committed), the smoke test's under runs/."""
+    for profile in ex.PROFILES:
+        inside = ex.figures_dir(profile).is_relative_to(ex.ROOT / "figures")
+        assert inside == (profile != "smoke"), profile
+        assert ex.results_dir(profile).is_relative_to(ex.ROOT / "results") == (profile != "smoke"), profile
+
+
 def test_bad_profile_is_refused():
     with pytest.raises(SystemExit):
         ex.main(["--profile", "nope", "--list"])
