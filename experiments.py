@@ -422,7 +422,10 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             status[r.name] = "done" if state == "finished" else (
                 f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{log_tail(log)}")
             if state == "finished":
-                aggregate_run(profile, r)  # results/<profile>/runs/: ready to commit as each run lands
+                try:  # results/<profile>/runs/: ready to commit as each run lands
+                    aggregate_run(profile, r)
+                except Exception as e:  # noqa: BLE001  never let one aggregate stop the runs in flight
+                    bar.write(f"{r.name}: finished, but not aggregated ({type(e).__name__}: {e}); --aggregate retries")
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
     finally:

@@ -150,7 +150,12 @@ def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, mon
     runs[0].out.mkdir(parents=True)
     (runs[0].out / "summary.json").write_text('{"status": "finished"}')
     aggregated = []  # the launcher writes each finished run's aggregate as it lands, never a failed one's
-    monkeypatch.setattr(ex, "aggregate_run", lambda profile, r: aggregated.append(r.name))
+
+    def aggregate_run(profile, r):  # and an aggregate that fails does not stop the other runs
+        aggregated.append(r.name)
+        if r.name == runs[1].name:
+            raise ValueError("a damaged file")
+    monkeypatch.setattr(ex, "aggregate_run", aggregate_run)
     status = ex.run_profile("smoke", jobs=2, runs=runs)
     assert set(status) == {r.name for r in runs[1:]}  # the finished one was not launched
     assert sorted(aggregated) == sorted([runs[1].name, runs[4].name])
