@@ -442,9 +442,10 @@ def results_dir(profile: str) -> Path:
 
 
 def figures_dir(profile: str) -> Path:
-    return {"quick": ROOT / "figures", "main3": ROOT / "figures" / "main3", "paper": ROOT / "figures" / "paper",
-            "ablation": ROOT / "figures" / "ablation", "online5e6": ROOT / "figures" / "online5e6"}.get(
-        profile, ROOT / "runs" / "smoke" / "figures")
+    """figures/ for the quick profile (the README's figures), figures/<profile>/ for the other real ones."""
+    if profile == "smoke":
+        return ROOT / "runs" / "smoke" / "figures"
+    return ROOT / "figures" if profile == "quick" else ROOT / "figures" / profile
 
 
 def aggregate_run(profile: str, r: Run) -> bool:
