@@ -80,6 +80,10 @@ class Profile:
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
+# main3's online runs (3e5 env steps) are evaluated every 6e4 steps: at the default 3.2e5 they would be evaluated
+# only before training and at the end, so their second-half score would be one evaluation of 10 episodes
+MAIN3_ONLINE = ["--env-steps", "300000", "--eval-every-samples", "60000"]
+
 PROFILES = {
     "smoke": Profile(
         tasks=["HalfCheetah-v4"], seeds=[0], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
@@ -129,8 +133,8 @@ PROFILES = {
         reverse_tasks=["HalfCheetah-v4", "Hopper-v4"], ckpt_tasks=["Hopper-v4", "HalfCheetah-v4"],
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], long_runs=[],
-        fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=["--env-steps", "300000"],
-        fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None,
+        fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=MAIN3_ONLINE,
+        fraction_online_budget=MAIN3_ONLINE, data_flags=[], data_dir=None,
         reduced={m: ["--num-samples", "2e6"] for m in ("naive_spl", "reverse", "checkpoints", "fraction")}),
     # ONLINE5E6 (issue 14): GAIL and RIL-Co on HalfCheetah at 5e6 env steps (5x their default), to show where the
     # 1e6 numbers are heading; about 1.7 core-hours a run, resumable

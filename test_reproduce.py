@@ -89,6 +89,10 @@ def test_main3_and_ablation_plans():
     assert all(ex.budget_of(r) == 2e6 for r in main3 if r.group.startswith(("checkpoints", "reverse", "fraction"))
                and r.method not in ex.ONLINE)
     assert {r.env for r in main3 if r.group == "checkpoints"} == {"Hopper-v4", "HalfCheetah-v4"}
+    import baselines
+    for r in (r for r in main3 if r.method in ex.ONLINE):  # a second-half score of several evaluations, not one
+        a = baselines.parse_args(r.argv[2:])
+        assert a.env_steps == 300_000 and a.env_steps // a.eval_every_samples >= 4, r.name
     assert {(r.env, r.seed) for r in main3 if r.group == "fraction0.05"} == {
         (e, s) for e in ("HalfCheetah-v4", "Walker2d-v4") for s in (0, 1, 2)}
     ab = ex.plan("ablation")
