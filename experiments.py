@@ -286,6 +286,38 @@ def data_changed(run: Run) -> bool:
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
+def command_changed(run: Run) -> bool:
+    """The run folder's config.json records other arguments than the plan's command gives now (a profile's budget or
+    flags were changed after the run was made): it is not the planned run, so it is redone with --force, never mixed
+    in. Compared: every argument the config records, resolved by the CLI's own parser (so a default that changed
+    since counts, a flag spelled out at its default does not); not those that leave the computation alone (--out,
+    --device, --threads, --force), nor the data set, which data_changed compares by its hash."""
+    from dataclasses import asdict
+
+    from plumbing import RunFolder
+
+    if len(run.argv) < 2 or Path(run.argv[1]).name not in ("smile.py", "baselines.py"):
+        return False
+    try:
+        made = json.loads((run.out / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(made, dict):
+        return False
+    if Path(run.argv[1]).name == "smile.py":
+        import smile as cli
+    else:
+        import baselines as cli
+    want = asdict(cli.parse_args(run.argv[2:]))
+    skip = RunFolder.IGNORED | {"dataset"}
+    return any(k in made and json.dumps(made[k]) != json.dumps(v) for k, v in want.items() if k not in skip)
+
+
+def outdated(run: Run) -> bool:
+    """The run folder holds a run of an older data set or of another command than the plan's: redo it with --force."""
+    return data_changed(run) or command_changed(run)
+
+
 def from_old_expert(profile: str, run: Run) -> bool:
     """The run's aggregate under results/<profile>/runs/ records another expert return than the shipped card's."""
     try:
@@ -299,7 +331,7 @@ def up_to_date(profile: str, run: Run) -> bool:
     """Done, and on the data sets of the shipped experts: a finished folder on the data set there now, or (no
     finished folder) an aggregate made from the shipped expert. Everything else is (re)run."""
     if run_state(run.out) == "finished":
-        return not data_changed(run)
+        return not outdated(run)
     return aggregated(profile, run) and not from_old_expert(profile, run)
 
 
@@ -401,7 +433,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         if not Path(r.dataset).exists():
             return False
         tries[r.name] = tries.get(r.name, 0) + 1
-        argv = [*r.argv, "--force"] if data_changed(r) else r.argv  # its folder holds a run on the old data: redo
+        argv = [*r.argv, "--force"] if outdated(r) else r.argv  # its folder holds a run of old data or flags: redo
         pending[task.remote(argv, str(ROOT), str(log))] = (r, log)
         return True
 
@@ -461,6 +493,8 @@ def aggregate_run(profile: str, r: Run) -> bool:
     target = results_dir(profile) / "runs" / f"{r.name}.json"
     if r.finished() and data_changed(r):
         print(f"not aggregated, {r.name} ran on an older {Path(r.dataset).relative_to(ROOT)}: rerun it")
+    elif r.finished() and command_changed(r):
+        print(f"not aggregated, {r.name} ran with other arguments than the plan's now: rerun it")
     elif r.finished():
         try:
             reduced = summarize(r.out)
@@ -590,6 +624,8 @@ def main(argv=None):
             state = run_state(r.out)
             if (state == "finished" and data_changed(r)) or (state != "finished" and from_old_expert(a.profile, r)):
                 state = "old expert"
+            elif command_changed(r):
+                state = "other args"  # its folder ran other arguments than the plan's now: launching redoes it
             elif state != "finished" and aggregated(a.profile, r):
                 state = "aggregated"
             cmd = recorded_argv(r.argv[1:])  # as the runs record it

@@ -210,6 +210,38 @@ def test_launcher_refuses_data_made_from_an_older_expert(tmp_path, monkeypatch):
     assert "collect_demos.py --env Hopper-v4" in str(e.value) and "--force" in str(e.value)
 
 
+def test_a_run_made_with_other_arguments_is_redone(tmp_path):
+    """A finished folder whose config.json records other arguments than the plan's command gives now (a profile's
+    budget or flags changed since) is out of date, and is redone with --force; one made by the same command, by one
+    that spells a default out, or under arguments its config does not record, is not."""
+    from dataclasses import asdict
+
+    import baselines
+    out = tmp_path / "gail"
+    argv = [sys.executable, "baselines.py", "--algo", "gail", "--env", "Hopper-v4", "--out", str(out),
+            "--env-steps", "300000"]
+    run = ex.Run("main", "Hopper-v4", "gail", 0, str(tmp_path / "noise.npz"), argv, out)
+    out.mkdir()
+    (out / "summary.json").write_text('{"status": "finished"}')
+    made = asdict(baselines.parse_args(argv[2:]))
+    (out / "config.json").write_text(json.dumps({**made, "out": "elsewhere", "device": "cuda", "argv": ["x"]}))
+    assert not ex.command_changed(run) and ex.up_to_date("smoke", run)
+    run.argv = [*argv, "--eval-every-samples", str(made["eval_every_samples"])]  # a default spelled out
+    assert not ex.command_changed(run) and ex.up_to_date("smoke", run)
+    run.argv = [*argv, "--eval-every-samples", "60000"]  # the plan's evaluation interval changed
+    assert ex.command_changed(run) and ex.outdated(run) and not ex.up_to_date("smoke", run)
+    (out / "config.json").write_text(json.dumps({k: v for k, v in made.items() if k != "eval_every_samples"}))
+    assert not ex.command_changed(run)  # a flag added after the run was made is not compared
+    s_out = tmp_path / "smile"  # SMILE made under the old default (raw observations), planned under the new one
+    s_argv = [sys.executable, "smile.py", "--env", "Hopper-v4", "--out", str(s_out)]
+    s_run = ex.Run("main", "Hopper-v4", "smile", 0, str(tmp_path / "noise.npz"), s_argv, s_out)
+    s_out.mkdir()
+    (s_out / "config.json").write_text(json.dumps(asdict(smile.parse_args([*s_argv[2:], "--no-normalize-obs"]))))
+    assert ex.command_changed(s_run)
+    s_run.argv = [*s_argv, "--no-normalize-obs"]
+    assert not ex.command_changed(s_run)
+
+
 def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
     """Once the data set is remade from a new expert, a finished folder on the old data set and an aggregate that
     records the old expert's return are both out of date: the launcher reruns them (the folder with --force);
