@@ -106,8 +106,9 @@ def test_main3_and_ablation_plans():
             assert smile.parse_args(r.argv[2:]).normalize_obs == (r.method == "smile_normalize_obs"), r.name
     assert all(smile.parse_args(r.argv[2:]).normalize_obs for r in main3 if r.argv[1] == "smile.py")  # the default
     assert any("checkpoints.npz" in r.dataset for r in ab)
-    est = ex.estimate("main3")
+    est = ex.estimate("paper")  # never run here, so every run is still to do whatever main3 has finished
     assert est["core_hours"] > 0 and set(est["per_method"]) >= {"smile", "bc", "gail"}
+    assert 0 <= ex.estimate("main3")["core_hours"] < est["core_hours"]  # only main3's unfinished runs count
 
 
 def test_run_state_reads_the_summary_and_counts_damaged_files_as_unfinished(tmp_path):
