@@ -505,7 +505,7 @@ def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
     The actor is evaluated batched over all running episodes that share it."""
     import gymnasium as gym
 
-    from plumbing import episode_limit  # the task's own limit (Reacher: 50), capped at max_steps
+    from plumbing.evaluation import episode_limit  # the task's own limit (Reacher: 50), capped at max_steps
 
     n = len(seeds)
     envs = [gym.make(env_id, max_episode_steps=episode_limit(env_id, max_steps)) for _ in range(n)]
@@ -606,6 +606,21 @@ def collect(args: Args) -> Path:
         print(f"  {label}: {m.sum()} trajectories, return {data['traj_returns'][m].mean():9.1f} "
               f"+- {data['traj_returns'][m].std():7.1f}")
     return out
+
+
+def make_default_dataset(path, env_id: str) -> None:
+    """The command lines' default data set, data/<env>/noise.npz, made with the shipped expert when it is missing.
+    smile.py and the baselines call it before they seed anything: making the data draws random numbers, and a
+    first run must give the same numbers as every later one."""
+    path = Path(path).resolve()
+    if path.exists() or path != (ROOT / "data" / env_id / "noise.npz").resolve():
+        return
+    if not (ROOT / "experts" / env_id / "expert.pt").exists():
+        return  # no shipped expert: load_dataset then says how to make a data set
+    from plumbing.rundir import repo_path
+
+    print(f"{repo_path(path)} is missing: making it with the shipped expert (python collect_demos.py --env {env_id})")
+    collect(parse_args(["--env", env_id]))
 
 
 def main(argv=None):

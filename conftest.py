@@ -39,9 +39,13 @@ def tiny_dataset(tmp_path_factory):
     return path
 
 
+def command(script: str) -> list:
+    """The argv that starts a command line: smile.py and collect_demos.py as files, "baselines" as a module."""
+    return [sys.executable, "-m", "baselines"] if script == "baselines" else [sys.executable, str(ROOT / script)]
+
+
 def run_cli(*argv, timeout=300, script="smile.py"):
-    return subprocess.run([sys.executable, str(ROOT / script), *argv], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run([*command(script), *argv], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
 def read_progress(out):

@@ -12,24 +12,24 @@ the current policy, and the demonstrations that are not better than the policy a
     python smile.py --env HalfCheetah-v4 --no-filter       # ablation: SMILE w/o filtering
     python smile.py --env Hopper-v4 --naive-spl --seed 1   # ablation: naive self-paced learning
 
-Map of this file to the paper:
+Map of this file to the paper (the method, top to bottom; it does no I/O):
     Args ........................ Appendix "Hyperparameters"
     diffusion_schedule, q_sample  Eq. 6-7  (beta_t, sigma_t = sqrt(sum_k<=t beta_k^2), a_t = a_0 + sigma_t eps)
     Denoiser, denoiser_loss ..... Eq. 8    (eps_theta(s, a_t, t))
     draw_t_eps .................. Alg. 1   (t ~ U{1..T}, eps ~ N(0, I))
-    update_denoiser ............. Alg. 1   (10 passes of Eq. 8, one Adam step; step_if_finite)
     Policy, one_shot_estimate,
-    posterior_mean, policy_loss . Eq. 9-10 (one-step generator pi_phi), update_policy (Alg. 1)
+    posterior_mean, policy_loss . Eq. 9-10 (one-step generator pi_phi)
     ema_step .................... Alg. 1   (EMA copies, used for evaluation and filtering)
     conditioned_q ............... Eq. 13, Prop. 3.3-3.4
     predicted_steps ............. Sec. 3.3 t(tau)
-    self_motivated_filter ....... Alg. 2   (keep t(tau) > 1; below the minimum of 10: stop, freeze eps_theta)
+    self_motivated_filter ....... Alg. 2   (keep t(tau) > 1; below the minimum of 10: stop)
     naive_spl_filter ............ Appendix "Comparison to Naive Self-Paced Learning"
     reverse_sample .............. Appendix "Comparison to Naive Reverse Process"
-    TrainState .................. everything Alg. 1 updates (saved at every evaluation; runs resume from it)
-    acting_policy ............... the policy that acts and is compared with the data (pi_phi, or naive reverse)
-    train ....................... Alg. 1   (the loop)
-    main ........................ plumbing: data, run folder, evaluation, files (plumbing.py)
+    TrainState .................. everything Alg. 1 updates (runs resume from it exactly)
+    update_denoiser, update_policy  Alg. 1 (10 passes of Eq. 8 and one Adam step; one pass of Eq. 10)
+    self_motivated_step, naive_spl_step  one filter pass on D (Alg. 2, or the naive SPL ablation)
+    Hooks, train ................ Alg. 1   (the loop; evaluation and saving are hooks)
+Below the method: main, run, load_run: the command line, the run folder and evaluation (plumbing/).
 """
 
 from __future__ import annotations
@@ -40,14 +40,14 @@ import sys
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 import torch.nn as nn
-from tqdm import tqdm
 
-import plumbing
-from plumbing import ROOT, arg
+from plumbing import ROOT, demos, evaluation, flags, rundir
+from plumbing.flags import arg
 
 
 # === Hyperparameters (the paper's defaults; every field cites its source) ===========================
@@ -71,17 +71,17 @@ class Args:
     T: int = arg(10, "T, number of diffusion steps (App.: 10)", ">=1")
     beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)", ">0")
     beta_end: float = arg(0.6, "beta_T (App.: to 0.6)", ">0")
-    authors_betas: bool = arg(False, "use the authors' arange(0.05, 0.6, 0.055): beta_T = 0.545 (note Sec. 2)")
+    authors_betas: bool = arg(False, "use the authors' arange(0.05, 0.6, 0.055), which stops at beta_T = 0.545")
     denoiser_loss: str = arg("l1", "'l1' (App.: 'l1-norm performs better') or 'l2' (Eq. 8)", choices=("l1", "l2"))
     hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)", ">=1")
     # one-step generator (Sec. 3.2)
     posterior_weight: bool = arg(False, "Eq. 10 as written: distance of the posterior means, i.e. weight (beta_t^2/sigma_t^2)^2")
     policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of a_0) or "
-                             "'action' (the demonstrated a_0 of the kept data, as BC does; ours, issue 12)",
-                             choices=("one-shot", "action"))
+                             "'action' (the demonstrated a_0 of the kept data, as BC does; ours, for the SMILE-vs-BC "
+                             "ablation)", choices=("one-shot", "action"))
     normalize_obs: bool = arg(True, "standardise observations with the data set's mean and std inside both networks, "
-                              "as the BC baseline does (ours, issue 12: the paper does not say; the authors' code feeds "
-                              "raw observations, --no-normalize-obs)")
+                              "as the BC baseline does (ours: the paper does not say; the authors' code feeds raw "
+                              "observations, --no-normalize-obs)")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
     lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)", ">0")
@@ -103,13 +103,13 @@ class Args:
     max_episode_steps: int = arg(1000, "episode length limit of evaluation (capped by the task's own limit)", ">=1")
 
     def __post_init__(self):
-        plumbing.check_ranges(self)
+        flags.check_ranges(self)
         if sum([not self.filter, self.naive_reverse, self.naive_spl]) > 1:
             raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
         if not (self.beta_start <= self.beta_end and self.filter_threshold <= self.T):
             raise ValueError(f"need --beta-start <= --beta-end and --filter-threshold <= T (= {self.T})")
-        plumbing.check_env_id(self.env)
-        plumbing.check_device(self.device)
+        flags.check_env_id(self.env)
+        flags.check_device(self.device)
         self.variant = ("smile_no_filter" if not self.filter else "naive_reverse" if self.naive_reverse
                         else "naive_spl" if self.naive_spl else "smile")
         self.iterations = self.iterations or int(math.ceil(self.num_samples / self.batch_size))  # Alg. 1: step*B < 2e7
@@ -118,13 +118,12 @@ class Args:
 
 
 # === Policy-wise diffusion (Sec. 3.1) ===============================================================
-def diffusion_schedule(args: Args):
+def diffusion_schedule(T: int, beta_start: float, beta_end: float, authors_betas: bool = False):
     """beta_1..beta_T linear (App.), sigma_t = sqrt(sum_{k<=t} beta_k^2) (Eq. 7), index 0 is sigma_0 = 0."""
-    if args.authors_betas:  # NOTE: the authors' arange excludes the end point: beta_T = 0.545, not 0.6
-        step = (args.beta_end - args.beta_start) / args.T
-        betas = torch.arange(args.beta_start, args.beta_end, step, dtype=torch.float64)[: args.T]
+    if authors_betas:  # NOTE: the authors' arange excludes the end point: beta_T = 0.545, not 0.6
+        betas = torch.arange(beta_start, beta_end, (beta_end - beta_start) / T, dtype=torch.float64)[:T]
     else:
-        betas = torch.linspace(args.beta_start, args.beta_end, args.T, dtype=torch.float64)
+        betas = torch.linspace(beta_start, beta_end, T, dtype=torch.float64)
     betas = torch.cat([torch.zeros(1, dtype=torch.float64), betas])  # (T+1,), beta_0 unused
     sigmas = torch.sqrt(torch.cumsum(betas**2, 0))  # Eq. 7: sigma_t^2 = sum_{k<=t} beta_k^2; sigma_0 = 0
     return betas.float(), sigmas.float()
@@ -170,7 +169,7 @@ class Denoiser(nn.Module):
 class Policy(nn.Module):
     """pi_phi(a|s): deterministic MLP obs -> 128 -> 128 -> act with Tanh, orthogonal init.
     NOTE: the authors' policy has a Gaussian head whose log-std never gets a gradient and whose mean
-    is always used (note Sec. 1), so we keep the mean network only."""
+    is always used (in training, evaluation and filtering), so we keep the mean network only."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 128, obs_stats=None):
         super().__init__()
@@ -229,7 +228,7 @@ def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_w
     mu_t is linear in a_0, so this is (beta_t^2/sigma_t^2)^2 || pi_phi(s) - hat a_0 ||^2.
     NOTE: like the authors we drop that weight by default (an L_simple-style MSE onto hat a_0);
     --posterior-weight computes Eq. 10 as written. --policy-target action puts the demonstrated a_0
-    in place of hat a_0 (ours: BC's target inside SMILE, for the ablation of issue 12)."""
+    in place of hat a_0 (ours: BC's target inside SMILE, for the SMILE-vs-BC ablation)."""
     act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7
     with torch.no_grad():  # stop-gradient on eps_theta (Sec. 3.2)
         act_0_hat = one_shot_estimate(denoiser, obs, act_t, t, sigmas) if target == "one-shot" else act_0  # (B, act_dim)
@@ -239,15 +238,15 @@ def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_w
     return diff.pow(2).sum(-1).mean()
 
 
-def ema_step(ema: nn.Module, model: nn.Module, iteration: int, args: Args):
+def ema_step(ema: nn.Module, model: nn.Module, iteration: int, start: int, decay: float):
     """Alg. 1's EMA copy: before ema_start it is reset to the live weights; after, theta_ema <- decay * theta_ema
     + (1 - decay) * theta (the authors' EMA.update_model_average)."""
     with torch.no_grad():
-        if iteration < args.ema_start:
+        if iteration < start:
             ema.load_state_dict(model.state_dict())  # warm-up: follow the live weights
             return
         for p_ema, p in zip(ema.parameters(), model.parameters()):
-            p_ema.lerp_(p, 1 - args.ema_decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
+            p_ema.lerp_(p, 1 - decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
 
 
 # === Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2) ============================================
@@ -279,17 +278,18 @@ def predicted_steps(Q, traj_id, n_traj, zero_sigma=True):
     return Q_traj[:, 1:].argmax(1) + 1  # t(tau) without the sigma_0 candidate (authors' default)
 
 
-def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas, args: Args):
+def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas, threshold: int = 1,
+                          min_trajectories: int = 10, zero_sigma: bool = True):
     """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep
-    those with t(tau) > 1 (App.: drop when t(tau) <= 1). If fewer than args.min_trajectories (10)
-    would remain, D stays as it is and filtering stops for good (Sec. 4.3), which also freezes
-    eps_theta unless --no-freeze-denoiser. Returns (t_tau, new D, stop)."""
+    those with t(tau) > threshold (App.: drop when t(tau) <= 1). If fewer than min_trajectories (10)
+    would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3).
+    Returns (t_tau, new D, stop)."""
     rows = kept_traj[traj_id]  # the samples of D
     act_pi = policy(obs[rows])  # a^{pi_phi}(s), deterministic (Alg. 2; the EMA policy needs no gradient)
     Q = conditioned_q(denoiser, obs[rows], act[rows], act_pi, sigmas)  # Eq. 13: Q_t'(a | a^pi, s)
-    t_tau = predicted_steps(Q, traj_id[rows], len(kept_traj), args.zero_sigma)  # t(tau), (n_traj,)
-    keep = kept_traj & (t_tau > args.filter_threshold)  # Alg. 2: keep the better demonstrations
-    stop = int(keep.sum()) < args.min_trajectories  # Sec. 4.3: the minimum ends filtering
+    t_tau = predicted_steps(Q, traj_id[rows], len(kept_traj), zero_sigma)  # t(tau), (n_traj,)
+    keep = kept_traj & (t_tau > threshold)  # Alg. 2: keep the better demonstrations
+    stop = int(keep.sum()) < min_trajectories  # Sec. 4.3: the minimum ends filtering
     return t_tau, (kept_traj if stop else keep), stop
 
 
@@ -317,14 +317,15 @@ def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
         return act
 
 
-# === Training state and the loop (Alg. 1) ===========================================================
+# === Training state (everything Alg. 1 changes) =====================================================
 class TrainState:
     """Everything Alg. 1 changes: networks, EMA copies, optimisers, random generators, the iteration,
     the current data set D (trajectories, and samples for naive SPL), the filter and freeze flags,
     and the logs. state_dict() / load_state_dict() save and resume a run exactly."""
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, n_traj: int, n_rows: int, device, obs_stats=None):
-        self.betas, self.sigmas = (x.to(device) for x in diffusion_schedule(args))  # Eq. 6-7
+        self.betas, self.sigmas = (x.to(device) for x in diffusion_schedule(args.T, args.beta_start, args.beta_end,
+                                                                             args.authors_betas))  # Eq. 6-7
         self.denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden, obs_stats).to(device)  # eps_theta
         self.policy = Policy(obs_dim, act_dim, args.hidden, obs_stats).to(device)  # pi_phi
         self.opt_denoiser = torch.optim.Adam(self.denoiser.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
@@ -358,6 +359,20 @@ class TrainState:
                 setattr(self, k, v)
 
 
+def samples_of_d(state: TrainState, traj_id):
+    """Row indices of the current data set D: the samples of the kept trajectories (and kept samples, naive SPL)."""
+    return torch.nonzero(state.kept_rows & state.kept_traj[traj_id]).flatten()
+
+
+def acting_policy(state: TrainState, naive_reverse: bool = False):
+    """The policy that acts and that the filter compares the demonstrations with: the EMA pi_phi, or for
+    naive reverse T steps of denoising with the EMA eps_theta."""
+    if naive_reverse:
+        return lambda obs: reverse_sample(state.ema_denoiser, obs, state.betas, state.sigmas, state.gen_eval)
+    return state.ema_policy
+
+
+# === Alg. 1's steps =================================================================================
 def step_if_finite(opt, loss):
     """Backward and one Adam step, unless the loss is NaN/inf (the run then stops as diverged)."""
     if torch.isfinite(loss):
@@ -366,146 +381,173 @@ def step_if_finite(opt, loss):
     return loss.detach()
 
 
-def update_denoiser(state: TrainState, obs, act_0, args: Args):
-    """Alg. 1: `denoiser_passes` passes of Eq. 8 on the batch, accumulated, then one Adam step. The passes
-    are fused into one forward over passes x batch rows (same gradient: see denoiser_loss). Returns the loss;
-    a non-finite loss is returned without a step."""
-    P = args.denoiser_passes
+def update_denoiser(state: TrainState, obs, act_0, passes: int = 10, kind: str = "l1"):
+    """Alg. 1: `passes` passes of Eq. 8 on the batch, accumulated, then one Adam step. The passes are fused into
+    one forward over passes x batch rows (same gradient: see denoiser_loss). Returns the loss; a non-finite loss
+    is returned without a step."""
     state.opt_denoiser.zero_grad(set_to_none=True)
-    t, eps = draw_t_eps(P * args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
-    loss = denoiser_loss(state.denoiser, obs.repeat(P, 1), act_0.repeat(P, 1), t, eps, state.sigmas, args.denoiser_loss)
+    t, eps = draw_t_eps(passes * len(obs), act_0.shape[1], len(state.sigmas) - 1, state.gen, act_0.device)
+    loss = denoiser_loss(state.denoiser, obs.repeat(passes, 1), act_0.repeat(passes, 1), t, eps, state.sigmas, kind)
     return step_if_finite(state.opt_denoiser, loss)
 
 
-def update_policy(state: TrainState, obs, act_0, args: Args):
+def update_policy(state: TrainState, obs, act_0, posterior_weight: bool = False, target: str = "one-shot"):
     """Alg. 1: one pass of Eq. 10 and an Adam step on pi_phi (non-finite: no step)."""
     state.opt_policy.zero_grad(set_to_none=True)
-    t, eps = draw_t_eps(args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
-    loss = policy_loss(state.policy, state.denoiser, obs, act_0, t, eps, state.betas, state.sigmas, args.posterior_weight,
-                       args.policy_target)
+    t, eps = draw_t_eps(len(obs), act_0.shape[1], len(state.sigmas) - 1, state.gen, act_0.device)
+    loss = policy_loss(state.policy, state.denoiser, obs, act_0, t, eps, state.betas, state.sigmas, posterior_weight, target)
     return step_if_finite(state.opt_policy, loss)
 
 
-def acting_policy(args: Args, state: TrainState):
-    """The policy that acts and that the filter compares the demonstrations with: the EMA pi_phi, or for
-    naive reverse T steps of denoising with the EMA eps_theta."""
-    if args.naive_reverse:
-        return lambda obs: reverse_sample(state.ema_denoiser, obs, state.betas, state.sigmas, state.gen_eval)
-    return state.ema_policy
+def self_motivated_step(state: TrainState, act_fn, obs_all, act_all, traj_id, args: Args):
+    """One filter pass of SMILE (Alg. 2) on D, logged per trajectory of D. When it stops filtering (Sec. 4.3),
+    eps_theta and its EMA copy freeze (the authors' paper-era code; --no-freeze-denoiser keeps them training)."""
+    before = torch.nonzero(state.kept_traj).flatten().tolist()
+    t_tau, kept, stop = self_motivated_filter(state.ema_denoiser, act_fn, obs_all, act_all, traj_id, state.kept_traj,
+                                              state.sigmas, args.filter_threshold, args.min_trajectories, args.zero_sigma)
+    state.filter_log += [[state.iteration, k, int(t_tau[k]), int(bool(kept[k])), int(not stop)] for k in before]
+    state.kept_traj.copy_(kept)
+    if stop:
+        state.filtering, state.train_denoiser = False, not args.freeze_denoiser
 
 
-def train(args: Args, state: TrainState, obs_all, act_all, traj_id, evaluate, checkpoint, bar) -> str:
-    """Alg. 1 from state.iteration on. evaluate(state) logs one evaluation; checkpoint(state) saves the whole
-    state after each evaluation and its filter pass; bar: a tqdm bar. Returns the status the run ends with."""
-    act_fn = acting_policy(args, state)
-    if not state.evals:  # the untrained policy's return, at iteration 0
-        evaluate(state)
-        checkpoint(state)
-    rows = None
+def naive_spl_step(state: TrainState, act_fn, obs_all, act_all, traj_id, args: Args):
+    """One pass of naive SPL (App.): drop the samples the policy already fits; a trajectory stays in D while one
+    of its samples does, and an empty D ends the run. --spl-rule median fixes the threshold at the first pass."""
+    before = torch.nonzero(state.kept_traj).flatten().tolist()
+    if state.spl_threshold is None:  # --spl-rule median: the median loss over D at the first pass
+        rows = samples_of_d(state, traj_id)
+        state.spl_threshold = float(spl_loss(act_fn, obs_all[rows], act_all[rows]).median())
+    state.kept_rows = naive_spl_filter(act_fn, obs_all, act_all, state.kept_rows, state.spl_threshold)
+    alive = torch.bincount(traj_id[state.kept_rows], minlength=len(state.kept_traj)) > 0
+    state.filter_log += [[state.iteration, k, "", int(bool(alive[k])), 1] for k in before]
+    state.kept_traj.copy_(alive)
+    state.filtering = bool(state.kept_rows.any())
+
+
+# === Alg. 1: the loop ===============================================================================
+@dataclass
+class Hooks:
+    """What train() calls out to. Each may read the TrainState; none changes it.
+        evaluate(state, act_fn) -> np.ndarray  returns of deterministic episodes of act_fn (the acting policy)
+        save(state)     persist the whole state: after each evaluation and the filter pass of the same iteration
+        step()          one iteration is done (a progress bar)
+        log(line)       a line for the user (divergence)
+    The defaults do nothing (an evaluation returns NaN), for tests and notebooks."""
+    evaluate: Callable = lambda state, act_fn: np.full(1, np.nan)
+    save: Callable = lambda state: None
+    step: Callable = lambda: None
+    log: Callable = lambda line: None
+
+
+def record_evaluation(state: TrainState, hooks: Hooks, act_fn, args: Args, traj_id, clock: float):
+    """Not in Alg. 1: one point of the learning curve, the acting policy's return, kept in the state's logs."""
+    state.gen_eval.manual_seed(args.seed + evaluation.EVAL_SEED)  # naive reverse: the same a_T at every evaluation
+    returns = hooks.evaluate(state, act_fn)
+    it, state.wall_s = state.iteration, time.time() - clock
+    state.evals[it] = returns
+    if state.losses:
+        state.loss_mean, state.losses = tuple(np.mean(state.losses, 0)), []
+    state.progress.append(rundir.progress_row(it, it * args.batch_size, returns, int(state.kept_traj.sum()),
+                                              len(samples_of_d(state, traj_id)), *state.loss_mean, state.wall_s))
+
+
+def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks = Hooks()) -> str:
+    """Alg. 1 from state.iteration on, over the demonstrations obs_all, act_all (N rows, traj_id: each row's
+    trajectory). Returns the status the run ends with: finished, diverged, or stopped (naive SPL emptied D)."""
+    act_fn = acting_policy(state, args.naive_reverse)
+    filter_step = naive_spl_step if args.naive_spl else self_motivated_step  # chosen once: Alg. 2, or the ablation
+    clock = time.time() - state.wall_s  # wall time counts every segment of a resumed run
+    if not state.evals:  # not in Alg. 1: the untrained policy's return, the curve's first point
+        record_evaluation(state, hooks, act_fn, args, traj_id, clock)
+        hooks.save(state)
+    rows = samples_of_d(state, traj_id)
     while state.iteration < args.iterations:  # Alg. 1: while step * batch_size < 2e7
-        t_iter = time.perf_counter()
-        if rows is None:  # the samples of the current data set D
-            rows = torch.nonzero(state.kept_rows & state.kept_traj[traj_id]).flatten()
-        if len(rows) == 0:
+        if len(rows) == 0:  # only naive SPL empties D
             if state.iteration not in state.evals:
-                evaluate(state)
-                checkpoint(state)
+                record_evaluation(state, hooks, act_fn, args, traj_id, clock)
+                hooks.save(state)
             return "stopped: naive SPL dropped every sample"
+        t_iter = time.perf_counter()
         batch = rows[torch.randint(len(rows), (args.batch_size,), generator=state.gen, device=rows.device)]
         obs, act_0 = obs_all[batch], act_all[batch]  # Alg. 1: (s, a) ~ D
-        d_loss = update_denoiser(state, obs, act_0, args) if state.train_denoiser else torch.tensor(float("nan"))  # Eq. 8
-        p_loss = update_policy(state, obs, act_0, args)  # Alg. 1: Eq. 10
+        d_loss = (update_denoiser(state, obs, act_0, args.denoiser_passes, args.denoiser_loss)  # Alg. 1: Eq. 8
+                  if state.train_denoiser else torch.tensor(float("nan")))
+        p_loss = update_policy(state, obs, act_0, args.posterior_weight, args.policy_target)  # Alg. 1: Eq. 10
         if not torch.isfinite(p_loss) or (state.train_denoiser and not torch.isfinite(d_loss)):
-            print(f"\ndiverged at iteration {state.iteration}: denoiser loss {float(d_loss)}, policy loss "
-                  f"{float(p_loss)}; the last finite weights are kept (try a lower --lr)", file=sys.stderr)
+            hooks.log(f"diverged at iteration {state.iteration}: denoiser loss {float(d_loss)}, policy loss "
+                      f"{float(p_loss)}; the last finite weights are kept (try a lower --lr)")
             return "diverged"
-        if state.iteration % args.ema_every == 0:  # Alg. 1: EMA every 10 iterations
-            if state.train_denoiser:
-                ema_step(state.ema_denoiser, state.denoiser, state.iteration, args)
-            ema_step(state.ema_policy, state.policy, state.iteration, args)
+        if state.iteration % args.ema_every == 0:  # Alg. 1: step the EMA every 10 iterations
+            if state.train_denoiser:  # NOTE: a frozen eps_theta keeps its EMA copy as it is
+                ema_step(state.ema_denoiser, state.denoiser, state.iteration, args.ema_start, args.ema_decay)
+            ema_step(state.ema_policy, state.policy, state.iteration, args.ema_start, args.ema_decay)
         state.iteration = it = state.iteration + 1
         if it % 100 == 0:
             state.losses.append((float(d_loss), float(p_loss)))
         state.train_s += time.perf_counter() - t_iter
-        bar.update(1)
-        evaluation = it % args.eval_every == 0 or it == args.iterations
-        if evaluation:  # Alg. 1: evaluate every 2500 iterations
-            evaluate(state)
+        hooks.step()
+        evaluated = it % args.eval_every == 0 or it == args.iterations
+        if evaluated:
+            record_evaluation(state, hooks, act_fn, args, traj_id, clock)
         if state.filtering and it % args.filter_every == 0 and it < args.iterations:  # Alg. 1: filter every 2500
-            before = torch.nonzero(state.kept_traj).flatten().tolist()
-            if args.naive_spl:
-                if state.spl_threshold is None:  # --spl-rule median: the median loss over D at the first pass
-                    state.spl_threshold = float(spl_loss(act_fn, obs_all[rows], act_all[rows]).median())
-                state.kept_rows = naive_spl_filter(act_fn, obs_all, act_all, state.kept_rows, state.spl_threshold)
-                alive = torch.bincount(traj_id[state.kept_rows], minlength=len(state.kept_traj)) > 0
-                state.filter_log += [[it, k, "", int(bool(alive[k])), 1] for k in before]
-                state.kept_traj.copy_(alive)
-                state.filtering = bool(state.kept_rows.any())  # an empty D ends naive SPL
-            else:
-                t_tau, kept, stop = self_motivated_filter(state.ema_denoiser, act_fn, obs_all, act_all, traj_id,
-                                                          state.kept_traj, state.sigmas, args)  # Alg. 2
-                state.filter_log += [[it, k, int(t_tau[k]), int(bool(kept[k])), int(not stop)] for k in before]
-                state.kept_traj.copy_(kept)
-                if stop:  # Sec. 4.3: filtering ends; the authors' paper-era code also freezes eps_theta
-                    state.filtering, state.train_denoiser = False, not args.freeze_denoiser
-            rows = None
-        if evaluation:
-            checkpoint(state)
+            filter_step(state, act_fn, obs_all, act_all, traj_id, args)  # Alg. 2
+            rows = samples_of_d(state, traj_id)
+        if evaluated:
+            hooks.save(state)
     return "finished"
 
 
-# === Plumbing: one run from the command line (folders, data, evaluation and files live in plumbing.py) ===
+# === Plumbing: one run from the command line (folders, data, evaluation and files live in plumbing/) ===
 def main(args: Args) -> dict:
     """Train and evaluate one run; write config.json, progress.csv, filter.csv, eval.npz, model.pt, state.pt
     (all atomically, at every evaluation) and summary.json. Resumes an unfinished run in --out."""
-    return plumbing.launch(args, args.variant, run, lambda saved, status: summary_of(args, saved, status))
+    import collect_demos
+
+    collect_demos.make_default_dataset(args.dataset, args.env)  # before anything is seeded: see its docstring
+    return rundir.launch(args, args.variant, run, lambda saved, status: summary_of(args, saved, status))
 
 
 def summary_of(args: Args, saved: dict | None, status: str) -> dict:
     """summary.json from a TrainState.state_dict() (None: nothing was saved yet)."""
     saved = saved or {"evals": {}, "iteration": 0, "wall_s": 0.0, "train_s": 0.0, "kept_traj": None}
     kept = None if saved["kept_traj"] is None else torch.nonzero(saved["kept_traj"]).flatten().tolist()
-    return plumbing.summary(args, args.variant, status, saved["evals"], saved["iteration"], saved["iteration"] * args.batch_size,
-                            saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
-                            kept_trajectories=kept, **({"spl_threshold": saved.get("spl_threshold")} if args.naive_spl else {}))
+    return rundir.summary(args, args.variant, status, saved["evals"], saved["iteration"], saved["iteration"] * args.batch_size,
+                          saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
+                          kept_trajectories=kept, **({"spl_threshold": saved.get("spl_threshold")} if args.naive_spl else {}))
 
 
 def run(args: Args, folder, signals, env, data, device) -> tuple:
-    """Build (or resume) the TrainState, train with evaluation and saves; returns (status, state_dict)."""
-    obs_all, act_all, traj_id = plumbing.as_tensors(data, device)  # (N, obs_dim), (N, act_dim), (N,)
+    """Build (or resume) the TrainState and train it, with evaluation and saves as hooks; returns (status, state_dict)."""
+    from tqdm import tqdm
+
+    obs_all, act_all, traj_id = demos.as_tensors(data, device)  # (N, obs_dim), (N, act_dim), (N,)
     obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None  # as the BC baseline
     state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device, obs_stats)
     if folder.resume and (saved := folder.load_state()) is not None:
         state.load_state_dict(saved)
-        print(f"resuming {folder.out} from iteration {state.iteration}", file=sys.stderr)
-    actor = plumbing.Actor(acting_policy(args, state), env.action_space, device)
-    eval_env = plumbing.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+        print(f"resuming {rundir.repo_path(folder.out)} from iteration {state.iteration}", file=sys.stderr)
+    eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
     bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
                mininterval=2, smoothing=0.02)
-    clock = time.time() - state.wall_s  # wall time counts every segment of a resumed run
 
-    def evaluate(state):
-        state.gen_eval.manual_seed(args.seed + plumbing.EVAL_SEED)
-        returns = plumbing.evaluate(actor, eval_env)
-        it, rows_of_d = state.iteration, int((state.kept_rows & state.kept_traj[traj_id]).sum())
-        state.evals[it] = returns
-        if state.losses:
-            state.loss_mean, state.losses = tuple(np.mean(state.losses, 0)), []
-        state.progress.append(plumbing.progress_row(it, it * args.batch_size, returns, int(state.kept_traj.sum()),
-                                                    rows_of_d, *state.loss_mean, time.time() - clock))
-        bar.set_postfix(ret=f"{returns.mean():.0f}", trajs=int(state.kept_traj.sum()), refresh=False)
+    def evaluate(state, act_fn):
+        returns = evaluation.evaluate(evaluation.Actor(act_fn, env.action_space, device), eval_env)
+        n_traj, it = int(state.kept_traj.sum()), state.iteration
+        bar.set_postfix(ret=f"{returns.mean():.0f}", trajs=n_traj, refresh=False)
         bar.write(f"iter {it:7d}  samples {it * args.batch_size:.2e}  return {returns.mean():8.1f} +- "
-                  f"{returns.std():6.1f}  trajectories {int(state.kept_traj.sum())}")
+                  f"{returns.std():6.1f}  trajectories {n_traj}")
+        return returns
 
     def save(state, with_state=True):
-        state.wall_s = time.time() - clock
         model = {"denoiser": state.ema_denoiser.state_dict(), "policy": state.ema_policy.state_dict(),
                  "obs_dim": obs_all.shape[1], "act_dim": act_all.shape[1], "args": asdict(args)}
         with signals.held():  # a signal now waits until every file is whole
             folder.save(state.progress, state.evals, model, state.state_dict() if with_state else None, state.filter_log)
 
+    hooks = Hooks(evaluate=evaluate, save=save, step=lambda: bar.update(1), log=lambda line: bar.write(line, file=sys.stderr))
     try:
-        status = train(args, state, obs_all, act_all, traj_id, evaluate, save, bar)
+        status = train(args, state, obs_all, act_all, traj_id, hooks)
         if status == "diverged":
             save(state, with_state=False)  # the last finite weights and the log so far
     finally:
@@ -528,7 +570,7 @@ def load_run(run_dir, device="cpu") -> tuple:
 
 
 def parse_args(argv=None) -> Args:
-    return plumbing.parse_args(argv, Args, __doc__.split("\n\n")[1])
+    return flags.parse_args(argv, Args, __doc__.split("\n\n")[1])
 
 
 if __name__ == "__main__":

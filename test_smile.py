@@ -14,16 +14,22 @@ import numpy as np
 import pytest
 import torch
 
-import bench_smile
 import smile
-from tqdm import tqdm
+from tests.reference_loop import rowwise_forward
 
 ROOT = Path(__file__).resolve().parent
 torch.set_num_threads(1)
 
 
 def schedule(**kw):
-    return smile.diffusion_schedule(smile.Args(**kw))
+    a = smile.Args(**kw)
+    return smile.diffusion_schedule(a.T, a.beta_start, a.beta_end, a.authors_betas)
+
+
+def filter_kw(**kw) -> dict:
+    """self_motivated_filter's keywords from Args fields (defaults: the paper's)."""
+    a = smile.Args(**kw)
+    return {"threshold": a.filter_threshold, "min_trajectories": a.min_trajectories, "zero_sigma": a.zero_sigma}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -78,7 +84,7 @@ def test_fused_passes_give_the_accumulated_gradient():
         smile.denoiser_loss(den, obs.repeat(10, 1), act_0.repeat(10, 1), t, eps, sigmas, kind).backward()
         fused = [p.grad.clone() for p in den.parameters()]
         den.zero_grad()
-        rowwise = lambda o, a, tt: bench_smile.rowwise_forward(den, o, a, tt)  # noqa: E731
+        rowwise = lambda o, a, tt: rowwise_forward(den, o, a, tt)  # noqa: E731
         for t_p, eps_p in zip(t.chunk(10), eps.chunk(10)):
             (smile.denoiser_loss(rowwise, obs, act_0, t_p, eps_p, sigmas, kind) / 10).backward()
         for g_fused, p in zip(fused, den.parameters()):
@@ -223,8 +229,8 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
     den = IdealDenoiser(sigmas) if kind == "ideal" else train_denoiser(obs, act, iterations=1500)
     policy = lambda s: clean_policy(s) + BIAS  # noqa: E731
     kept = torch.ones(len(better), dtype=torch.bool)
-    args = smile.Args(min_trajectories=4)
-    t_tau, keep, stop = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas, args)
+    kw = filter_kw(min_trajectories=4)
+    t_tau, keep, stop = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas, **kw)
     assert not stop
     assert keep[better].all(), t_tau  # better than the policy: kept
     if kind == "ideal":
@@ -236,10 +242,10 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
         assert t_tau[~better].float().mean() < t_tau[better].float().mean() - 1, t_tau
     # the minimum: with min_trajectories above what would remain, nothing is applied (Sec. 4.3)
     _, keep2, stop2 = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas,
-                                                  smile.Args(min_trajectories=int(keep.sum()) + 1))
+                                                  **filter_kw(min_trajectories=int(keep.sum()) + 1))
     assert stop2 and keep2.all()  # D unchanged
     # a filtered-out trajectory never comes back (progressive filtering)
-    _, keep3, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, keep.clone(), sigmas, args)
+    _, keep3, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, keep.clone(), sigmas, **kw)
     assert not (keep3 & ~keep).any()
 
 
@@ -388,7 +394,8 @@ def test_policy_target_action_regresses_pi_onto_the_demonstrated_action():
     before = copy.deepcopy(state.policy)
     with torch.no_grad():
         expected = (before(obs[:16]) - act_0[:16]).pow(2).sum(-1).mean().item()
-    assert smile.update_policy(state, obs[:16], act_0[:16], args).item() == pytest.approx(expected, rel=1e-6)
+    assert smile.update_policy(state, obs[:16], act_0[:16], target=args.policy_target).item() == pytest.approx(
+        expected, rel=1e-6)
 
 
 def test_normalize_obs_standardises_what_both_networks_see():
@@ -533,9 +540,8 @@ def test_filter_keeps_exactly_the_trajectories_above_the_threshold(threshold, ke
     """Alg. 2 on trajectories whose t(tau) is known (0, 1, 2, 3, 9): keep t(tau) > threshold."""
     obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
     all_kept = torch.ones(5, dtype=torch.bool)
-    args = smile.Args(filter_threshold=threshold, min_trajectories=1)
     t_tau, keep, stop = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, all_kept,
-                                                    sigmas, args)
+                                                    sigmas, **filter_kw(filter_threshold=threshold, min_trajectories=1))
     assert t_tau.tolist() == [0, 1, 2, 3, 9]
     assert torch.nonzero(keep).flatten().tolist() == kept and not stop
 
@@ -544,7 +550,7 @@ def test_filter_minimum_at_equality_and_zero_sigma():
     obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
     all_kept = torch.ones(5, dtype=torch.bool)
     run = lambda **kw: smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,  # noqa: E731
-                                                   all_kept, sigmas, smile.Args(**kw))
+                                                   all_kept, sigmas, **filter_kw(**kw))
     _, keep, stop = run(min_trajectories=3)  # exactly 3 remain: applied
     assert not stop and keep.tolist() == [False, False, True, True, True]
     _, keep, stop = run(min_trajectories=4)  # 3 would remain: D unchanged, filtering stops
@@ -554,7 +560,7 @@ def test_filter_minimum_at_equality_and_zero_sigma():
     # only the trajectories still in D are scored and can be kept
     part = torch.tensor([False, True, True, False, True])
     t_tau, keep, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
-                                                 smile.Args(min_trajectories=1))
+                                                 **filter_kw(min_trajectories=1))
     assert keep.tolist() == [False, False, True, False, True]
 
 
@@ -574,16 +580,15 @@ def test_ema_blends_from_ema_start_on_with_the_decay():
     """Before ema_start the copy follows the live weights; at and after it, theta_ema <- d theta_ema + (1-d) theta
     from the first update on (the authors' rule; torch's AveragedModel would copy at its first update)."""
     net, ema = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1).requires_grad_(False)
-    args = smile.Args(ema_start=10, ema_decay=0.9)
     with torch.no_grad():
         net.weight.fill_(1.0)
-    smile.ema_step(ema, net, 5, args)
+    smile.ema_step(ema, net, 5, start=10, decay=0.9)
     assert ema.weight.eq(1.0).all()  # warm-up: reset to the live weights
     with torch.no_grad():
         net.weight.fill_(3.0)
-    smile.ema_step(ema, net, 10, args)
+    smile.ema_step(ema, net, 10, start=10, decay=0.9)
     torch.testing.assert_close(ema.weight, torch.full((1, 2), 0.9 * 1.0 + 0.1 * 3.0))
-    smile.ema_step(ema, net, 20, args)
+    smile.ema_step(ema, net, 20, start=10, decay=0.9)
     torch.testing.assert_close(ema.weight, torch.full((1, 2), 0.9 * 1.2 + 0.1 * 3.0))
 
 
@@ -608,13 +613,12 @@ def run_train(monkeypatch, record=None, **kw):
     if record is not None:
         real = smile.update_policy
 
-        def recording(state, o, a, args):
-            loss = real(state, o, a, args)
+        def recording(state, o, a, *rest):
+            loss = real(state, o, a, *rest)
             record(state, o)
             return loss
         monkeypatch.setattr(smile, "update_policy", recording)
-    evaluate = lambda st: st.evals.__setitem__(st.iteration, np.zeros(1))  # noqa: E731
-    status = smile.train(args, state, obs, act, traj_id, evaluate, lambda st: None, tqdm(disable=True))
+    status = smile.train(args, state, obs, act, traj_id)  # the default hooks: no evaluation, no saves
     return state, status
 
 
@@ -636,7 +640,7 @@ def test_the_loop_samples_only_from_the_current_data_set(monkeypatch):
     """Once Alg. 2 has dropped trajectories, every batch comes from the kept ones."""
     seen = []
     monkeypatch.setattr(smile, "self_motivated_filter",
-                        lambda den, pol, obs, act, traj_id, kept, sigmas, args: (
+                        lambda den, pol, obs, act, traj_id, kept, sigmas, *rest: (
                             torch.full((4,), 5), kept & torch.tensor([True, False, True, False]), False))
     run_train(monkeypatch, lambda st, o: seen.append((st.iteration, set(o[:, 0].int().tolist()))),
               iterations=40, filter_every=20)
@@ -676,32 +680,33 @@ def test_filtering_happens_every_filter_every_iterations_and_not_at_the_end(monk
     assert len(calls) == 3  # --no-filter: no pass
 
 
-class CountingBar:
+class Counter:
     n = 0
 
-    def update(self, k):
-        self.n += k
+    def step(self):
+        self.n += 1
 
 
-def train_with(monkeypatch=None, seed_global=None, **kw):
-    """smile.train on tiny_problem; returns (state, status, evaluated iterations, checkpointed iterations, bar)."""
+def train_with(monkeypatch=None, seed_global=None, log=None, **kw):
+    """smile.train on tiny_problem; returns (state, status, evaluated iterations, saved iterations, step counter)."""
     obs, act, traj_id = tiny_problem()
     args = smile.Args(**{"batch_size": 16, "hidden": 16, "eval_every": 10**6, **kw})
     torch.manual_seed(0)
     state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
     if seed_global is not None:
         torch.manual_seed(seed_global)  # only state.gen may drive training
-    evaluated, saved, bar = [], [], CountingBar()
+    evaluated, saved, bar = [], [], Counter()
 
-    def evaluate(st):
-        assert st is state
-        st.evals[st.iteration] = np.zeros(1)
+    def evaluate(st, act_fn):
+        assert st is state and act_fn is state.ema_policy
         evaluated.append(st.iteration)
+        return np.full(2, float(st.iteration))
 
-    def checkpoint(st):
+    def save(st):
         assert st is state
         saved.append(st.iteration)
-    status = smile.train(args, state, obs, act, traj_id, evaluate, checkpoint, bar)
+    hooks = smile.Hooks(evaluate=evaluate, save=save, step=bar.step, log=log or (lambda line: None))
+    status = smile.train(args, state, obs, act, traj_id, hooks)
     return state, status, evaluated, saved, bar
 
 
@@ -709,6 +714,10 @@ def test_train_evaluates_and_saves_at_0_every_eval_every_and_at_the_end():
     state, status, evaluated, saved, bar = train_with(iterations=45, eval_every=20, filter=False)
     assert status == "finished" and state.iteration == 45 and bar.n == 45
     assert evaluated == [0, 20, 40, 45] and saved == [0, 20, 40, 45]
+    # the loop keeps what the evaluation hook returns: evals and one progress.csv row per evaluation
+    assert sorted(state.evals) == [0, 20, 40, 45] and all((state.evals[i] == i).all() for i in state.evals)
+    assert [row[0] for row in state.progress] == [0, 20, 40, 45] and [row[1] for row in state.progress] == [0, 320, 640, 720]
+    assert [row[2] for row in state.progress] == ["0.00", "20.00", "40.00", "45.00"] and state.progress[1][4] == 4
     state, _, evaluated, _, _ = train_with(iterations=40, eval_every=20, filter=False)
     assert evaluated == [0, 20, 40]  # the last iteration is not evaluated twice
 
@@ -721,13 +730,18 @@ def test_train_is_driven_by_its_own_generator_only():
         assert torch.equal(p, q)
 
 
-def test_train_logs_the_losses_every_100_iterations_and_counts_its_time():
+def test_train_logs_the_losses_every_100_iterations_and_counts_its_time(monkeypatch):
+    """Losses are kept at every 100th iteration and averaged into progress.csv's row at the next evaluation."""
+    monkeypatch.setattr(smile, "update_policy", lambda state, *a: torch.tensor(float(state.iteration + 1)))  # i-th: i
     t0 = time.perf_counter()
-    state, *_ = train_with(iterations=250, filter=False)
+    state, *_ = train_with(iterations=250, eval_every=200, filter=False)
     wall = time.perf_counter() - t0
-    assert len(state.losses) == 2 and all(len(x) == 2 and all(math.isfinite(v) for v in x) for x in state.losses)
-    assert 0.3 * wall < state.train_s <= wall
-    assert [len(train_with(iterations=n, filter=False)[0].losses) for n in (99, 100)] == [0, 1]  # at 100 exactly
+    assert [row[0] for row in state.progress] == [0, 200, 250]
+    assert state.progress[1][7] == f"{(100 + 200) / 2:.5f}"  # iterations 100 and 200 (the 100th and 200th calls)
+    assert state.progress[2][7] == state.progress[1][7]  # none logged since: the last mean is kept
+    assert state.losses == [] and 0 < state.train_s <= wall
+    assert train_with(iterations=99, filter=False)[0].progress[-1][7] == "nan"  # none before the 100th iteration
+    assert train_with(iterations=100, filter=False)[0].progress[-1][7] == f"{100:.5f}"  # at 100 exactly
 
 
 def test_train_naive_spl_drops_samples_and_stops_on_an_empty_data_set():
@@ -760,14 +774,13 @@ def test_naive_spl_median_rule_halves_d_at_the_first_pass_then_keeps_its_thresho
     snapshot = {}
     real_update = smile.update_policy
 
-    def update(st, o, a, ar):
-        loss = real_update(st, o, a, ar)
+    def update(st, o, a, *rest):
+        loss = real_update(st, o, a, *rest)
         if st.iteration == 19:  # the EMA policy the first pass (after iteration 20's EMA step) uses
             snapshot["policy"] = copy.deepcopy(st.ema_policy)
         return loss
     monkeypatch.setattr(smile, "update_policy", update)
-    smile.train(args, state, obs, act, traj_id, lambda st: st.evals.__setitem__(st.iteration, np.zeros(1)),
-                lambda st: None, tqdm(disable=True))
+    smile.train(args, state, obs, act, traj_id)
     assert len(seen) == 3 and seen[0] == seen[1] == seen[2] == state.spl_threshold  # fixed after the first pass
     first = [r for r in state.filter_log if r[0] == 20]
     assert len(first) == 4
@@ -779,16 +792,17 @@ def test_naive_spl_median_rule_halves_d_at_the_first_pass_then_keeps_its_thresho
 
 
 @pytest.mark.parametrize("which", ["policy", "denoiser"])
-def test_train_stops_as_diverged_on_either_non_finite_loss(monkeypatch, capsys, which):
+def test_train_stops_as_diverged_on_either_non_finite_loss(monkeypatch, which):
     real = getattr(smile, f"update_{which}")
 
-    def nan_at_5(state, o, a, args):
-        loss = real(state, o, a, args)
+    def nan_at_5(state, o, a, *rest):
+        loss = real(state, o, a, *rest)
         return loss * float("nan") if state.iteration == 5 else loss
     monkeypatch.setattr(smile, f"update_{which}", nan_at_5)
-    state, status, *_ = train_with(iterations=20, filter=False)
+    lines = []
+    state, status, *_ = train_with(iterations=20, filter=False, log=lines.append)
     assert status == "diverged" and state.iteration == 5
-    assert "diverged at iteration 5" in capsys.readouterr().err
+    assert len(lines) == 1 and lines[0].startswith("diverged at iteration 5")
 
 
 def test_update_steps_use_the_configured_loss_and_weight():
@@ -801,25 +815,54 @@ def test_update_steps_use_the_configured_loss_and_weight():
         state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
         g = state.gen.get_state()
         den = copy.deepcopy(state.denoiser)
-        d_loss = smile.update_denoiser(state, obs, act, args)
+        d_loss = smile.update_denoiser(state, obs, act, args.denoiser_passes, args.denoiser_loss)
         gen = torch.Generator().set_state(g)
         t, eps = smile.draw_t_eps(10 * 16, ACT_DIM, 10, gen, "cpu")
         expected = smile.denoiser_loss(den, obs.repeat(10, 1), act.repeat(10, 1), t, eps, state.sigmas, args.denoiser_loss)
         assert d_loss.item() == pytest.approx(expected.item(), rel=1e-5)
         pol, den = copy.deepcopy(state.policy), copy.deepcopy(state.denoiser)
-        p_loss = smile.update_policy(state, obs, act, args)
+        p_loss = smile.update_policy(state, obs, act, args.posterior_weight, args.policy_target)
         t, eps = smile.draw_t_eps(16, ACT_DIM, 10, gen, "cpu")
         expected = smile.policy_loss(pol, den, obs, act, t, eps, state.betas, state.sigmas, args.posterior_weight)
         assert p_loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_the_loop_passes_the_configuration_to_each_step(monkeypatch):
+    """train() hands each step the flags it reads: the passes and loss of Eq. 8, the weight and target of Eq. 10, the
+    threshold, minimum and sigma_0 candidate of Alg. 2, and the naive-reverse acting policy to evaluation and filter."""
+    seen = {}
+
+    def spy(name):
+        real = getattr(smile, name)
+
+        def call(*a):
+            seen.setdefault(name, a)
+            return real(*a)
+        monkeypatch.setattr(smile, name, call)
+    for name in ("update_denoiser", "update_policy", "self_motivated_filter"):
+        spy(name)
+    kw = dict(denoiser_passes=3, denoiser_loss="l2", posterior_weight=True, policy_target="action", filter_threshold=2,
+              min_trajectories=1, zero_sigma=False, naive_reverse=True)
+    acting = []
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(batch_size=16, hidden=16, eval_every=10, iterations=20, filter_every=10, **kw)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    smile.train(args, state, obs, act, traj_id, smile.Hooks(evaluate=lambda st, f: acting.append(f) or np.zeros(1)))
+    assert seen["update_denoiser"][3:] == (3, "l2") and seen["update_policy"][3:] == (True, "action")
+    assert seen["self_motivated_filter"][7:] == (2, 1, False)
+    reverse = seen["self_motivated_filter"][1]
+    assert reverse is not state.ema_policy and all(f is reverse for f in acting) and len(acting) == 3
+    state.gen_eval.manual_seed(0)
+    expected = smile.reverse_sample(state.ema_denoiser, obs[:5], state.betas, state.sigmas, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(reverse(obs[:5]), expected)
 
 
 def test_acting_policy_is_the_ema_policy_or_naive_reverse():
     obs = torch.randn(8, OBS_DIM)
     args = smile.Args(hidden=16)
     state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
-    assert smile.acting_policy(args, state) is state.ema_policy
-    args = smile.Args(hidden=16, naive_reverse=True)
-    act_fn = smile.acting_policy(args, state)
+    assert smile.acting_policy(state) is state.ema_policy
+    act_fn = smile.acting_policy(state, naive_reverse=True)
     state.gen_eval.manual_seed(3)
     got = act_fn(obs)
     expected = smile.reverse_sample(state.ema_denoiser, obs, state.betas, state.sigmas, torch.Generator().manual_seed(3))

@@ -1,212 +1,32 @@
-"""Plumbing shared by smile.py and baselines.py; none of the method lives here.
-
-    parse_args ........ the command line, one flag per field of a dataclass; bad values exit 2
-    make_env .......... gymnasium tasks, with a clear line for unknown or pre-v4 ids
-    load_dataset ...... the collect_demos.py .npz, checked at load before anything is written
-    Actor, evaluate ... deterministic evaluation episodes with SB3's evaluate_policy
-    RunFolder ......... a run's folder: refuse to overwrite (--force), resume, atomic files
-    run_config, summary, progress_row  what config.json, summary.json and progress.csv hold
-    launch ............ the frame of one smile.py run: seeds, env, data, folder, signals, summary
-    StopSignals ....... SIGINT / SIGTERM become an exception, held back while a save is in progress
-"""
+"""A run's folder: provenance (config.json, summary.json), atomic files, refusal to overwrite, resume,
+signals, and `launch`, the frame of one run of a CLI."""
 
 from __future__ import annotations
 
-import argparse
 import csv
-import hashlib
 import io
 import json
 import math
 import os
-import re
 import signal
 import subprocess
 import sys
-import zipfile
-import zlib
 from contextlib import contextmanager
-from dataclasses import asdict, field, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent
-EVAL_SEED = 100_000  # evaluation episodes start here; demonstrations use 10_000+ (collect_demos.py)
-ENVS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4")
-
-
-def fail(message: str, code: int = 1):
-    """One clear line on stderr and exit `code` (2: usage error), no traceback."""
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line: one flag per dataclass field
-# ---------------------------------------------------------------------------------------------
-RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf,
-          ">=1": lambda v: v >= 1, "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1}
-
-
-def arg(default, help, valid=None, choices=None):
-    """A dataclass field that is also a flag; `valid` is its range (a key of RANGES), checked by check_ranges."""
-    return field(default=default, metadata={"help": help, "valid": valid, "choices": choices})
-
-
-def check_ranges(obj):
-    """ValueError (a usage error) for the first field outside its declared range."""
-    for f in fields(obj):
-        v, valid = getattr(obj, f.name), f.metadata.get("valid")
-        if valid and v is not None and not RANGES[valid](v):
-            raise ValueError(f"--{f.name.replace('_', '-')} must be {valid.replace(',', ', ')} (got {v})")
-
-
-def parse_args(argv, cls, description):
-    """argparse built from the dataclass `cls`: one flag per field, booleans as --flag/--no-flag.
-    A ValueError from cls.__post_init__ (a value out of range) is a usage error: exit 2."""
-    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in fields(cls):
-        flag, kw = "--" + f.name.replace("_", "-"), {"help": f.metadata["help"], "default": f.default}
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        else:
-            typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
-            parser.add_argument(flag, type=typ, choices=f.metadata.get("choices"), **kw)
-    try:
-        return cls(**vars(parser.parse_args(argv)))
-    except ValueError as e:
-        parser.error(str(e))
-
-
-def seed_everything(seed: int):
-    import random
-
-    import torch
-
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def check_env_id(env_id: str):
-    """Reject pre-v4 MuJoCo ids before gymnasium's own (confusing) error about gymnasium-robotics."""
-    m = re.fullmatch(r"(.+)-v([0-3])", env_id)
-    if m and m.group(1) in {e.split("-")[0] for e in ENVS}:
-        raise ValueError(f"--env {env_id}: this implementation uses the MuJoCo -v4 tasks (try {m.group(1)}-v4)")
-
-
-def check_device(device: str):
-    if device not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", device):
-        raise ValueError(f"--device must be 'auto', 'cpu' or 'cuda', not {device!r}")
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ValueError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
-
-
-def make_env(env_id: str, **kwargs):
-    import gymnasium as gym
-
-    try:
-        return gym.make(env_id, **kwargs)
-    except (gym.error.Error, ImportError, ModuleNotFoundError) as e:
-        fail(f"unknown environment {env_id!r} ({str(e).splitlines()[0]}); try one of {', '.join(ENVS)}", 2)
-
-
-def episode_limit(env_id: str, max_steps: int) -> int:
-    """The task's own time limit (Reacher: 50), capped at max_steps (1000)."""
-    import gymnasium as gym
-
-    limit = gym.spec(env_id).max_episode_steps
-    return min(limit, max_steps) if limit else max_steps
-
-
-# ---------------------------------------------------------------------------------------------
-# Data: the collect_demos.py format, checked at load
-# ---------------------------------------------------------------------------------------------
-DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
-FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
-
-
-def load_dataset(path, env, extra=()) -> dict:
-    """Read and check a data set (format in collect_demos.py) against env's spaces; floats become float32.
-    `extra` names per-trajectory keys a caller needs (the baselines), None where absent.
-    Every problem is one line and exit 1, before the run writes anything."""
-    path = Path(path)
-    env_id = env.spec.id
-    if not path.exists() and path == ROOT / "data" / env_id / "noise.npz" and (ROOT / "experts" / env_id / "expert.pt").exists():
-        print(f"{path} is missing: making it with the shipped expert (collect_demos.py --env {env_id})")
-        import collect_demos
-
-        collect_demos.collect(collect_demos.parse_args(["--env", env_id]))
-    if not path.exists():
-        fail(f"no data set at {path}. Make one with:\n    python collect_demos.py --env {env_id}   (or pass --dataset PATH)")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
-        fail(f"cannot read {path}: not a complete .npz data set ({type(e).__name__}: {str(e).splitlines()[0]})")
-    missing = [k for k in DATA_KEYS if k not in data]
-    if missing:
-        fail(f"{path} lacks {missing}; expected the collect_demos.py format")
-    data_env = str(data["env_id"]) if "env_id" in data else None
-    obs, act, lengths = data["observations"], data["actions"], data["traj_lengths"]
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    N = len(obs)
-    if obs.shape != (N, obs_dim) or act.shape != (N, act_dim):
-        fail(f"{path} has observations {obs.shape} and actions {act.shape}, but {env_id} needs (N, {obs_dim}) "
-             f"and (N, {act_dim})" + (f" (the file was made for {data_env})" if data_env else ""))
-    for k in ("rewards", "terminals", "timeouts"):
-        if data[k].shape != (N,):
-            fail(f"{path}: {k} has shape {data[k].shape}, expected ({N},)")
-    if lengths.ndim != 1 or len(lengths) == 0:
-        fail(f"{path} holds no trajectory (traj_lengths has shape {lengths.shape})")
-    if not np.issubdtype(lengths.dtype, np.number) or not np.all(np.isfinite(lengths)) or np.any(lengths != np.round(lengths)):
-        fail(f"{path}: traj_lengths must be whole numbers")
-    lengths = data["traj_lengths"] = lengths.astype(np.int64)
-    if (lengths < 1).any() or lengths.sum() != N:
-        fail(f"{path}: traj_lengths sum to {lengths.sum()} (min {lengths.min()}), not N = {N} transitions of >= 1 step")
-    for k in ("observations", "actions", "rewards"):
-        if not np.issubdtype(data[k].dtype, np.number):
-            fail(f"{path}: {k} is not numeric ({data[k].dtype})")
-        bad = int(np.size(data[k]) - np.isfinite(data[k]).sum())
-        if bad:
-            fail(f"{path}: {k} holds {bad} non-finite values (NaN or inf)")
-        data[k] = data[k].astype(np.float32, copy=False)
-    low, high = env.action_space.low, env.action_space.high
-    centre, half = (high + low) / 2, (high - low) / 2
-    far = float(np.mean(np.abs(data["actions"] - centre) > FAR_OUTSIDE * half))
-    if far > 0:
-        print(f"warning: {100 * far:.2f}% of the action entries in {path} lie more than {FAR_OUTSIDE:g}x the box's "
-              f"half-width outside {env_id}'s action box: check the data's action scale", file=sys.stderr)
-    for k in extra:
-        if k in data and data[k].shape != (len(lengths),):
-            fail(f"{path}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
-    if data_env and data_env != env_id:
-        print(f"warning: {path} was made for {data_env}, training on {env_id}", file=sys.stderr)
-    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}}
-
-
-def as_tensors(data: dict, device):
-    """(observations (N, obs_dim), actions (N, act_dim), traj_id (N,): which trajectory each row belongs to)."""
-    import torch
-
-    lengths = torch.as_tensor(data["traj_lengths"], device=device)
-    traj_id = torch.repeat_interleave(torch.arange(len(lengths), device=device), lengths)
-    return torch.as_tensor(data["observations"], device=device), torch.as_tensor(data["actions"], device=device), traj_id
+from plumbing import ROOT
+from plumbing.demos import file_sha256, load_dataset
+from plumbing.evaluation import make_env
+from plumbing.flags import fail, seed_everything
 
 
 def progress_row(iteration, samples, returns, n_traj, n_trans, d_loss, p_loss, wall_s) -> list:
     """One row of progress.csv (columns PROGRESS)."""
     return [iteration, samples, f"{returns.mean():.2f}", f"{returns.std():.2f}", n_traj, n_trans, f"{d_loss:.5f}",
             f"{p_loss:.5f}", f"{wall_s:.1f}"]
-
-
-def file_sha256(path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
 
 
 def recorded_argv(argv) -> list:
@@ -223,45 +43,6 @@ def repo_path(path) -> str:
         return str(path)
 
 
-# ---------------------------------------------------------------------------------------------
-# Evaluation: deterministic episodes in parallel with SB3's evaluate_policy
-# ---------------------------------------------------------------------------------------------
-class Actor:
-    """SB3 PolicyPredictor around a torch function obs -> action, batched over envs."""
-
-    def __init__(self, act_fn, action_space, device):
-        self.act_fn, self.low, self.high, self.device = act_fn, action_space.low, action_space.high, device
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        import torch
-
-        with torch.no_grad():
-            obs = torch.as_tensor(np.asarray(observation), dtype=torch.float32, device=self.device)
-            act = self.act_fn(obs.reshape(-1, obs.shape[-1])).cpu().numpy()
-        # NOTE: clipping to the box equals what MuJoCo's ctrlrange does to the unclipped action.
-        return np.clip(act, self.low, self.high).reshape(*np.shape(observation)[:-1], -1), None
-
-
-def make_eval_env(env_id: str, episodes: int, max_episode_steps: int):
-    from stable_baselines3.common.env_util import make_vec_env
-
-    steps = episode_limit(env_id, max_episode_steps)
-    return make_vec_env(env_id, n_envs=episodes, env_kwargs={"max_episode_steps": steps})
-
-
-def evaluate(actor: Actor, vec_env, seed: int = EVAL_SEED) -> np.ndarray:
-    """Returns of one deterministic episode per env; every evaluation sees the same start states."""
-    from stable_baselines3.common.evaluation import evaluate_policy
-
-    vec_env.seed(seed)
-    returns, _ = evaluate_policy(actor, vec_env, n_eval_episodes=vec_env.num_envs, deterministic=True,
-                                 return_episode_rewards=True)
-    return np.asarray(returns)
-
-
-# ---------------------------------------------------------------------------------------------
-# Run folders: provenance, refusal to overwrite, resume, atomic files
-# ---------------------------------------------------------------------------------------------
 def git_commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=5)

@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent
+from reproduction.conditioned_q import conditioned_q_curves
+
+ROOT = Path(__file__).resolve().parent.parent  # the repository
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
                   "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (README)
@@ -204,7 +206,7 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
         raw = ["--no-normalize-obs"] if group.startswith("ablation") else []
         argv = [sys.executable, "smile.py", *common, *raw, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
     else:
-        argv = [sys.executable, "baselines.py", "--algo", method, *common,
+        argv = [sys.executable, "-m", "baselines", "--algo", method, *common,
                 *(budget_online if method in ONLINE else budget_base)]
     return Run(group, env, method, seed, str(dataset), argv, out)
 
@@ -286,6 +288,20 @@ def data_changed(run: Run) -> bool:
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
+def cli_of(argv: list):
+    """The module whose parse_args reads a run's command: smile (python smile.py ...), the baselines (python -m
+    baselines ...), or None for another command."""
+    if len(argv) > 1 and Path(argv[1]).name == "smile.py":
+        import smile
+
+        return smile
+    if argv[1:3] == ["-m", "baselines"]:
+        from baselines import methods
+
+        return methods
+    return None
+
+
 def command_changed(run: Run) -> bool:
     """The run folder's config.json records other arguments than the plan's command gives now (a profile's budget or
     flags were changed after the run was made): it is not the planned run, so it is redone with --force, never mixed
@@ -294,9 +310,10 @@ def command_changed(run: Run) -> bool:
     --device, --threads, --force), nor the data set, which data_changed compares by its hash."""
     from dataclasses import asdict
 
-    from plumbing import RunFolder
+    from plumbing.rundir import RunFolder
 
-    if len(run.argv) < 2 or Path(run.argv[1]).name not in ("smile.py", "baselines.py"):
+    cli = cli_of(run.argv)
+    if cli is None:
         return False
     try:
         made = json.loads((run.out / "config.json").read_text())
@@ -304,11 +321,7 @@ def command_changed(run: Run) -> bool:
         return False
     if not isinstance(made, dict):
         return False
-    if Path(run.argv[1]).name == "smile.py":
-        import smile as cli
-    else:
-        import baselines as cli
-    want = asdict(cli.parse_args(run.argv[2:]))
+    want = asdict(cli.parse_args(run.argv[2 if Path(run.argv[1]).name == "smile.py" else 3:]))
     skip = RunFolder.IGNORED | {"dataset"}
     return any(k in made and json.dumps(made[k]) != json.dumps(v) for k, v in want.items() if k not in skip)
 
@@ -337,7 +350,7 @@ def up_to_date(profile: str, run: Run) -> bool:
 
 @functools.lru_cache(maxsize=None)
 def _sha256(path: str, mtime_ns: int) -> str:
-    from plumbing import file_sha256
+    from plumbing.demos import file_sha256
 
     return file_sha256(path)
 
@@ -487,8 +500,8 @@ def figures_dir(profile: str) -> Path:
 def aggregate_run(profile: str, r: Run) -> bool:
     """Write results/<profile>/runs/<name>.json for one finished run (the launcher calls it as each run ends, so
     an interrupted profile keeps every aggregate it made). Returns whether the aggregate exists."""
-    from plumbing import write_text
-    from summarize_runs import summarize
+    from plumbing.rundir import write_text
+    from reproduction.summarize_runs import summarize
 
     target = results_dir(profile) / "runs" / f"{r.name}.json"
     if r.finished() and data_changed(r):
@@ -521,7 +534,7 @@ def aggregate(profile: str) -> dict:
         out = res / f"bench_decisions_{env}.json"
         if r.finished() and (not out.exists() or (r.out / "model.pt").stat().st_mtime > out.stat().st_mtime):
             decisions = "50" if profile == "smoke" else "1000"
-            subprocess.run([sys.executable, "bench_decisions.py", "--run", str(r.out), "--out", str(out),
+            subprocess.run([sys.executable, "-m", "reproduction.bench_decisions", "--run", str(r.out), "--out", str(out),
                             "--decisions", decisions], cwd=ROOT, check=True, capture_output=True)
     print(f"{profile}: {done} of {len(plan(profile))} runs aggregated under {res.relative_to(ROOT)}")
     return {"aggregated": done, "planned": len(plan(profile))}
@@ -567,35 +580,6 @@ def estimate(profile: str, measured: str = "quick") -> dict:
     return {"core_hours": hours, "per_method": per_method, "measured_on": f"results/{measured}/runs"}
 
 
-def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
-    """App. Fig. 5: mean Q_{t'}(pi^0 | pi^k) and Q_{t'}(pi^k | pi^0) over t' = 0..T on the run's data set.
-    The demonstrations are pi^0 (as in the paper); pi^k is them diffused by k steps, a_k = a_0 + sigma_k eps."""
-    import numpy as np
-    import torch
-
-    import plumbing
-    import smile
-
-    args, den, _ = smile.load_run(run_dir)
-    data = np.load(args.dataset)
-    obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
-    _, sigmas = smile.diffusion_schedule(args)
-    gen = torch.Generator().manual_seed(seed)
-    out = {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
-           "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": plumbing.git_commit(), "seed": seed,
-           "curves": {}}
-    with torch.no_grad():
-        for k in steps:
-            act_k = smile.q_sample(act_0, sigmas[k], torch.randn(act_0.shape, generator=gen))
-            # Prop. 3.3: data a_0 ~ pi^0, argument a~ ~ pi^k: argmax_t' should be k
-            q = smile.conditioned_q(den, obs, act_0, act_k, sigmas).mean(0)
-            out["curves"][f"pi0|pi{k}"] = q.tolist()
-            # Prop. 3.4: data a_k ~ pi^k, argument a~ ~ pi^0 (the cleaner one): argmax_t' should be 0
-            q = smile.conditioned_q(den, obs, act_k, act_0, sigmas).mean(0)
-            out["curves"][f"pi{k}|pi0"] = q.tolist()
-    return out
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--profile", choices=list(PROFILES), default="quick")
@@ -618,7 +602,7 @@ def main(argv=None):
         print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs (rates measured in {e['measured_on']})")
         return 0
     if a.list:
-        from plumbing import recorded_argv
+        from plumbing.rundir import recorded_argv
 
         for r in plan(a.profile):
             state = run_state(r.out)

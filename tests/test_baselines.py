@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-import baselines
-import plumbing
+from baselines import methods as baselines
+from plumbing import evaluation, rundir
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parent.parent  # the repository
 torch.set_num_threads(1)
 OBS_DIM, ACT_DIM = 17, 6  # HalfCheetah-v4
 W = np.random.default_rng(0).normal(0, 0.15, (OBS_DIM, ACT_DIM)).astype(np.float32)
@@ -64,7 +64,7 @@ def test_each_method_writes_smiles_outputs(algo, demos, tmp_path):
                 "train_iterations_per_s", "n_trajectories_final"):
         assert key in summary
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
-    assert header == plumbing.PROGRESS
+    assert header == rundir.PROGRESS
     assert np.isfinite(summary["final_return_mean"])
 
 
@@ -158,7 +158,7 @@ def test_rilco_pseudo_labels_mark_the_planted_noisy_half():
 
 def test_bad_input(demos, tmp_path):
     def cli(*argv):
-        return subprocess.run([sys.executable, str(ROOT / "baselines.py"), *argv], capture_output=True, text=True,
+        return subprocess.run([sys.executable, "-m", "baselines", *argv], capture_output=True, text=True,
                               timeout=300, cwd=ROOT)
 
     res = cli("--algo", "dagger")
@@ -286,11 +286,9 @@ def test_offline_budget_is_updates_times_batch_and_evaluations_start_the_same(de
     rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
     assert summary["iterations"] == 50 and summary["samples"] == 12800
     assert [int(r["samples"]) for r in rows] == [0, 6400, 12800] and [int(r["iteration"]) for r in rows] == [0, 25, 50]
-    import plumbing
-
-    env = plumbing.make_eval_env("HalfCheetah-v4", 3, 30)
-    zero = plumbing.Actor(lambda o: torch.zeros(len(o), ACT_DIM), env.action_space, "cpu")
-    first, second = plumbing.evaluate(zero, env), plumbing.evaluate(zero, env)
+    env = evaluation.make_eval_env("HalfCheetah-v4", 3, 30)
+    zero = evaluation.Actor(lambda o: torch.zeros(len(o), ACT_DIM), env.action_space, "cpu")
+    first, second = evaluation.evaluate(zero, env), evaluation.evaluate(zero, env)
     assert (first == second).all() and len(set(first.tolist())) == 3  # the same 3 starts each time, 3 different ones
 
 

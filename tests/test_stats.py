@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-import stats
+from reproduction import stats
 
 
 def fake_run(returns, samples_per_eval=100, expert=1000.0):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-import plumbing
+from plumbing import evaluation
 import smile
 from conftest import ROOT, TINY, read_progress, run_cli
 
@@ -167,8 +167,8 @@ def test_readme_lists_every_flag():
 
 
 def test_evaluation_keeps_the_task_time_limit():
-    assert plumbing.episode_limit("Reacher-v4", 1000) == 50
-    assert plumbing.episode_limit("HalfCheetah-v4", 1000) == 1000
-    assert plumbing.episode_limit("HalfCheetah-v4", 15) == 15
+    assert evaluation.episode_limit("Reacher-v4", 1000) == 50
+    assert evaluation.episode_limit("HalfCheetah-v4", 1000) == 1000
+    assert evaluation.episode_limit("HalfCheetah-v4", 15) == 15
 
 

@@ -1,18 +1,19 @@
 """Baselines of the SMILE paper (Sec. 4.1, Fig. 2, Fig. 7) on the same data, logs and evaluation.
 
-    python baselines.py --algo bc --env HalfCheetah-v4          # offline, Gaussian MLE (the paper's footnote)
-    python baselines.py --algo coil --env HalfCheetah-v4        # offline, curriculum + return filter
-    python baselines.py --algo ileed --env HalfCheetah-v4       # offline, policy + per-demonstrator expertise
-    python baselines.py --algo gail --env HalfCheetah-v4        # online, discriminator + sb3-contrib TRPO
-    python baselines.py --algo rilco --env HalfCheetah-v4       # online, co-trained classifiers + TRPO
+    python -m baselines --algo bc --env HalfCheetah-v4          # offline, Gaussian MLE (the paper's footnote)
+    python -m baselines --algo coil --env HalfCheetah-v4        # offline, curriculum + return filter
+    python -m baselines --algo ileed --env HalfCheetah-v4       # offline, policy + per-demonstrator expertise
+    python -m baselines --algo gail --env HalfCheetah-v4        # online, discriminator + sb3-contrib TRPO
+    python -m baselines --algo rilco --env HalfCheetah-v4       # online, co-trained classifiers + TRPO
 
 Every method reads the data format of collect_demos.py, evaluates its deterministic policy on 10
 episodes with smile.py's evaluator every `--eval-every-samples` samples, and writes config.json,
 progress.csv and summary.json with smile.py's columns and keys. Offline samples are updates x batch
 size (as SMILE's); online samples are environment steps.
-NOTE: demonstration actions are clipped to the action box for every baseline (the noisy actions are
-stored unclipped; MuJoCo would clamp them anyway). SMILE itself trains on them unclipped.
-Facts behind each method: ../shared/notes/baselines.md (sections 1-5 and 7).
+NOTE: the offline methods train on the demonstrations' actions as stored, unclipped, like SMILE
+(--clip-actions clips them to the action box); the online discriminators always see clipped actions,
+as the policy's own actions are clipped by SB3. What each method follows, and where it departs from
+its paper or official code: docs/baselines.md.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-import plumbing
+from plumbing import ROOT, demos, evaluation, flags, rundir
 import smile
 
 ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
@@ -39,7 +40,7 @@ ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
-arg = plumbing.arg
+arg = flags.arg
 
 
 @dataclass
@@ -57,7 +58,7 @@ class Args:
     max_episode_steps: int = arg(1000, "evaluation episode limit", ">=1")
     # offline (bc, ileed, coil)
     num_samples: float = arg(2e7, "offline budget in samples = updates x batch size (SMILE's 2e7)", ">0")
-    batch_size: int = arg(256, "offline minibatch (notes: 256)", ">=1")
+    batch_size: int = arg(256, "offline minibatch (the BC and ILEED references: 256)", ">=1")
     lr: float = arg(1e-3, "Adam lr of the offline policies (BC, ILEED; COIL uses --coil-lr)", ">0")
     hidden: int = arg(128, "width of the 2-layer tanh policy MLP of BC and ILEED (SMILE's policy)", ">=1")
     clip_actions: bool = arg(False, "offline: clip the demonstrations' actions to the action box (default: train on "
@@ -67,13 +68,13 @@ class Args:
     ema_decay: float = arg(0.995, "EMA decay (SMILE's)", "[0,1)")
     ema_every: int = arg(10, "updates between EMA steps (SMILE's)", ">=1")
     ema_start: int = arg(1000, "before this update the EMA copy follows the raw weights (SMILE's)", ">=0")
-    # ILEED (notes Sec. 4, adaptation (b): precision scaling)
+    # ILEED (docs/baselines.md: the precision-scaling adaptation to continuous actions)
     ileed_embed_dim: int = arg(8, "ILEED: dimension of f(s) and of each demonstrator embedding omega_i (official: 2, "
                                   "sized for MiniGrid; with 2 one of two seeds stalled at expertise 1 for all here)", ">=1")
     ileed_balance: bool = arg(True, "ILEED: weight the loss so every demonstrator counts equally (the official data "
                                     "has equal counts; ours not where noisy episodes end early)")
     ileed_omega_lr: float = arg(1e-2, "ILEED: Adam lr of the embeddings omega_i (official code: 1e-2)", ">0")
-    # COIL (notes Sec. 5, the medium-expert rows)
+    # COIL (docs/baselines.md: the official medium-expert settings)
     coil_traj_per_stage: int = arg(2, "COIL: trajectories selected per stage", ">=1")
     coil_updates_per_stage: int = arg(200, "COIL: BC updates per stage", ">=1")
     coil_tau: float = arg(0.9, "COIL: running-mean factor of the return filter", "[0,1)")
@@ -93,34 +94,34 @@ class Args:
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
-        plumbing.check_ranges(self)
-        plumbing.check_env_id(self.env)
-        plumbing.check_device(self.device)
+        flags.check_ranges(self)
+        flags.check_env_id(self.env)
+        flags.check_device(self.device)
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))
-        self.dataset = self.dataset or str(plumbing.ROOT / "data" / self.env / "noise.npz")
-        self.out = self.out or str(plumbing.ROOT / "runs" / self.env / self.algo / f"seed{self.seed}")
+        self.dataset = self.dataset or str(ROOT / "data" / self.env / "noise.npz")
+        self.out = self.out or str(ROOT / "runs" / self.env / self.algo / f"seed{self.seed}")
 
 
 def parse_args(argv=None) -> Args:
-    return plumbing.parse_args(argv, Args, __doc__.split("\n\n")[0])
+    return flags.parse_args(argv, Args, __doc__.split("\n\n")[0])
 
 
 # ---------------------------------------------------------------------------------------------
 # Logging and evaluation shared by all methods (smile.py's files and columns)
 # ---------------------------------------------------------------------------------------------
 class RunLog:
-    """smile.py's files, columns and summary for every method, in a plumbing.RunFolder; progress.csv,
+    """smile.py's files, columns and summary for every method, in a rundir.RunFolder; progress.csv,
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
 
     def __init__(self, args: Args, env, act_fn, device, signals):
-        config = plumbing.run_config(args, args.algo, device, samples_are="environment steps" if args.algo in (
+        config = rundir.run_config(args, args.algo, device, samples_are="environment steps" if args.algo in (
             "gail", "rilco") else "updates x batch size")
         self.args, self.signals, self.commit = args, signals, config["git_commit"]
         with signals.held():
-            self.folder = plumbing.RunFolder(args.out, config, args.force)
+            self.folder = rundir.RunFolder(args.out, config, args.force)
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
-        self.actor = plumbing.Actor(act_fn, env.action_space, device)
-        self.eval_env = plumbing.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+        self.actor = evaluation.Actor(act_fn, env.action_space, device)
+        self.eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
 
     def resume_state(self):
         """The saved training state of an unfinished run of this configuration, or None."""
@@ -134,9 +135,9 @@ class RunLog:
         return self.wall_before + time.time() - self.t_start
 
     def eval(self, iteration, samples, n_traj, n_trans, loss=float("nan")):
-        returns = plumbing.evaluate(self.actor, self.eval_env)
+        returns = evaluation.evaluate(self.actor, self.eval_env)
         self.evals[samples] = (iteration, returns)
-        self.rows.append(plumbing.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
+        self.rows.append(rundir.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
                                                self.wall_s()))
         print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
               f"  trajectories {n_traj}")
@@ -152,7 +153,7 @@ class RunLog:
     def finish(self, status, n_traj_final, train_s, iterations, **extra) -> dict:
         self.eval_env.close()
         by_iteration = {it: r for it, r in self.evals.values()}
-        summary = {**plumbing.summary(self.args, self.args.algo, status, by_iteration, iterations,
+        summary = {**rundir.summary(self.args, self.args.algo, status, by_iteration, iterations,
                                       max(self.evals, default=0), self.wall_s(), train_s),
                    "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
         with self.signals.held():
@@ -233,7 +234,7 @@ def coil_select(scores, S, returns, args: Args):
 
 
 def train_offline(args: Args, env, data, device, signals) -> dict:
-    obs_all, act_all, traj_id = plumbing.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
+    obs_all, act_all, traj_id = demos.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
     if args.clip_actions:
         low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
         act_all = torch.max(torch.min(act_all, high), low)
@@ -262,11 +263,11 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
 
         def expertise(obs, ids):
             feat = featurizer((obs - obs_mean) / obs_std)
-            return torch.sigmoid((feat * omega[ids]).sum(-1)).clamp(min=1e-3)  # floored as in the notes
+            return torch.sigmoid((feat * omega[ids]).sum(-1)).clamp(min=1e-3)  # floored at 1e-3 (docs/baselines.md)
     elif args.algo == "coil":
         returns = data.get("traj_returns")
         if returns is None:
-            plumbing.fail("COIL needs traj_returns (it is return-based); make the data set with collect_demos.py")
+            flags.fail("COIL needs traj_returns (it is return-based); make the data set with collect_demos.py")
         returns = torch.as_tensor(returns, dtype=torch.float32)
         S.update(running_mean=min(0.0, float(returns.min())), stage_min_returns=[])
         opt = torch.optim.Adam(policy.parameters(), lr=args.coil_lr, betas=(0.25, 0.999))
@@ -332,7 +333,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
             loss.backward()
             opt.step()
             if it % args.ema_every == 0:  # SMILE's EMA schedule
-                smile.ema_step(ema_policy, policy, it, args)
+                smile.ema_step(ema_policy, policy, it, args.ema_start, args.ema_decay)
             S["iteration"] = it = it + 1
             if it % 100 == 0:
                 S["losses"].append(float(loss.detach()))
@@ -343,7 +344,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
                          float(np.mean(S["losses"])) if S["losses"] else float("nan"))
                 S["losses"] = []
                 save()
-    except plumbing.Interrupted as stop:
+    except rundir.Interrupted as stop:
         if bar is not None:
             bar.close()
         print(f"\ninterrupted ({stop}) at iteration {S['iteration']}: rerun the same command to resume from the "
@@ -564,7 +565,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
             log.eval(0, 0, len(data["traj_lengths"]), len(demos))
             log.save(state=state())
         model.learn(args.env_steps - model.num_timesteps, callback=Loop(), reset_num_timesteps=saved is None)
-    except plumbing.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
+    except rundir.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
         print(f"\ninterrupted ({stop}); rerun the same command to resume; progress so far is in {args.out}",
               file=sys.stderr)
         log.finish("interrupted", len(data["traj_lengths"]), time.time() - t0,
@@ -575,26 +576,29 @@ def train_online(args: Args, env, data, device, signals) -> dict:
                  len(data["traj_lengths"]), len(demos))
     with signals.held():
         log.save()
-        plumbing.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))
-        plumbing.atomic_write(Path(args.out) / "vecnormalize.pkl", lambda p: venv.save(str(p)))
+        rundir.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))
+        rundir.atomic_write(Path(args.out) / "vecnormalize.pkl", lambda p: venv.save(str(p)))
     return log.finish(status, len(data["traj_lengths"]), time.time() - t0,
                       model.num_timesteps // (args.n_envs * args.n_steps))
 
 
 def main(args: Args) -> dict:
+    import collect_demos
+
+    collect_demos.make_default_dataset(args.dataset, args.env)  # before anything is seeded (as smile.py)
     torch.set_num_threads(args.threads)
-    plumbing.seed_everything(args.seed)
+    flags.seed_everything(args.seed)
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
-    env = plumbing.make_env(args.env)
-    data = plumbing.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
-    with plumbing.StopSignals() as signals:
+    env = evaluation.make_env(args.env)
+    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
+    with rundir.StopSignals() as signals:
         try:
             return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device, signals)
-        except plumbing.Interrupted as stop:  # before the training loop began (a signal while setting up)
+        except rundir.Interrupted as stop:  # before the training loop began (a signal while setting up)
             out = Path(args.out)
             if (out / "config.json").exists() and not (out / "summary.json").exists():
-                plumbing.write_text(out / "summary.json", plumbing.strict_json(
+                rundir.write_text(out / "summary.json", rundir.strict_json(
                     {"status": "interrupted", "variant": args.algo, "env": args.env, "seed": args.seed,
                      "final_return_mean": None, "iterations": 0, "samples": 0}))
             print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)

@@ -6,7 +6,6 @@ import json
 import re
 import signal
 import subprocess
-import sys
 import time
 import zipfile
 from pathlib import Path
@@ -15,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-import plumbing
+from plumbing import demos, rundir
 import smile
-from conftest import ROOT, TINY, read_progress, run_cli
+from conftest import ROOT, TINY, command, read_progress, run_cli
 
 torch.set_num_threads(1)
 RESUMABLE = ["--iterations", "600", "--eval-every", "50", "--filter-every", "50", "--eval-episodes", "2",
@@ -25,7 +24,7 @@ RESUMABLE = ["--iterations", "600", "--eval-every", "50", "--filter-every", "50"
 
 
 def start(script, *argv):
-    return subprocess.Popen([sys.executable, str(ROOT / script), *argv], stdout=subprocess.PIPE,
+    return subprocess.Popen([*command(script), *argv], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT)
 
 
@@ -62,7 +61,7 @@ def outcome(out):
 
 
 def no_temporary_files(out):
-    return not [p for p in Path(out).iterdir() if p.name.startswith(plumbing.TMP_PREFIX)]
+    return not [p for p in Path(out).iterdir() if p.name.startswith(rundir.TMP_PREFIX)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -70,9 +69,9 @@ def no_temporary_files(out):
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("script,argv", [
     ("smile.py", RESUMABLE),
-    ("baselines.py", ["--algo", "bc", "--num-samples", "40000", "--eval-every-samples", "2000", "--batch-size", "32",
+    ("baselines", ["--algo", "bc", "--num-samples", "40000", "--eval-every-samples", "2000", "--batch-size", "32",
                       "--eval-episodes", "2", "--max-episode-steps", "15"]),
-    ("baselines.py", ["--algo", "coil", "--num-samples", "40000", "--eval-every-samples", "2000", "--batch-size", "32",
+    ("baselines", ["--algo", "coil", "--num-samples", "40000", "--eval-every-samples", "2000", "--batch-size", "32",
                       "--coil-pretrain", "200", "--coil-updates-per-stage", "20", "--coil-traj-per-stage", "1",
                       "--eval-episodes", "2", "--max-episode-steps", "15"]),
 ], ids=["smile", "bc", "coil"])
@@ -227,12 +226,12 @@ def test_float64_is_cast_and_far_outside_actions_are_reported(tiny_dataset, tmp_
     data = dict(np.load(tiny_dataset))
     env = gym.make("HalfCheetah-v4")
     np.savez(tmp_path / "f64.npz", **{k: v.astype(np.float64) if v.dtype == np.float32 else v for k, v in data.items()})
-    loaded = plumbing.load_dataset(tmp_path / "f64.npz", env)
+    loaded = demos.load_dataset(tmp_path / "f64.npz", env)
     assert loaded["observations"].dtype == loaded["actions"].dtype == np.float32
     assert "warning" not in capsys.readouterr().err  # the box's own actions: no warning
     data["actions"][:10] *= 100  # 10 of 100 rows far outside [-1, 1]
     np.savez(tmp_path / "far.npz", **data)
-    plumbing.load_dataset(tmp_path / "far.npz", env)
+    demos.load_dataset(tmp_path / "far.npz", env)
     err = capsys.readouterr().err
     share = 100 * np.mean(np.abs(data["actions"]) > 5)
     assert "warning" in err and f"{share:.2f}%" in err
@@ -259,7 +258,7 @@ def test_cuda_asked_but_absent_is_a_usage_error(capsys):
 
 
 def test_baselines_check_flags_and_folders(tiny_dataset, tmp_path, capsys):
-    import baselines
+    from baselines import methods as baselines
 
     for flags in (["--lr", "0"], ["--env", "Walker2d-v2"], ["--coil-tau", "1.5"]):
         with pytest.raises(SystemExit) as e:
@@ -286,12 +285,12 @@ def test_online_run_resumes_after_sigkill(tiny_dataset, tmp_path, algo):
     with every evaluation once."""
     argv = ["--algo", algo, "--dataset", str(tiny_dataset), "--out", str(tmp_path / "o"), "--env-steps", "16384",
             "--n-steps", "256", "--eval-every-samples", "1024", "--eval-episodes", "1", "--max-episode-steps", "5"]
-    proc = start("baselines.py", *argv)
+    proc = start("baselines", *argv)
     wait_for(lambda: n_rows(tmp_path / "o") >= 4, timeout=300)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
     assert not (tmp_path / "o" / "summary.json").exists(), "the run finished before it was killed: make it longer"
-    res = run_cli(*argv, script="baselines.py")
+    res = run_cli(*argv, script="baselines")
     assert res.returncode == 0, res.stderr[-2000:]
     assert "resuming" in res.stderr
     redone = [float(x) for x in re.findall(r"samples ([0-9.e+]+) return", res.stdout)]
@@ -304,7 +303,7 @@ def test_online_run_resumes_after_sigkill(tiny_dataset, tmp_path, algo):
 
 def test_baselines_sigterm_is_clean(tiny_dataset, tmp_path):
     out = tmp_path / "b"
-    proc = start("baselines.py", "--algo", "bc", "--dataset", str(tiny_dataset), "--out", str(out), "--num-samples",
+    proc = start("baselines", "--algo", "bc", "--dataset", str(tiny_dataset), "--out", str(out), "--num-samples",
                  "1e9", "--eval-every-samples", "3200", "--eval-episodes", "1", "--max-episode-steps", "5")
     wait_for(lambda: n_rows(out) >= 2)
     proc.send_signal(signal.SIGTERM)
@@ -339,7 +338,7 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
 
 
 def test_strict_json_writes_null_for_nan():
-    text = plumbing.strict_json({"a": float("nan"), "b": [1.0, float("inf")], "c": 2})
+    text = rundir.strict_json({"a": float("nan"), "b": [1.0, float("inf")], "c": 2})
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2}
 
 
@@ -351,11 +350,11 @@ def test_atomic_write_keeps_the_old_file_whole_on_failure(tmp_path):
         p.write_text("new but trunc")
         raise OSError("disk full")
     with pytest.raises(OSError):
-        plumbing.atomic_write(target, half_then_fail)
+        rundir.atomic_write(target, half_then_fail)
     assert target.read_text() == "old" and no_temporary_files(tmp_path)
-    (tmp_path / f"{plumbing.TMP_PREFIX}model.pt").write_bytes(b"left by SIGKILL")
-    plumbing.RunFolder(tmp_path / "new", {"x": 1})
-    plumbing.RunFolder(tmp_path, {"x": 1}, force=True)
+    (tmp_path / f"{rundir.TMP_PREFIX}model.pt").write_bytes(b"left by SIGKILL")
+    rundir.RunFolder(tmp_path / "new", {"x": 1})
+    rundir.RunFolder(tmp_path, {"x": 1}, force=True)
     assert no_temporary_files(tmp_path)
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parent.parent  # the repository
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
 TOLERANCE = 0.05  # "reaches the expert": within 5% of the expert's normalised score
 MIN_SEEDS = 3  # fewer seeds decide nothing
@@ -50,18 +50,18 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         import gymnasium as gym
         import torch
 
-        import plumbing
+        from plumbing import evaluation, rundir
 
         space, gen = gym.make(env).action_space, torch.Generator().manual_seed(seed)
         low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
         uniform = lambda obs: low + (high - low) * torch.rand(len(obs), len(low), generator=gen)  # noqa: E731
-        venv = plumbing.make_eval_env(env, episodes, 1000)
-        returns = plumbing.evaluate(plumbing.Actor(uniform, space, "cpu"), venv)  # the evaluation's start states
+        venv = evaluation.make_eval_env(env, episodes, 1000)
+        returns = evaluation.evaluate(evaluation.Actor(uniform, space, "cpu"), venv)  # the evaluation's start states
         venv.close()
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
-                      "seed": seed, "command": f"python stats.py --env {env}", "git_commit": plumbing.git_commit()}
+                      "seed": seed, "command": f"python stats.py --env {env}", "git_commit": rundir.git_commit()}
         RANDOM_RETURNS.parent.mkdir(parents=True, exist_ok=True)
-        plumbing.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
+        rundir.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
 
 

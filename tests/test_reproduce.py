@@ -10,7 +10,7 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-import experiments as ex
+from reproduction import experiments as ex
 import smile
 
 FIGURES = ["fig1_one_step_generator.png", "fig2_mujoco_learning_curves.png", "fig2_full_budget_HalfCheetah.png",
@@ -89,9 +89,9 @@ def test_main3_and_ablation_plans():
     assert all(ex.budget_of(r) == 2e6 for r in main3 if r.group.startswith(("checkpoints", "reverse", "fraction"))
                and r.method not in ex.ONLINE)
     assert {r.env for r in main3 if r.group == "checkpoints"} == {"Hopper-v4", "HalfCheetah-v4"}
-    import baselines
+    from baselines import methods as baselines
     for r in (r for r in main3 if r.method in ex.ONLINE):  # a second-half score of several evaluations, not one
-        a = baselines.parse_args(r.argv[2:])
+        a = baselines.parse_args(r.argv[3:])
         assert a.env_steps == 300_000 and a.env_steps // a.eval_every_samples >= 4, r.name
     assert {(r.env, r.seed) for r in main3 if r.group == "fraction0.05"} == {
         (e, s) for e in ("HalfCheetah-v4", "Walker2d-v4") for s in (0, 1, 2)}
@@ -217,14 +217,14 @@ def test_a_run_made_with_other_arguments_is_redone(tmp_path):
     that spells a default out, or under arguments its config does not record, is not."""
     from dataclasses import asdict
 
-    import baselines
+    from baselines import methods as baselines
     out = tmp_path / "gail"
-    argv = [sys.executable, "baselines.py", "--algo", "gail", "--env", "Hopper-v4", "--out", str(out),
+    argv = [sys.executable, "-m", "baselines", "--algo", "gail", "--env", "Hopper-v4", "--out", str(out),
             "--env-steps", "300000"]
     run = ex.Run("main", "Hopper-v4", "gail", 0, str(tmp_path / "noise.npz"), argv, out)
     out.mkdir()
     (out / "summary.json").write_text('{"status": "finished"}')
-    made = asdict(baselines.parse_args(argv[2:]))
+    made = asdict(baselines.parse_args(argv[3:]))
     (out / "config.json").write_text(json.dumps({**made, "out": "elsewhere", "device": "cuda", "argv": ["x"]}))
     assert not ex.command_changed(run) and ex.up_to_date("smoke", run)
     run.argv = [*argv, "--eval-every-samples", str(made["eval_every_samples"])]  # a default spelled out
@@ -248,7 +248,7 @@ def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
     records the old expert's return are both out of date: the launcher reruns them (the folder with --force);
     runs on the shipped expert's data are left alone."""
     import numpy as np
-    from plumbing import file_sha256
+    from plumbing.demos import file_sha256
     monkeypatch.setattr(ex, "ROOT", tmp_path)
     monkeypatch.setattr(ex, "make_datasets", lambda profile, runs: None)
     (tmp_path / "experts" / "Hopper-v4").mkdir(parents=True)

@@ -10,7 +10,7 @@ import pytest
 
 import collect_demos
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parent.parent  # the repository
 SHIPPED = sorted(p.parent.name for p in (ROOT / "experts").glob("*/expert.pt"))
 TINY = ["--env", "HalfCheetah-v4", "--levels", "0", "0.5", "--n-per-level", "1", "--max-steps", "50"]
 
@@ -163,7 +163,7 @@ def test_bad_input(tmp_path):
 
 
 def test_smile_makes_the_default_data_set_when_missing(tmp_path, monkeypatch, capsys):
-    import plumbing
+    from plumbing import demos
     import smile
 
     (tmp_path / "experts").symlink_to(ROOT / "experts")
@@ -174,7 +174,7 @@ def test_smile_makes_the_default_data_set_when_missing(tmp_path, monkeypatch, ca
     monkeypatch.setattr(collect_demos, "parse_args", lambda argv: parse([*argv, "--n-per-level", "1", "--max-steps", "20"]))
     args = smile.Args(env="HalfCheetah-v4")
     assert args.dataset == str(tmp_path / "data" / "HalfCheetah-v4" / "noise.npz")
-    data = plumbing.load_dataset(args.dataset, collect_demos.make_env("HalfCheetah-v4"))
+    data = demos.load_dataset(args.dataset, collect_demos.make_env("HalfCheetah-v4"))
     assert "making it with the shipped expert" in capsys.readouterr().out
     assert (tmp_path / "data" / "HalfCheetah-v4" / "noise.npz").exists() and len(data["traj_lengths"]) == 11
 

@@ -15,10 +15,9 @@ import collections
 import json
 import re
 import subprocess
-import sys
 from pathlib import Path
 
-import plumbing
+from plumbing import ROOT, rundir
 
 METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
           "x_posterior_mean", "x_policy_loss", "x_conditioned_q", "x_predicted_steps", "x_self_motivated_filter",
@@ -27,7 +26,7 @@ METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss
 
 
 def results() -> dict:
-    out = subprocess.run(["mutmut", "results", "--all", "true"], capture_output=True, text=True, cwd=plumbing.ROOT).stdout
+    out = subprocess.run(["mutmut", "results", "--all", "true"], capture_output=True, text=True, cwd=ROOT).stdout
     status = {}
     for line in out.splitlines():
         m = re.match(r"\s*(smile\.\S+)__mutmut_(\d+): (.+)", line)
@@ -40,9 +39,9 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--report", action="store_true", help="only summarise the last run")
     a = p.parse_args()
-    commit = plumbing.git_commit()  # the code mutmut copies now
+    commit = rundir.git_commit()  # the code mutmut copies now
     if not a.report:
-        subprocess.run(["mutmut", "run", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=plumbing.ROOT, check=False)
+        subprocess.run(["mutmut", "run", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=ROOT, check=False)
     status = results()
     by_function = collections.defaultdict(collections.Counter)
     for name, s in status.items():
@@ -54,5 +53,5 @@ if __name__ == "__main__":
     survivors = sorted(k for k, s in status.items() if s == "survived")
     out = {"command": "python mutation_test.py", "git_commit": commit, "tests": "test_smile.py",
            "counts": dict(total), "by_function": {k: dict(v) for k, v in by_function.items()}, "survived": survivors}
-    Path(plumbing.ROOT / "results" / "mutation_smile.json").write_text(json.dumps(out, indent=1) + "\n")
+    Path(ROOT / "results" / "mutation_smile.json").write_text(json.dumps(out, indent=1) + "\n")
     print(f"{len(survivors)} survivors: `mutmut show NAME` prints each diff")

@@ -1,12 +1,12 @@
 """Benchmark: iterations/s of SMILE's fused denoiser passes vs the straightforward one-by-one loop.
 
-    python bench_smile.py --env HalfCheetah-v4 --iterations 3000
+    python -m reproduction.bench_smile --env HalfCheetah-v4 --iterations 3000
 
 Both run the same training (smile.main, --no-filter, no evaluation until the end) on the same data in
 this one process, one after the other, alternating, so the two numbers share the machine's load.
-The reference loop is `reference_update_denoiser` below: the 10 passes of Alg. 1 one by one, each with
-the time path computed per row (`rowwise_forward`), gradients accumulated, then one Adam step. It computes the same
-gradient as smile.update_denoiser (test_smile.py checks it) and replaces it for the "loop" runs.
+The reference loop is `reference_update_denoiser` in tests/reference_loop.py: the 10 passes of Alg. 1 one by one,
+each with the time path computed per row, gradients accumulated, then one Adam step. It computes the same gradient
+as smile.update_denoiser (test_smile.py checks it) and replaces it for the "loop" runs.
 It also times the saves of the whole training state (every 2500 iterations) in a default-settings run.
 Writes results/bench_fused_vs_loop.json with the command, seed and git commit."""
 
@@ -19,34 +19,9 @@ from pathlib import Path
 
 import torch
 
-import plumbing
+from plumbing import ROOT, rundir
 import smile
-
-
-def rowwise_forward(den, obs, act_t, t):
-    """smile.Denoiser.forward the straightforward way: the time path computed once per row, not per step value."""
-    t_emb = den.time_mlp(den.t_sinusoid[t])  # (B, in_dim)
-    h = torch.cat([smile.standardise(den, obs), act_t], -1)
-    for i, (proj, norm, linear) in enumerate(zip(den.time_proj, den.norms, den.linears)):
-        h = linear(norm(h + proj(t_emb)))
-        if i < len(den.linears) - 1:
-            h = den.act(h)
-    return h
-
-
-def reference_update_denoiser(state, obs, act_0, args):
-    """Alg. 1 as written: `denoiser_passes` separate passes of Eq. 8, loss / P accumulated, one step."""
-    P = args.denoiser_passes
-    state.opt_denoiser.zero_grad(set_to_none=True)
-    t, eps = smile.draw_t_eps(P * args.batch_size, act_0.shape[1], args.T, state.gen, act_0.device)
-    rowwise = lambda o, a, tt: rowwise_forward(state.denoiser, o, a, tt)  # noqa: E731
-    total = 0.0
-    for t_p, eps_p in zip(t.chunk(P), eps.chunk(P)):
-        loss_p = smile.denoiser_loss(rowwise, obs, act_0, t_p, eps_p, state.sigmas, args.denoiser_loss) / P
-        loss_p.backward()
-        total = total + loss_p.detach()
-    state.opt_denoiser.step()
-    return total
+from tests.reference_loop import reference_update_denoiser
 
 
 def run(argv, reference: bool) -> dict:
@@ -66,10 +41,10 @@ if __name__ == "__main__":
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--save-iterations", type=int, default=10_000,
                    help="length of the default-settings run that times the saves of the training state")
-    p.add_argument("--out", default=str(plumbing.ROOT / "results" / "bench_fused_vs_loop.json"))
+    p.add_argument("--out", default=str(ROOT / "results" / "bench_fused_vs_loop.json"))
     a = p.parse_args()
 
-    speeds, commit = {"fused": [], "loop": []}, plumbing.git_commit()
+    speeds, commit = {"fused": [], "loop": []}, rundir.git_commit()
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(a.repeats):
             for name in ("fused", "loop"):
@@ -78,17 +53,17 @@ if __name__ == "__main__":
                         "--threads", str(a.threads), "--out", f"{tmp}/{name}{r}"]
                 speeds[name].append(run(argv, reference=name == "loop")["train_iterations_per_s"])
         # what saving the whole training state costs: a default run (evaluation and save every 2500 iterations)
-        saves, real_save = [], plumbing.RunFolder.save
+        saves, real_save = [], rundir.RunFolder.save
 
         def timed_save(self, *args, **kw):
             t0 = time.perf_counter()
             real_save(self, *args, **kw)
             saves.append(time.perf_counter() - t0)
-        plumbing.RunFolder.save = timed_save
+        rundir.RunFolder.save = timed_save
         t0 = time.perf_counter()
         run(["--env", a.env, "--iterations", str(a.save_iterations), "--out", f"{tmp}/saves"], reference=False)
         wall = time.perf_counter() - t0
-        plumbing.RunFolder.save = real_save
+        rundir.RunFolder.save = real_save
     result = {name: max(v) for name, v in speeds.items()}
     result["saving"] = {"iterations": a.save_iterations, "saves": len(saves), "save_s_total": sum(saves),
                         "save_s_mean": sum(saves) / len(saves), "run_wall_s": wall, "share_of_wall": sum(saves) / wall}

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import plumbing
+from plumbing import ROOT, evaluation, rundir
 import smile
 
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-p.add_argument("--run", default=str(plumbing.ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
+p.add_argument("--run", default=str(ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
 p.add_argument("--decisions", type=int, default=1000)
 p.add_argument("--out", default=None, help="result .json (default results/bench_decisions_<env>.json)")
 p.add_argument("--repeats", type=int, default=3, help="alternating repeats; the fastest of each is kept")
@@ -27,15 +27,15 @@ a = p.parse_args()
 
 torch.set_num_threads(1)
 args, denoiser, policy = smile.load_run(a.run)
-betas, sigmas = smile.diffusion_schedule(args)
+betas, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
 gen = torch.Generator().manual_seed(0)
 actors = {"one-step pi_phi": policy,
           "naive reverse (T denoiser passes)": lambda obs: smile.reverse_sample(denoiser, obs, betas, sigmas, gen)}
 
-env, times, commit = plumbing.make_env(args.env), {k: [] for k in actors}, plumbing.git_commit()
+env, times, commit = evaluation.make_env(args.env), {k: [] for k in actors}, rundir.git_commit()
 for _ in range(a.repeats):
     for name, act_fn in actors.items():
-        obs, _ = env.reset(seed=plumbing.EVAL_SEED)
+        obs, _ = env.reset(seed=evaluation.EVAL_SEED)
         spent = 0.0
         with torch.no_grad():
             for _ in range(a.decisions):
@@ -49,10 +49,10 @@ for _ in range(a.repeats):
 best = {k: min(v) for k, v in times.items()}
 names = list(actors)
 result = {"env": args.env, "decisions": a.decisions, "seconds": best, "all_runs": times,
-          "ratio": best[names[1]] / best[names[0]], "run": plumbing.repo_path(a.run),
-          "command": " ".join(["python"] + plumbing.recorded_argv(sys.argv)),
+          "ratio": best[names[1]] / best[names[0]], "run": rundir.repo_path(a.run),
+          "command": " ".join(["python"] + rundir.recorded_argv(sys.argv)),
           "seed": 0, "git_commit": commit, "T": args.T}
-out = Path(a.out) if a.out else plumbing.ROOT / "results" / f"bench_decisions_{args.env}.json"
+out = Path(a.out) if a.out else ROOT / "results" / f"bench_decisions_{args.env}.json"
 out.parent.mkdir(parents=True, exist_ok=True)
 out.write_text(json.dumps(result, indent=1) + "\n")
 for k, v in best.items():

@@ -1,0 +1,3 @@
+from baselines.methods import main, parse_args
+
+main(parse_args())
