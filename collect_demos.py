@@ -147,6 +147,10 @@ def make_env(env_id: str):
     """gym.make with a clear error for an unknown id."""
     import gymnasium as gym
 
+    from plumbing.evaluation import note_task_version, quiet_task_warnings
+
+    quiet_task_warnings()
+    note_task_version(env_id)
     try:
         return gym.make(env_id)
     except gym.error.Error as e:

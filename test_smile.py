@@ -374,7 +374,7 @@ def test_policy_loss_regresses_pi_onto_the_one_shot_estimate():
 
 
 def test_policy_target_action_regresses_pi_onto_the_demonstrated_action():
-    """--policy-target action (issue 12): the loss is ||pi(s) - a_0||^2 whatever eps_theta says; the default
+    """--policy-target action (the SMILE-vs-BC ablation): the loss is ||pi(s) - a_0||^2 whatever eps_theta says; the default
     one-shot target follows eps_theta (a random one gives another number)."""
     betas, sigmas = schedule()
     gen = torch.Generator().manual_seed(6)
@@ -399,7 +399,7 @@ def test_policy_target_action_regresses_pi_onto_the_demonstrated_action():
 
 
 def test_normalize_obs_standardises_what_both_networks_see():
-    """--normalize-obs (issue 12): both networks see (s - mean) / std, their EMA copies too, and the
+    """--normalize-obs (the default since the SMILE-vs-BC study): both networks see (s - mean) / std, their EMA copies too, and the
     statistics are saved with the weights; without the flag they see s itself."""
     gen = torch.Generator().manual_seed(7)
     obs, act = 5 + 3 * torch.randn(64, 4, generator=gen), torch.randn(64, 2, generator=gen)

@@ -113,7 +113,7 @@ class RunLog:
     """smile.py's files, columns and summary for every method, in a rundir.RunFolder; progress.csv,
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
 
-    def __init__(self, args: Args, env, act_fn, device, signals):
+    def __init__(self, args: Args, env, act_fn, device, signals, data):
         config = rundir.run_config(args, args.algo, device, samples_are="environment steps" if args.algo in (
             "gail", "rilco") else "updates x batch size")
         self.args, self.signals, self.commit = args, signals, config["git_commit"]
@@ -122,6 +122,7 @@ class RunLog:
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
         self.actor = evaluation.Actor(act_fn, env.action_space, device)
         self.eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+        self.n_traj, self.expert_return = len(data["traj_lengths"]), data["expert_return"]
 
     def resume_state(self):
         """The saved training state of an unfinished run of this configuration, or None."""
@@ -158,6 +159,7 @@ class RunLog:
                    "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
         with self.signals.held():
             self.folder.write_json("summary.json", summary)
+        print(rundir.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
         return summary
 
 
@@ -294,7 +296,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
         chosen = coil_select(scores, S, returns, args).to(device)
         S["train_rows"] = torch.nonzero(torch.isin(traj_id, chosen)).flatten()
 
-    log = RunLog(args, env, act_fn, device, signals)
+    log = RunLog(args, env, act_fn, device, signals, data)
 
     def save():
         log.save({"policy": policy.state_dict(), "ema_policy": ema_policy.state_dict()}, {"modules": {k: m.state_dict() for k, m in modules.items()},
@@ -510,7 +512,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         obs_norm = venv.normalize_obs(obs.cpu().numpy())
         return torch.as_tensor(model.predict(obs_norm, deterministic=True)[0])
 
-    log = RunLog(args, env, act_fn, device, signals)
+    log = RunLog(args, env, act_fn, device, signals, data)
     wrapper, S = venv.venv, {"rollouts": 0, "save_due": False}
 
     def state():  # what a resume needs, taken at a rollout boundary (the discriminators just updated)

@@ -67,7 +67,8 @@ def load_dataset(path, env, extra=()) -> dict:
             fail(f"{path}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
     if data_env and data_env != env_id:
         print(f"warning: {path} was made for {data_env}, training on {env_id}", file=sys.stderr)
-    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}}
+    expert = float(data["expert_return"]) if "expert_return" in data and np.isfinite(data["expert_return"]) else None
+    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "expert_return": expert}
 
 
 def as_tensors(data: dict, device):

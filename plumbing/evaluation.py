@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+import warnings
+
 import numpy as np
 
 from plumbing.flags import ENVS, fail
@@ -9,9 +12,38 @@ from plumbing.flags import ENVS, fail
 EVAL_SEED = 100_000  # evaluation episodes start here; demonstrations use 10_000+ (collect_demos.py)
 
 
+_told = set()  # the notes quiet_task_warnings has printed in this process
+
+
+def quiet_task_warnings():
+    """Two warnings that every gym.make of a -v4 task prints, made one plain line each per process:
+    gymnasium's DeprecationWarning that -v4 is out of date (the paper's tables use -v4), and MuJoCo 4's
+    compiler warning on HalfCheetah's XML ('settotalmass' is deprecated), which it prints at every model
+    compile, so once per evaluation env. The model it compiles is the one the task has always had."""
+    import mujoco
+
+    warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
+
+    def mujoco_warning(message: str):
+        if message not in _told:
+            _told.add(message)
+            print(f"note: MuJoCo: {message.split(':')[0]} (harmless here: it concerns how the task's XML is "
+                  "written, the compiled model is the task's own; shown once)", file=sys.stderr)
+    mujoco.set_mju_user_warning(mujoco_warning)
+
+
+def note_task_version(env_id: str):
+    """One line for a -v4 id: the paper's tables use -v4, which gymnasium calls out of date."""
+    if env_id.endswith("-v4") and env_id not in _told:
+        _told.add(env_id)
+        print(f"note: {env_id} is the task version of the paper's tables (gymnasium would suggest -v5)", file=sys.stderr)
+
+
 def make_env(env_id: str, **kwargs):
     import gymnasium as gym
 
+    quiet_task_warnings()
+    note_task_version(env_id)
     try:
         return gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError, ModuleNotFoundError) as e:
@@ -45,6 +77,7 @@ class Actor:
 def make_eval_env(env_id: str, episodes: int, max_episode_steps: int):
     from stable_baselines3.common.env_util import make_vec_env
 
+    quiet_task_warnings()
     steps = episode_limit(env_id, max_episode_steps)
     return make_vec_env(env_id, n_envs=episodes, env_kwargs={"max_episode_steps": steps})
 

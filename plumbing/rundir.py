@@ -207,6 +207,23 @@ def summary(args, variant: str, status: str, evals: dict, iteration: int, sample
             "train_iterations_per_s": iteration / train_s if train_s > 0 else None, **extra}
 
 
+def closing_line(summary: dict, n_traj: int, expert_return: float | None, out) -> str:
+    """The line a run ends with: how it ended, final and best return, the expert's return and the normalised
+    score ((final - random) / (expert - random), random: results/random_returns.json), what is left of D, where."""
+    if summary.get("final_return_mean") is None:
+        return f"{summary['status']} before the first evaluation; wrote {repo_path(out)}"
+    final, best = summary["final_return_mean"], summary["best_return_mean"]
+    random = (read_json(ROOT / "results" / "random_returns.json") or {}).get(summary["env"], {}).get("mean")
+    line = (f"{summary['status']} at iteration {summary['iterations']} ({summary['samples']:.2e} samples): final return "
+            f"{final:.1f} +- {summary['final_return_std']:.1f}, best {best:.1f} (iteration {summary['best_iteration']})")
+    if expert_return is not None:
+        line += f"; expert {expert_return:.1f}"
+        if random is not None and expert_return != random:
+            line += f", normalised {(final - random) / (expert_return - random):.3f}"
+    left = summary.get("n_trajectories_final")
+    return line + (f"; {left} of {n_traj} trajectories left" if left is not None else "") + f"; wrote {repo_path(out)}"
+
+
 def launch(args, variant: str, run, summarize) -> dict:
     """The frame of one run: threads, seeds, device, env and data (checked before anything is written),
     the run folder, signals and summary.json. run(args, folder, signals, env, data, device) trains and
@@ -234,6 +251,8 @@ def launch(args, variant: str, run, summarize) -> dict:
         with signals.held():
             summary = {**summarize(saved, status), "git_commit": config["git_commit"]}
             folder.write_json("summary.json", summary)
+    if status != "interrupted":
+        print(closing_line(summary, len(data["traj_lengths"]), data["expert_return"], folder.out))
     if code:
         raise SystemExit(code)
     return summary

@@ -1,6 +1,6 @@
 """Wall time of 1000 decisions: SMILE's one-step generator pi_phi vs naive reverse (App., Fig. 4).
 
-    python bench_decisions.py --run runs/HalfCheetah-v4/smile/seed0
+    python -m reproduction.bench_decisions --run runs/HalfCheetah-v4/smile/seed0
 
 Loads the run's EMA weights, plays 1000 steps of its task with each actor (one observation per
 decision, as an agent acts), times only the decisions, and writes

@@ -1,8 +1,8 @@
 """The runs behind reproduce.ipynb: one plan per profile, launched through the user-facing CLIs.
 
-    python experiments.py --profile quick --list      # the plan and what is done
-    python experiments.py --profile quick --jobs 2    # make the data sets, launch every missing run
-    python experiments.py --profile quick --aggregate # (re)write results/quick/ from finished runs
+    python -m reproduction.experiments --profile quick --list      # the plan and what is done
+    python -m reproduction.experiments --profile quick --jobs 2    # make the data sets, launch every missing run
+    python -m reproduction.experiments --profile quick --aggregate # (re)write results/quick/ from finished runs
 
 A run is a command line of smile.py or baselines.py with its own --out folder under
 runs/<profile>/. The launcher dispatches the runs as Ray tasks, one CPU each (`--jobs N` on this
@@ -18,9 +18,9 @@ Profiles:
   smoke     one task, one seed, tiny budgets and tiny data sets (CI runs it; a few minutes)
   quick     a tenth of the budget, one or two seeds, for 2 CPU cores (see QUICK below and the README)
   main3     the main claims at the full budget, 3 seeds, six tasks; the rest at reduced budgets (MAIN3 below)
-  ablation  issue 12: SMILE with one of BC's choices at a time, vs BC, 3 seeds at 2e6 samples
+  ablation  SMILE with one of BC's choices at a time, vs BC, 3 seeds at 2e6 samples (why SMILE trails BC early)
   paper     six tasks, five seeds, 2e7 samples / 1e6 env steps, every method on every setup (a Ray cluster:
-            python experiments.py --profile paper --address auto)
+            python -m reproduction.experiments --profile paper --address auto)
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", 
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
                   "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (README)
                   "naive_reverse": ["--naive-reverse"]}
-# Issue 12's ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
+# The SMILE-vs-BC ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
 SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],
                    "smile_action_target": ["--policy-target", "action"], "smile_batch256": ["--batch-size", "256"],
                    "smile_no_ema": ["--ema-decay", "0", "--ema-every", "1"]}
@@ -75,7 +75,7 @@ class Profile:
     data_dir: str | None  # None: the default data/<env>/; else a folder of this profile's own data sets
     task_seeds: dict | None = None  # env -> its seeds for Fig. 2 / Tab. 2 where fewer than `seeds`
     reverse_seeds: list | None = None  # seeds of the naive reverse runs (default: `seeds`)
-    ablation_tasks: list = field(default_factory=list)  # issue 12: (env, setup) ...
+    ablation_tasks: list = field(default_factory=list)  # the SMILE-vs-BC ablation: (env, setup) ...
     ablation_methods: list = field(default_factory=list)  # ... x these methods (SMILE_ABLATIONS, smile, bc) x seeds
     ablation_long: list = field(default_factory=list)  # (env, setup, method): seed 0 at the default budget (2e7)
     reduced: dict = field(default_factory=dict)  # method or group prefix -> budget flags of its offline runs
@@ -117,7 +117,7 @@ PROFILES = {
         smile_budget=["--num-samples", "2e6"], baseline_budget=["--num-samples", "2e6"], online_budget=[],
         fraction_online_budget=["--env-steps", "300000"], data_flags=[], data_dir=None,
         task_seeds={"Walker2d-v4": [0], "Ant-v4": [0], "Humanoid-v4": [0], "Reacher-v4": [0]}, reverse_seeds=[0]),
-    # ABLATION (issue 12): SMILE vs BC at 2e6 samples, 3 seeds, one of BC's choices switched on at a time
+    # ABLATION: SMILE vs BC at 2e6 samples, 3 seeds, one of BC's choices switched on at a time
     "ablation": Profile(
         tasks=[], seeds=[0, 1, 2], offline=[], online=[], online_tasks=[], online_seeds=[], reverse_tasks=[],
         ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="HalfCheetah-v4",
@@ -126,7 +126,7 @@ PROFILES = {
         ablation_tasks=[("HalfCheetah-v4", "noise"), ("Walker2d-v4", "noise"), ("Hopper-v4", "checkpoints")],
         ablation_methods=["smile", *SMILE_ABLATIONS, "bc"],
         ablation_long=[("HalfCheetah-v4", "noise", "smile"), ("HalfCheetah-v4", "noise", "smile_normalize_obs")]),
-    # MAIN3 (issue 13): the paper's main claims at the full budget on this machine, 3 seeds; the rest reduced where
+    # MAIN3: the paper's main claims at the full budget on this machine, 3 seeds; the rest reduced where
     # the full budget does not fit (README, "Profiles and core-hours": about 44 core-hours by measured run times)
     "main3": Profile(
         tasks=TASKS, seeds=[0, 1, 2], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed",
@@ -138,7 +138,7 @@ PROFILES = {
         fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=MAIN3_ONLINE,
         fraction_online_budget=MAIN3_ONLINE, data_flags=[], data_dir=None,
         reduced={m: ["--num-samples", "2e6"] for m in ("naive_spl", "reverse", "checkpoints", "fraction")}),
-    # ONLINE5E6 (issue 14): GAIL and RIL-Co on HalfCheetah at 5e6 env steps (5x their default), to show where the
+    # ONLINE5E6: GAIL and RIL-Co on HalfCheetah at 5e6 env steps (5x their default), to show where the
     # 1e6 numbers are heading; about 1.7 core-hours a run, resumable
     "online5e6": Profile(
         tasks=["HalfCheetah-v4"], seeds=[0, 1, 2], offline=[], online=["gail", "rilco"],
@@ -202,7 +202,7 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
             if method == key or group.startswith(key):
                 budget_smile = budget_base = flags
     if method in SMILE_VARIANTS or method in SMILE_ABLATIONS:
-        # issue 12's arms switch one of BC's choices on at a time, on top of the paper's raw observations
+        # the ablation's arms switch one of BC's choices on at a time, on top of the paper's raw observations
         raw = ["--no-normalize-obs"] if group.startswith("ablation") else []
         argv = [sys.executable, "smile.py", *common, *raw, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
     else:

@@ -1,8 +1,8 @@
-"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about an hour of one core).
+"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about an hour of one core, measured below).
 
     pip install mutmut==3.8.1
-    python mutation_test.py            # mutate the method functions, run test_smile.py on each mutant
-    python mutation_test.py --report   # only summarise the last run
+    python -m reproduction.mutation_test            # mutate the method functions, run test_smile.py on each mutant
+    python -m reproduction.mutation_test --report   # only summarise the last run
 
 mutmut (configured in setup.cfg) makes every small change it knows to each function below (an
 operator, a constant, a comparison, an argument) and runs the fast unit tests (test_smile.py) that
@@ -22,7 +22,9 @@ from plumbing import ROOT, rundir
 METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
           "x_posterior_mean", "x_policy_loss", "x_conditioned_q", "x_predicted_steps", "x_self_motivated_filter",
           "x_naive_spl_filter", "x_reverse_sample", "x_ema_step", "xǁDenoiserǁforward", "x_update_denoiser",
-          "x_update_policy", "x_acting_policy", "x_train"]
+          "x_update_policy", "x_acting_policy", "x_train",
+          # the loop's steps that were inside train() before it was split: the same code, counted as before
+          "x_samples_of_d", "x_self_motivated_step", "x_naive_spl_step", "x_record_evaluation"]
 
 
 def results() -> dict:
@@ -51,7 +53,7 @@ if __name__ == "__main__":
         print(f"{f:28s} " + "  ".join(f"{k} {v}" for k, v in sorted(by_function[f].items())))
     print("total:", dict(total))
     survivors = sorted(k for k, s in status.items() if s == "survived")
-    out = {"command": "python mutation_test.py", "git_commit": commit, "tests": "test_smile.py",
+    out = {"command": "python -m reproduction.mutation_test", "git_commit": commit, "tests": "test_smile.py",
            "counts": dict(total), "by_function": {k: dict(v) for k, v in by_function.items()}, "survived": survivors}
     Path(ROOT / "results" / "mutation_smile.json").write_text(json.dumps(out, indent=1) + "\n")
     print(f"{len(survivors)} survivors: `mutmut show NAME` prints each diff")

@@ -13,7 +13,7 @@ Every "A beats B" and "reaches the expert" verdict in results/<profile>/claims.m
                        the interval of P(A > B) lies above 0.5, does not hold if below, else inconclusive.
                        Fewer than MIN_SEEDS seeds: inconclusive whatever the numbers.
 
-    python stats.py                     # the random policies' returns, results/random_returns.json (cached)
+    python -m reproduction.stats                     # the random policies' returns, results/random_returns.json (cached)
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         returns = evaluation.evaluate(evaluation.Actor(uniform, space, "cpu"), venv)  # the evaluation's start states
         venv.close()
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
-                      "seed": seed, "command": f"python stats.py --env {env}", "git_commit": rundir.git_commit()}
+                      "seed": seed, "command": f"python -m reproduction.stats --env {env}", "git_commit": rundir.git_commit()}
         RANDOM_RETURNS.parent.mkdir(parents=True, exist_ok=True)
         rundir.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]

@@ -95,14 +95,16 @@ def test_same_seed_same_numbers(tiny_dataset, tmp_path):
     assert read_progress(other) != runs[0]
 
 
-def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
-    """The benchmark's reference loop (10 separate passes, per-row time path) trains the same model."""
-    import bench_smile
+def test_fused_and_loop_training_agree(tiny_dataset, tmp_path, monkeypatch):
+    """The reference loop of Alg. 1 (10 separate passes, per-row time path; tests/reference_loop.py) trains the
+    same model as the fused update."""
+    from tests.reference_loop import reference_update_denoiser
 
     common = ["--dataset", str(tiny_dataset), "--no-filter", "--iterations", "30", "--eval-every", "30",
               "--eval-episodes", "1", "--max-episode-steps", "10", "--batch-size", "16"]
-    a = bench_smile.run([*common, "--out", str(tmp_path / "f")], reference=False)
-    b = bench_smile.run([*common, "--out", str(tmp_path / "l")], reference=True)
+    a = smile.main(smile.parse_args([*common, "--out", str(tmp_path / "f")]))
+    monkeypatch.setattr(smile, "update_denoiser", reference_update_denoiser)
+    b = smile.main(smile.parse_args([*common, "--out", str(tmp_path / "l")]))
     wa, wb = torch.load(tmp_path / "f" / "model.pt"), torch.load(tmp_path / "l" / "model.pt")
     for k in wa["policy"]:
         torch.testing.assert_close(wa["policy"][k], wb["policy"][k], rtol=1e-3, atol=1e-4)
@@ -110,7 +112,7 @@ def test_fused_and_loop_training_agree(tiny_dataset, tmp_path):
 
 
 def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, tmp_path):
-    """Standardised observations, the default since issue 12, end to end: model.pt carries the data set's mean and
+    """Standardised observations, the default since the SMILE-vs-BC study, end to end: model.pt carries the data set's mean and
     std (+1e-3, as BC), load_run rebuilds the standardising networks, and the run differs from the one on the
     paper's raw observations (--no-normalize-obs), which load_run rebuilds raw even from a model saved before the
     flag existed."""
@@ -160,10 +162,12 @@ def test_bad_flags():
         assert "error" in res.stderr
 
 
-def test_readme_lists_every_flag():
-    readme = (ROOT / "README.md").read_text()
+def test_docs_list_every_flag_with_its_default():
+    doc = (ROOT / "docs" / "running.md").read_text()
     for f in smile.fields(smile.Args):
-        assert f"`--{f.name.replace('_', '-')}" in readme, f.name
+        flag = "--" + f.name.replace("_", "-")
+        name = f"`{flag} / --no-{flag[2:]}`" if f.type == "bool" else f"`{flag}`"
+        assert f"| {name} | `{f.default}` |" in doc, f.name
 
 
 def test_evaluation_keeps_the_task_time_limit():

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import collect_demos
+from conftest import read_progress
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 SHIPPED = sorted(p.parent.name for p in (ROOT / "experts").glob("*/expert.pt"))
@@ -162,21 +164,33 @@ def test_bad_input(tmp_path):
     assert res.returncode == 2 and "between 0 and 1" in res.stderr
 
 
-def test_smile_makes_the_default_data_set_when_missing(tmp_path, monkeypatch, capsys):
-    from plumbing import demos
+@pytest.mark.parametrize("cli", ["smile", "bc"])
+def test_a_first_run_that_makes_the_data_gives_the_numbers_of_every_later_run(tmp_path, monkeypatch, capsys, cli):
+    """With no data set at the default path, smile.py (and the baselines) make it with the shipped expert before
+    they seed anything, so the first run and a rerun with the data present give the same progress.csv."""
     import smile
+    from baselines import methods
 
     (tmp_path / "experts").symlink_to(ROOT / "experts")
-    monkeypatch.setattr(smile, "ROOT", tmp_path)
-    monkeypatch.setattr(plumbing, "ROOT", tmp_path)
-    monkeypatch.setattr(collect_demos, "ROOT", tmp_path)
+    for module in (smile, methods, collect_demos):
+        monkeypatch.setattr(module, "ROOT", tmp_path)
     parse = collect_demos.parse_args  # keep the test fast: 11 trajectories of 20 steps
     monkeypatch.setattr(collect_demos, "parse_args", lambda argv: parse([*argv, "--n-per-level", "1", "--max-steps", "20"]))
-    args = smile.Args(env="HalfCheetah-v4")
-    assert args.dataset == str(tmp_path / "data" / "HalfCheetah-v4" / "noise.npz")
-    data = demos.load_dataset(args.dataset, collect_demos.make_env("HalfCheetah-v4"))
-    assert "making it with the shipped expert" in capsys.readouterr().out
-    assert (tmp_path / "data" / "HalfCheetah-v4" / "noise.npz").exists() and len(data["traj_lengths"]) == 11
+    if cli == "smile":
+        argv = ["--iterations", "30", "--eval-every", "15", "--filter-every", "15", "--min-trajectories", "2",
+                "--eval-episodes", "2", "--max-episode-steps", "20", "--batch-size", "16"]
+        train = lambda out: smile.main(smile.parse_args([*argv, "--out", str(out)]))  # noqa: E731
+    else:
+        argv = ["--algo", "bc", "--num-samples", "960", "--eval-every-samples", "480", "--batch-size", "32",
+                "--eval-episodes", "2", "--max-episode-steps", "20"]
+        train = lambda out: methods.main(methods.parse_args([*argv, "--out", str(out)]))  # noqa: E731
+    data = tmp_path / "data" / "HalfCheetah-v4" / "noise.npz"
+    train(tmp_path / "first")
+    assert data.exists() and "making it with the shipped expert" in capsys.readouterr().out
+    torch.manual_seed(123), np.random.seed(123)  # whatever the global state is before the run
+    train(tmp_path / "second")
+    assert "making it" not in capsys.readouterr().out
+    assert read_progress(tmp_path / "first") == read_progress(tmp_path / "second")
 
 
 def test_import_sb3_zip_ships_the_same_actor_without_unpickling_its_spaces(tmp_path):

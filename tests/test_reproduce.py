@@ -72,7 +72,7 @@ def test_plans_cover_every_figure_with_distinct_folders():
 
 
 def test_online5e6_plan():
-    """Issue 14: GAIL and RIL-Co, HalfCheetah, 3 seeds, 5e6 env steps each, nothing else."""
+    """The online5e6 profile: GAIL and RIL-Co, HalfCheetah, 3 seeds, 5e6 env steps each, nothing else."""
     runs = ex.plan("online5e6")
     assert sorted((r.method, r.seed) for r in runs) == [(m, s) for m in ("gail", "rilco") for s in (0, 1, 2)]
     assert all(r.env == "HalfCheetah-v4" and r.argv[r.argv.index("--env-steps") + 1] == "5000000" for r in runs)
@@ -102,7 +102,7 @@ def test_main3_and_ablation_plans():
         assert ex.budget_of(r) == (2e7 if r.group == "ablation_long" else 2e6)
         for flag in ex.SMILE_ABLATIONS.get(r.method, []):
             assert flag in r.argv
-        if r.argv[1] == "smile.py":  # issue 12's arms sit on the paper's raw observations, but for the one arm
+        if r.argv[1] == "smile.py":  # the ablation's arms sit on the paper's raw observations, but for the one arm
             assert smile.parse_args(r.argv[2:]).normalize_obs == (r.method == "smile_normalize_obs"), r.name
     assert all(smile.parse_args(r.argv[2:]).normalize_obs for r in main3 if r.argv[1] == "smile.py")  # the default
     assert any("checkpoints.npz" in r.dataset for r in ab)
