@@ -603,7 +603,9 @@ def collect(args: Args) -> Path:
     np.savez_compressed(tmp, **data)
     os.replace(tmp, out)
     groups = noise if ckpt_label is None else ckpt_label
-    print(f"wrote {out}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
+    from plumbing.rundir import repo_path
+
+    print(f"wrote {repo_path(out)}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
     for g in np.unique(groups):
         m = groups == g
         label = f"noise {g:.2f}" if ckpt_label is None else f"checkpoint {int(g)}"

@@ -415,9 +415,8 @@ def naive_spl_step(state: TrainState, act_fn, obs_all, act_all, traj_id, args: A
     """One pass of naive SPL (App.): drop the samples the policy already fits; a trajectory stays in D while one
     of its samples does, and an empty D ends the run. --spl-rule median fixes the threshold at the first pass."""
     before = torch.nonzero(state.kept_traj).flatten().tolist()
-    if state.spl_threshold is None:  # --spl-rule median: the median loss over D at the first pass
-        rows = samples_of_d(state, traj_id)
-        state.spl_threshold = float(spl_loss(act_fn, obs_all[rows], act_all[rows]).median())
+    if state.spl_threshold is None:  # --spl-rule median: the median loss over D (still whole) at the first pass
+        state.spl_threshold = float(spl_loss(act_fn, obs_all, act_all).median())
     state.kept_rows = naive_spl_filter(act_fn, obs_all, act_all, state.kept_rows, state.spl_threshold)
     alive = torch.bincount(traj_id[state.kept_rows], minlength=len(state.kept_traj)) > 0
     state.filter_log += [[state.iteration, k, "", int(bool(alive[k])), 1] for k in before]

@@ -300,6 +300,21 @@ def test_defaults_are_the_papers():
     assert not a.authors_betas and not a.naive_reverse and not a.naive_spl
 
 
+def test_the_step_functions_default_to_the_papers_settings():
+    """Called without the flags, each step computes what the paper's defaults in Args say."""
+    import inspect
+
+    a = smile.Args()
+    defaults = lambda fn: {k: v.default for k, v in inspect.signature(fn).parameters.items()  # noqa: E731
+                           if v.default is not inspect.Parameter.empty}
+    assert defaults(smile.diffusion_schedule) == {"authors_betas": a.authors_betas}
+    assert defaults(smile.update_denoiser) == {"passes": a.denoiser_passes, "kind": a.denoiser_loss}
+    assert defaults(smile.update_policy) == {"posterior_weight": a.posterior_weight, "target": a.policy_target}
+    assert defaults(smile.self_motivated_filter) == {"threshold": a.filter_threshold, "min_trajectories": a.min_trajectories,
+                                                     "zero_sigma": a.zero_sigma}
+    assert defaults(smile.acting_policy) == {"naive_reverse": a.naive_reverse}
+
+
 def test_draw_t_never_draws_zero_and_covers_every_step():
     t, eps = smile.draw_t_eps(200_000, 3, 10, torch.Generator().manual_seed(0), "cpu")
     counts = torch.bincount(t, minlength=11)
@@ -699,6 +714,7 @@ def train_with(monkeypatch=None, seed_global=None, log=None, **kw):
 
     def evaluate(st, act_fn):
         assert st is state and act_fn is state.ema_policy
+        assert torch.equal(st.gen_eval.get_state(), torch.Generator().manual_seed(args.seed + 100_000).get_state())
         evaluated.append(st.iteration)
         return np.full(2, float(st.iteration))
 
@@ -718,6 +734,9 @@ def test_train_evaluates_and_saves_at_0_every_eval_every_and_at_the_end():
     assert sorted(state.evals) == [0, 20, 40, 45] and all((state.evals[i] == i).all() for i in state.evals)
     assert [row[0] for row in state.progress] == [0, 20, 40, 45] and [row[1] for row in state.progress] == [0, 320, 640, 720]
     assert [row[2] for row in state.progress] == ["0.00", "20.00", "40.00", "45.00"] and state.progress[1][4] == 4
+    assert all(row[5] == 120 for row in state.progress)  # the samples of D
+    walls = [float(row[8]) for row in state.progress]
+    assert 0 <= walls[0] <= walls[-1] == pytest.approx(state.wall_s, abs=0.05) and state.wall_s < 600
     state, _, evaluated, _, _ = train_with(iterations=40, eval_every=20, filter=False)
     assert evaluated == [0, 20, 40]  # the last iteration is not evaluated twice
 
@@ -742,6 +761,21 @@ def test_train_logs_the_losses_every_100_iterations_and_counts_its_time(monkeypa
     assert state.losses == [] and 0 < state.train_s <= wall
     assert train_with(iterations=99, filter=False)[0].progress[-1][7] == "nan"  # none before the 100th iteration
     assert train_with(iterations=100, filter=False)[0].progress[-1][7] == f"{100:.5f}"  # at 100 exactly
+
+
+def test_train_counts_its_training_time_over_every_iteration(monkeypatch):
+    """train_s sums the time of every iteration (its updates, EMA and bookkeeping), not that of the last one."""
+    class Clock:  # perf_counter advances by 0.5 at each call (twice an iteration): 0.5 "seconds" an iteration
+        t = 0.0
+
+        @classmethod
+        def perf_counter(cls):
+            cls.t += 0.5
+            return cls.t
+        time = staticmethod(time.time)
+    monkeypatch.setattr(smile, "time", Clock)
+    state, *_ = train_with(iterations=30, filter=False)
+    assert state.train_s == pytest.approx(30 * 0.5)
 
 
 def test_train_naive_spl_drops_samples_and_stops_on_an_empty_data_set():

@@ -30,7 +30,13 @@ def progress_row(iteration, samples, returns, n_traj, n_trans, d_loss, p_loss, w
 
 
 def recorded_argv(argv) -> list:
-    """A command line as runs record it: absolute paths made repo-relative."""
+    """A command line as runs record it: absolute paths made repo-relative, and a module of a package (sys.argv[0]
+    of `python -m baselines` is baselines/__main__.py) as the -m command that runs it."""
+    argv = list(argv)
+    if argv and argv[0].endswith(".py"):
+        script = Path(repo_path(argv[0]))
+        if not script.is_absolute() and len(script.parts) > 1:
+            argv = ["-m", ".".join(script.with_suffix("").parts).removesuffix(".__main__"), *argv[1:]]
     return [repo_path(a) if os.path.isabs(a) else a for a in argv]
 
 
