@@ -399,6 +399,14 @@ def update_policy(state: TrainState, obs, act_0, posterior_weight: bool = False,
     return step_if_finite(state.opt_policy, loss)
 
 
+def update_emas(state: TrainState, start: int, decay: float):
+    """Alg. 1's step_ema on both EMA copies. NOTE: once eps_theta is frozen its EMA copy stays as it is (the
+    authors' paper-era code), so the filter's and naive reverse's eps_theta stops changing with it."""
+    if state.train_denoiser:
+        ema_step(state.ema_denoiser, state.denoiser, state.iteration, start, decay)
+    ema_step(state.ema_policy, state.policy, state.iteration, start, decay)
+
+
 def self_motivated_step(state: TrainState, act_fn, obs_all, act_all, traj_id, args: Args):
     """One filter pass of SMILE (Alg. 2) on D, logged per trajectory of D. When it stops filtering (Sec. 4.3),
     eps_theta and its EMA copy freeze (the authors' paper-era code; --no-freeze-denoiser keeps them training)."""
@@ -474,13 +482,10 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
                   if state.train_denoiser else torch.tensor(float("nan")))
         p_loss = update_policy(state, obs, act_0, args.posterior_weight, args.policy_target)  # Alg. 1: Eq. 10
         if not torch.isfinite(p_loss) or (state.train_denoiser and not torch.isfinite(d_loss)):
-            hooks.log(f"diverged at iteration {state.iteration}: denoiser loss {float(d_loss)}, policy loss "
-                      f"{float(p_loss)}; the last finite weights are kept (try a lower --lr)")
+            hooks.log(f"diverged at iteration {state.iteration}: losses {float(d_loss)}, {float(p_loss)} (eps_theta, pi_phi)")
             return "diverged"
         if state.iteration % args.ema_every == 0:  # Alg. 1: step the EMA every 10 iterations
-            if state.train_denoiser:  # NOTE: a frozen eps_theta keeps its EMA copy as it is
-                ema_step(state.ema_denoiser, state.denoiser, state.iteration, args.ema_start, args.ema_decay)
-            ema_step(state.ema_policy, state.policy, state.iteration, args.ema_start, args.ema_decay)
+            update_emas(state, args.ema_start, args.ema_decay)
         state.iteration = it = state.iteration + 1
         if it % 100 == 0:
             state.losses.append((float(d_loss), float(p_loss)))

@@ -1,4 +1,4 @@
-"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about an hour of one core, measured below).
+"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about 15 minutes of one core).
 
     pip install mutmut==3.8.1
     python -m reproduction.mutation_test            # mutate the method functions, run test_smile.py on each mutant
@@ -24,7 +24,7 @@ METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss
           "x_naive_spl_filter", "x_reverse_sample", "x_ema_step", "xǁDenoiserǁforward", "x_update_denoiser",
           "x_update_policy", "x_acting_policy", "x_train",
           # the loop's steps that were inside train() before it was split: the same code, counted as before
-          "x_samples_of_d", "x_self_motivated_step", "x_naive_spl_step", "x_record_evaluation"]
+          "x_samples_of_d", "x_update_emas", "x_self_motivated_step", "x_naive_spl_step", "x_record_evaluation"]
 
 
 def results() -> dict:
