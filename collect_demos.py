@@ -18,7 +18,7 @@ NOTE: like the authors, the noisy action is executed *and* stored unclipped; MuJ
 the actuator's ctrlrange inside the simulator. Methods that need actions inside the box clip
 them themselves (smile.py does not need to).
 
-File format (.npz, read by smile.py and baselines.py; the names are fixed):
+File format (.npz, read by smile.py and the baselines; the names are fixed):
     observations (N, obs_dim) float32, actions (N, act_dim) float32, rewards (N,) float32,
     terminals (N,) bool, timeouts (N,) bool,
     traj_lengths (M,) int64, traj_returns (M,) float64, traj_noise (M,) float64 (NaN: no level),

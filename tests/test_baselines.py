@@ -1,4 +1,4 @@
-"""Tests of baselines.py: each method end to end on a tiny budget, plus one behavioural check each."""
+"""Tests of the baselines (baselines/methods.py): each method end to end on a tiny budget, plus one behavioural check each."""
 
 import csv
 import subprocess

@@ -1,4 +1,4 @@
-"""Tests of reproduce.ipynb and experiments.py: the notebook runs end to end in the smoke profile (launching the
+"""Tests of reproduce.ipynb and reproduction/experiments.py: the notebook runs end to end in the smoke profile (launching the
 real CLIs on tiny budgets) and writes every figure and table; the plans and the resume logic behave."""
 
 import json

@@ -1,6 +1,6 @@
 """Runs that survive: resume after SIGKILL with the uninterrupted numbers, SIGINT/SIGTERM, refusal to
 overwrite (--force), checks of data and flags at load, divergence, atomic files, for smile.py and the
-offline methods of baselines.py; collect_demos.py's early check of --out."""
+offline baselines; collect_demos.py's early check of --out."""
 
 import json
 import re

@@ -1,4 +1,4 @@
-"""stats.py: the scores, intervals and verdicts behind claims.md, on runs whose answer is known."""
+"""reproduction/stats.py: the scores, intervals and verdicts behind claims.md, on runs whose answer is known."""
 
 import numpy as np
 import pytest
