@@ -553,7 +553,7 @@ def collect(args: Args) -> Path:
         raise SystemExit(f"error: {out} exists; pass --force to overwrite it or --out for another path")
     try:  # fail now, not after the rollouts
         out.parent.mkdir(parents=True, exist_ok=True)
-        probe = out.with_name(out.name + ".tmp.npz")
+        probe = out.with_name(f"{out.name}.tmp-{os.getpid()}.npz")
         probe.touch()
         probe.unlink()
     except OSError as e:
@@ -599,9 +599,12 @@ def collect(args: Args) -> Path:
     if ckpt_label is not None:
         data["traj_checkpoint"] = ckpt_label.astype(np.int64)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez_compressed(tmp, **data)
-    os.replace(tmp, out)
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}.npz")  # one per process: two collectors never share it
+    try:
+        np.savez_compressed(tmp, **data)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)  # a failed write (a full disk) leaves no partial file
     groups = noise if ckpt_label is None else ckpt_label
     from plumbing.rundir import repo_path
 

@@ -301,18 +301,29 @@ def test_defaults_are_the_papers():
 
 
 def test_the_step_functions_default_to_the_papers_settings():
-    """Called without the flags, each step computes what the paper's defaults in Args say."""
-    import inspect
-
+    """Called without the flags, each step computes what it computes with the paper's defaults of Args."""
     a = smile.Args()
-    defaults = lambda fn: {k: v.default for k, v in inspect.signature(fn).parameters.items()  # noqa: E731
-                           if v.default is not inspect.Parameter.empty}
-    assert defaults(smile.diffusion_schedule) == {"authors_betas": a.authors_betas}
-    assert defaults(smile.update_denoiser) == {"passes": a.denoiser_passes, "kind": a.denoiser_loss}
-    assert defaults(smile.update_policy) == {"posterior_weight": a.posterior_weight, "target": a.policy_target}
-    assert defaults(smile.self_motivated_filter) == {"threshold": a.filter_threshold, "min_trajectories": a.min_trajectories,
-                                                     "zero_sigma": a.zero_sigma}
-    assert defaults(smile.acting_policy) == {"naive_reverse": a.naive_reverse}
+    _, sigmas = schedule()
+    torch.testing.assert_close(smile.diffusion_schedule(a.T, a.beta_start, a.beta_end)[1], sigmas)
+    # Alg. 2: 10 trajectories at t(tau) = 2, one at 1, one at 0: keep the 10 (> 1), which is the minimum (10)
+    obs, act, traj_id, sigmas = steps_data([2] * 10 + [1, 0])
+    t_tau, keep, stop = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,
+                                                    torch.ones(12, dtype=torch.bool), sigmas)
+    assert t_tau.tolist() == [2] * 10 + [1, 0] and keep.tolist() == [True] * 10 + [False, False] and not stop
+    # the updates: the same losses and the same weights as with the defaults spelled out
+    args = smile.Args(batch_size=16, hidden=16)
+    obs, act, _ = tiny_problem()
+    states = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        states.append(smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu")))
+    implicit, explicit = states
+    assert smile.update_denoiser(implicit, obs[:16], act[:16]) == smile.update_denoiser(
+        explicit, obs[:16], act[:16], a.denoiser_passes, a.denoiser_loss)
+    assert smile.update_policy(implicit, obs[:16], act[:16]) == smile.update_policy(
+        explicit, obs[:16], act[:16], a.posterior_weight, a.policy_target)
+    for p, q in zip(implicit.policy.parameters(), explicit.policy.parameters()):
+        assert torch.equal(p, q)
 
 
 def test_draw_t_never_draws_zero_and_covers_every_step():

@@ -159,6 +159,7 @@ class RunLog:
                    "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
         with self.signals.held():
             self.folder.write_json("summary.json", summary)
+        self.folder.close()
         print(rundir.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
         return summary
 

@@ -4,6 +4,7 @@ signals, and `launch`, the frame of one run of a CLI."""
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
 import json
 import math
@@ -11,7 +12,8 @@ import os
 import signal
 import subprocess
 import sys
-from contextlib import contextmanager
+import time
+from contextlib import closing, contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
@@ -96,9 +98,10 @@ FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]  # on
 
 def atomic_write(path: Path, write):
     """write(tmp) then rename: after a kill at any moment `path` is the old file or the new one, whole.
-    The temporary file is removed if writing fails; one left by SIGKILL is removed by RunFolder."""
+    The temporary name carries the writer's PID; it is removed if writing fails, and one left by SIGKILL
+    is removed by the next RunFolder on the folder once its process is gone."""
     path = Path(path)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}")
+    tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -110,10 +113,77 @@ def write_text(path, text: str):
     atomic_write(path, lambda p: p.write_text(text))
 
 
+LOCK = ".lock"  # in every run folder: the advisory lock of its one writer, and that writer's PID
+IN_USE = "is in use by process"  # the refusal's words, which the launcher reads in a run's log
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # alive, another user's
+    return True
+
+
+def lock_holder(out) -> int | None:
+    """The PID of the live process that holds `out`'s lock, or None. The kernel drops the lock of a process that
+    dies, however it dies, so there is no stale lock to clean up."""
+    try:
+        fd = os.open(Path(out) / LOCK, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    except BlockingIOError:
+        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        return int(text) if text.isdigit() else -1  # -1: locked, PID not written yet
+    finally:
+        os.close(fd)
+
+
+def take_lock(out) -> int:
+    """One writer per run folder: an exclusive flock on out/.lock, held until release_lock or the process's end
+    (a file descriptor). A second process gets exit 2 with the live PID. Retried for half a second, so that
+    another process's look at the lock (lock_holder) is not mistaken for a writer."""
+    fd = os.open(Path(out) / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    for _ in range(10):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            time.sleep(0.05)
+    else:
+        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        os.close(fd)
+        fail(f"{repo_path(out)} {IN_USE} {text or '(starting)'}: another run writes there; wait for it to end, "
+             f"or choose another --out", 2)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def release_lock(fd: int | None):
+    if fd is not None:
+        os.close(fd)  # closing the descriptor drops the flock
+
+
+def remove_stale_temporaries(out: Path):
+    """Temporary files of processes that are gone (SIGKILL mid-write); a live writer's are left alone."""
+    for tmp in out.glob(f"{TMP_PREFIX}*"):
+        pid = tmp.name[len(TMP_PREFIX):].split("-", 1)[0]
+        if not (pid.isdigit() and pid_alive(int(pid))):
+            tmp.unlink(missing_ok=True)
+
+
 class RunFolder:
-    """One run's folder. A finished run (or one that stopped for good) is never overwritten without
-    --force, nor is an unfinished run of another configuration; an unfinished run of the same
-    configuration with a saved training state is resumed."""
+    """One run's folder, with one writer: the process that opens it holds its lock (`take_lock`) until `close`.
+    A finished run (or one that stopped for good) is never overwritten without --force, nor is an unfinished
+    run of another configuration; an unfinished run of the same configuration with a saved training state is
+    resumed."""
 
     FILES = ("config.json", "progress.csv", "filter.csv", "summary.json", "eval.npz", "model.pt", "state.pt",
              "model.zip", "vecnormalize.pkl")
@@ -122,8 +192,19 @@ class RunFolder:
     def __init__(self, out, config: dict, force: bool = False):
         self.out = Path(out)
         self.resume = False
-        for stale in self.out.glob(f"{TMP_PREFIX}*"):  # left by a SIGKILL mid-write
-            stale.unlink()
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            fail(f"cannot use --out {repo_path(self.out)}: {e.strerror or e}", 2)
+        self.lock = take_lock(self.out)  # before anything is read or written
+        try:
+            self.open(config, force)
+        except BaseException:
+            self.close()
+            raise
+
+    def open(self, config: dict, force: bool):
+        remove_stale_temporaries(self.out)
         old_summary, old_config = read_json(self.out / "summary.json"), read_json(self.out / "config.json")
         exists = any((self.out / f).exists() for f in self.FILES)
         if exists and force:
@@ -139,9 +220,13 @@ class RunFolder:
                 fail(f"{self.out} holds an unfinished run of another configuration (differs in: {', '.join(diff)}); "
                      f"pass --force to start it over or choose another --out", 2)
             self.resume = (self.out / "state.pt").exists()
-        self.out.mkdir(parents=True, exist_ok=True)
         if not self.resume:
             write_text(self.out / "config.json", strict_json(config))
+
+    def close(self):
+        """Give up the folder's lock: another process may write there now."""
+        release_lock(self.lock)
+        self.lock = None
 
     @classmethod
     def differences(cls, old, new) -> list:
@@ -246,17 +331,18 @@ def launch(args, variant: str, run, summarize) -> dict:
     with StopSignals() as signals:
         with signals.held():
             folder = RunFolder(args.out, config, args.force)
-        try:
-            status, saved = run(args, folder, signals, env, data, device)
-            code = 1 if status == "diverged" else 0
-        except Interrupted as stop:
-            status, code = "interrupted", stop.exit_code
-            saved = folder.load_state() if (folder.out / "state.pt").exists() else None  # what is on disk
-            print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): "
-                  f"rerun the same command to resume; progress so far is in {folder.out}", file=sys.stderr)
-        with signals.held():
-            summary = {**summarize(saved, status), "git_commit": config["git_commit"]}
-            folder.write_json("summary.json", summary)
+        with closing(folder):  # its lock is given up when the run ends, however it ends
+            try:
+                status, saved = run(args, folder, signals, env, data, device)
+                code = 1 if status == "diverged" else 0
+            except Interrupted as stop:
+                status, code = "interrupted", stop.exit_code
+                saved = folder.load_state() if (folder.out / "state.pt").exists() else None  # what is on disk
+                print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): "
+                      f"rerun the same command to resume; progress so far is in {folder.out}", file=sys.stderr)
+            with signals.held():
+                summary = {**summarize(saved, status), "git_commit": config["git_commit"]}
+                folder.write_json("summary.json", summary)
     if status != "interrupted":
         print(closing_line(summary, len(data["traj_lengths"]), data["expert_return"], folder.out))
     if code:

@@ -411,12 +411,19 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     import ray
     from tqdm import tqdm
 
+    from plumbing.rundir import IN_USE, lock_holder
+
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
     todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
+    status = {r.name: f"already running elsewhere (process {lock_holder(r.out)})" for r in todo if lock_holder(r.out)}
+    todo = [r for r in todo if r.name not in status]  # another process writes its folder: never run it twice
     make_datasets(profile, todo)
-    print(f"{profile}: {len(runs) - len(todo)} of {len(runs)} runs finished, {len(todo)} to go", flush=True)
+    print(f"{profile}: {len(runs) - len(todo) - len(status)} of {len(runs)} runs finished, {len(status)} running "
+          f"elsewhere, {len(todo)} to go", flush=True)
+    for name, line in status.items():
+        print(f"{name}: {line}", flush=True)
     if not todo:
-        return {}
+        return status
     if address:
         ray.init(address=address, log_to_driver=False)
     else:  # Ray nices its workers to 15, which starves a run next to any other job on the machine
@@ -438,7 +445,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             return subprocess.run(argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=die_with_worker).returncode
 
     task = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=1)(execute)  # max_retries: the worker died
-    log_dir, status, tries, pending = ROOT / "runs" / profile / "logs", {}, {}, {}
+    log_dir, tries, pending = ROOT / "runs" / profile / "logs", {}, {}
 
     def submit(r):
         log = log_dir / (r.name.replace("/", "_") + ".log")
@@ -468,8 +475,12 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                 bar.write(f"{r.name}: ended unfinished (exit {rc}); retrying once, from its last save")
                 submit(r)
                 continue
-            status[r.name] = "done" if state == "finished" else (
-                f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{log_tail(log)}")
+            if state == "finished":
+                status[r.name] = "done"
+            elif rc == 2 and IN_USE in log_tail(log, 3):  # another process took the folder after the check above
+                status[r.name] = "already running elsewhere: " + log_tail(log, 1).strip()
+            else:
+                status[r.name] = f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{log_tail(log)}"
             if state == "finished":
                 try:  # results/<profile>/runs/: ready to commit as each run lands
                     aggregate_run(profile, r)
@@ -604,6 +615,8 @@ def main(argv=None):
     if a.list:
         from plumbing.rundir import recorded_argv
 
+        from plumbing.rundir import lock_holder
+
         for r in plan(a.profile):
             state = run_state(r.out)
             if (state == "finished" and data_changed(r)) or (state != "finished" and from_old_expert(a.profile, r)):
@@ -612,6 +625,8 @@ def main(argv=None):
                 state = "other args"  # its folder ran other arguments than the plan's now: launching redoes it
             elif state != "finished" and aggregated(a.profile, r):
                 state = "aggregated"
+            if state != "finished" and lock_holder(r.out):
+                state = "running"  # a live process holds its folder
             cmd = recorded_argv(r.argv[1:])  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {' '.join(cmd)}")
         return 0

@@ -159,9 +159,20 @@ def test_bad_input(tmp_path):
     existing = collect(tmp_path, name="exists.npz")
     res = run_cli(*TINY, "--out", str(existing))
     assert res.returncode != 0 and "--force" in res.stderr
-    assert not list(tmp_path.glob("*.tmp.npz"))
+    assert not list(tmp_path.glob("*.tmp*"))
     res = run_cli("--expert-fraction", "1.5")
     assert res.returncode == 2 and "between 0 and 1" in res.stderr
+
+
+def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    """A write that fails half-way (a full disk) leaves neither a partial data set nor its temporary file."""
+    def full_disk(path, **arrays):
+        Path(path).write_bytes(b"half a file")
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(np, "savez_compressed", full_disk)
+    with pytest.raises(OSError):
+        collect(tmp_path)
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("cli", ["smile", "bc"])

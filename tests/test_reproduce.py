@@ -2,6 +2,7 @@
 real CLIs on tiny budgets) and writes every figure and table; the plans and the resume logic behave."""
 
 import json
+import os
 import shutil
 import sys
 import time
@@ -275,3 +276,43 @@ def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
     assert status == {folder.name: "done", agg.name: "done"}
     logs = {p.name: p.read_text() for p in (tmp_path / "runs" / "smoke" / "logs").iterdir()}
     assert "--force" in logs["main_Hopper-v4_folder_seed0.log"] and "--force" not in logs["main_Hopper-v4_agg_seed0.log"]
+
+
+def test_the_launcher_leaves_a_run_that_another_process_writes(tmp_path, monkeypatch, capsys):
+    """A run whose folder is locked by a live process is reported as running elsewhere, never launched twice, and
+    --list marks it running."""
+    from plumbing import rundir
+
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+    r = ex.make_run("smoke", "main", "HalfCheetah-v4", "smile", 0, tmp_path / "noise.npz")
+    r.out.mkdir(parents=True)
+    fd = rundir.take_lock(r.out)
+    try:
+        status = ex.run_profile("smoke", runs=[r])
+        assert status == {r.name: f"already running elsewhere (process {os.getpid()})"}
+        capsys.readouterr()
+        assert sorted(p.name for p in r.out.iterdir()) == [rundir.LOCK]  # nothing was started there
+        monkeypatch.setattr(ex, "plan", lambda profile: [r])
+        ex.main(["--profile", "smoke", "--list"])
+        assert capsys.readouterr().out.split()[:2] == ["running", r.name]
+    finally:
+        rundir.release_lock(fd)
+
+
+def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_dataset, tmp_path, monkeypatch):
+    """Two launchers can pass the lock check at the same moment; the CLI that comes second exits 2 naming the live
+    PID, and its launcher reports the run as running elsewhere (not failed, not retried)."""
+    from plumbing import rundir
+
+    r = ex.make_run("smoke", "lock_check", "HalfCheetah-v4", "smile", 0, tiny_dataset)  # no aggregate of it exists
+    r.out = tmp_path / "run"
+    r.argv[r.argv.index("--out") + 1] = str(r.out)
+    r.out.mkdir()
+    fd = rundir.take_lock(r.out)
+    monkeypatch.setattr(rundir, "lock_holder", lambda out: None)  # as if the other process took it just after
+    try:
+        status = ex.run_profile("smoke", runs=[r])
+    finally:
+        rundir.release_lock(fd)
+    assert list(status) == [r.name] and status[r.name].startswith("already running elsewhere: error:")
+    assert f"in use by process {os.getpid()}" in status[r.name] and not (r.out / "config.json").exists()

@@ -6,6 +6,7 @@ import json
 import re
 import signal
 import subprocess
+import sys
 import time
 import zipfile
 from pathlib import Path
@@ -91,6 +92,47 @@ def test_sigkill_then_rerun_ends_with_the_uninterrupted_numbers(tiny_dataset, tm
     assert "resuming" in res.stderr and rows_at_kill >= 4
     assert outcome(out) == outcome(tmp_path / "ref")
     assert no_temporary_files(out)
+
+
+def test_one_writer_per_run_folder(tiny_dataset, tmp_path):
+    """A second smile.py on the folder of a live run exits 2 with one line naming the live PID and touches
+    nothing, even with --force; the kernel drops the lock when the first process dies (SIGKILL)."""
+    out = tmp_path / "r"
+    argv = ["--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE[:1], "100000", *RESUMABLE[2:]]
+    proc = start("smile.py", *argv)
+    try:
+        wait_for(lambda: n_rows(out) >= 2)
+        assert rundir.lock_holder(out) == proc.pid
+        config = (out / "config.json").read_text()
+        second = run_cli(*argv)
+        assert second.returncode == 2 and "Traceback" not in second.stderr
+        assert second.stderr.strip().splitlines()[-1] == (f"error: {out} is in use by process {proc.pid}: another run "
+                                                          "writes there; wait for it to end, or choose another --out")
+        forced = run_cli(*argv, "--force", "--eval-every", "7")  # --force does not take a live run's folder either
+        assert forced.returncode == 2 and f"in use by process {proc.pid}" in forced.stderr
+        assert proc.poll() is None and (out / "config.json").read_text() == config  # the first run goes on, alone
+    finally:
+        proc.kill()
+        proc.communicate(timeout=60)
+    assert rundir.lock_holder(out) is None  # no stale lock: the next process takes the folder at once
+    rundir.release_lock(rundir.take_lock(out))
+
+
+def test_temporary_files_of_live_writers_are_kept(tmp_path):
+    """RunFolder removes the temporary files that processes which are gone left behind, never a live one's."""
+    out = tmp_path / "r"
+    out.mkdir()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live, dead, old = (out / f"{rundir.TMP_PREFIX}{sleeper.pid}-model.pt", out / f"{rundir.TMP_PREFIX}999999999-model.pt",
+                           out / f"{rundir.TMP_PREFIX}state.pt")
+        for f in (live, dead, old):
+            f.write_bytes(b"partial")
+        rundir.RunFolder(out, {"x": 1}).close()
+        assert live.exists() and not dead.exists() and not old.exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
 
 
 def test_sigterm_during_the_first_evaluation_then_resume(tiny_dataset, tmp_path):
