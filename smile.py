@@ -60,6 +60,8 @@ class Args:
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto' (cuda if available, else cpu), 'cpu' or 'cuda'")
     threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1")
+    allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env")
+    strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)")
     # variants (the paper's ablations)
     filter: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)")
     naive_reverse: bool = arg(False, "act by T-step denoising with eps_theta instead of pi_phi (App., Fig. 4)")
@@ -560,9 +562,18 @@ def run(args: Args, folder, signals, env, data, device) -> tuple:
     return status, state.state_dict()
 
 
-def load_run(run_dir, device="cpu") -> tuple:
+def load_run(run_dir, device="cpu", allow_unfinished: bool = False) -> tuple:
     """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`, wherever they were saved;
-    flags a newer version dropped are ignored."""
+    flags a newer version dropped are ignored. A run whose summary.json does not say it ended well (finished, or
+    stopped by naive SPL) is refused with its status, unless allow_unfinished: its weights may be NaN (diverged)
+    or those of an earlier evaluation."""
+    summary = rundir.read_json(Path(run_dir) / "summary.json") or {}
+    status = summary.get("status", "no summary.json")
+    if not (allow_unfinished or status.startswith(("finished", "stopped"))):
+        raise ValueError(f"{run_dir}: the run's status is {status!r}, not finished; load_run(..., allow_unfinished=True) "
+                         f"loads its last saved weights anyway")
+    if not rundir.matches_checksum(Path(run_dir) / "model.pt"):
+        raise ValueError(f"{run_dir}/model.pt does not match its SHA-256 in {rundir.CHECKSUMS}: the file is damaged")
     w = torch.load(Path(run_dir) / "model.pt", map_location=device)
     args = Args(**{k: v for k, v in w["args"].items() if k in {f.name for f in fields(Args)} and k != "device"})
     args.normalize_obs = "obs_mean" in w["policy"]  # from the weights: runs saved before the flag existed are raw

@@ -53,6 +53,8 @@ class Args:
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto', 'cpu' or 'cuda'")
     threads: int = arg(1, "torch CPU threads", ">=1")
+    allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env")
+    strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)")
     eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)", ">=1")
     eval_episodes: int = arg(10, "deterministic evaluation episodes", ">=1")
     max_episode_steps: int = arg(1000, "evaluation episode limit", ">=1")
@@ -594,7 +596,8 @@ def main(args: Args) -> dict:
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     env = evaluation.make_env(args.env)
-    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
+    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"),
+                              allow_env_mismatch=args.allow_env_mismatch, strict=args.strict)
     with rundir.StopSignals() as signals:
         try:
             return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device, signals)

@@ -16,7 +16,7 @@ DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "tra
 FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
 
 
-def load_dataset(path, env, extra=()) -> dict:
+def load_dataset(path, env, extra=(), allow_env_mismatch: bool = False, strict: bool = False) -> dict:
     """Read and check a data set (format in collect_demos.py) against env's spaces; floats become float32.
     `extra` names per-trajectory keys a caller needs (the baselines), None where absent.
     Every problem is one line and exit 1, before the run writes anything."""
@@ -52,10 +52,19 @@ def load_dataset(path, env, extra=()) -> dict:
     for k in ("observations", "actions", "rewards"):
         if not np.issubdtype(data[k].dtype, np.number):
             fail(f"{path}: {k} is not numeric ({data[k].dtype})")
+        with np.errstate(over="ignore"):
+            data[k] = data[k].astype(np.float32, copy=False)  # what the networks see: checked after the cast
         bad = int(np.size(data[k]) - np.isfinite(data[k]).sum())
         if bad:
-            fail(f"{path}: {k} holds {bad} non-finite values (NaN or inf)")
-        data[k] = data[k].astype(np.float32, copy=False)
+            fail(f"{path}: {k} holds {bad} values that are not finite in float32 (NaN, inf, or beyond +-3.4e38)")
+    outliers = out_of_scale_rows(data["observations"])
+    if outliers:
+        rows, columns = outliers
+        line = (f"{path}: {rows} of {N} rows hold observations far out of scale in column(s) {columns}: they set the "
+                f"standard deviation that standardises every row, squashing all other rows toward 0")
+        if strict:
+            fail(line + " (--strict)")
+        print(f"warning: {line}; check the data (--strict refuses it)", file=sys.stderr)
     low, high = env.action_space.low, env.action_space.high
     centre, half = (high + low) / 2, (high - low) / 2
     far = float(np.mean(np.abs(data["actions"] - centre) > FAR_OUTSIDE * half))
@@ -65,8 +74,11 @@ def load_dataset(path, env, extra=()) -> dict:
     for k in extra:
         if k in data and data[k].shape != (len(lengths),):
             fail(f"{path}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
+    if data_env and data_env != env_id and not allow_env_mismatch:
+        fail(f"{path} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to train "
+             f"on it anyway")
     if data_env and data_env != env_id:
-        print(f"warning: {path} was made for {data_env}, training on {env_id}", file=sys.stderr)
+        print(f"warning: {path} was made for {data_env}, training on {env_id} (--allow-env-mismatch)", file=sys.stderr)
     expert = float(data["expert_return"]) if "expert_return" in data and np.isfinite(data["expert_return"]) else None
     return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "expert_return": expert}
 
@@ -78,6 +90,30 @@ def as_tensors(data: dict, device):
     lengths = torch.as_tensor(data["traj_lengths"], device=device)
     traj_id = torch.repeat_interleave(torch.arange(len(lengths), device=device), lengths)
     return torch.as_tensor(data["observations"], device=device), torch.as_tensor(data["actions"], device=device), traj_id
+
+
+OUT_OF_SCALE = 10.0  # a column whose std is this many times its std without its 0.1% most extreme rows
+TAIL = 0.001  # the share of rows (at least one) left out for the robust std
+
+
+def out_of_scale_rows(obs: np.ndarray):
+    """(rows, columns) where a few rows dominate a column's spread, else None. A column trips when its standard
+    deviation is more than OUT_OF_SCALE times the one without its TAIL most extreme rows (far from the median), and
+    that one is not 0 (a column that is constant but for a few contacts is data, not damage); the rows counted
+    lie more than 100 robust deviations from the median. None of the shipped data sets trips it (a test checks)."""
+    N = len(obs)
+    k = max(1, int(np.ceil(TAIL * N)))
+    if N <= k + 1:
+        return None
+    with np.errstate(over="ignore", invalid="ignore"):  # a value near float32's limit overflows the square: inf
+        dev = np.abs(obs - np.median(obs, axis=0))  # (N, obs_dim)
+        cutoff = np.partition(dev, N - k, axis=0)[N - k]  # per column: the k-th largest deviation
+        robust = np.nanstd(np.where(dev < cutoff, obs, np.nan), axis=0)
+        trips = (robust > 0) & (obs.std(axis=0) > OUT_OF_SCALE * robust)
+    if not trips.any():
+        return None
+    far = (dev[:, trips] > 100 * robust[trips]).any(axis=1)
+    return int(far.sum()), np.flatnonzero(trips).tolist()
 
 
 def file_sha256(path) -> str:

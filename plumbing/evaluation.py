@@ -45,9 +45,15 @@ def make_env(env_id: str, **kwargs):
     quiet_task_warnings()
     note_task_version(env_id)
     try:
-        return gym.make(env_id, **kwargs)
+        env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError, ModuleNotFoundError) as e:
         fail(f"unknown environment {env_id!r} ({str(e).splitlines()[0]}); try one of {', '.join(ENVS)}", 2)
+    box = gym.spaces.Box
+    if not (isinstance(env.observation_space, box) and isinstance(env.action_space, box)
+            and len(env.observation_space.shape) == 1 and len(env.action_space.shape) == 1):
+        fail(f"--env {env_id} has observations {env.observation_space} and actions {env.action_space}; these methods "
+             f"need flat continuous (Box) spaces, as the MuJoCo tasks have: try one of {', '.join(ENVS)}", 2)
+    return env
 
 
 def episode_limit(env_id: str, max_steps: int) -> int:

@@ -14,8 +14,12 @@ ENVS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4", "
 
 
 def fail(message: str, code: int = 1):
-    """One clear line on stderr and exit `code` (2: usage error), no traceback."""
-    print(f"error: {message}", file=sys.stderr)
+    """One clear line on stderr and exit `code` (2: usage error), no traceback; a progress bar on the screen is
+    cleared first, so the line starts on a line of its own."""
+    from tqdm import tqdm
+
+    with tqdm.external_write_mode(file=sys.stderr):
+        print(f"error: {message}", file=sys.stderr)
     raise SystemExit(code)
 
 

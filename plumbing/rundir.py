@@ -4,7 +4,9 @@ signals, and `launch`, the frame of one run of a CLI."""
 from __future__ import annotations
 
 import csv
+import errno
 import fcntl
+import hashlib
 import io
 import json
 import math
@@ -113,6 +115,17 @@ def write_text(path, text: str):
     atomic_write(path, lambda p: p.write_text(text))
 
 
+CHECKSUMS = "checksums.json"  # SHA-256 of model.pt and state.pt, the current and the previous one
+
+
+def matches_checksum(path) -> bool:
+    """Whether a run file's bytes match a SHA-256 recorded for it in its folder's checksums.json (no record, as in
+    runs made before checksums were kept: True)."""
+    path = Path(path)
+    recorded = (read_json(path.parent / CHECKSUMS) or {}).get(path.name)
+    return not recorded or hashlib.sha256(path.read_bytes()).hexdigest() in recorded
+
+
 LOCK = ".lock"  # in every run folder: the advisory lock of its one writer, and that writer's PID
 IN_USE = "is in use by process"  # the refusal's words, which the launcher reads in a run's log
 
@@ -149,7 +162,10 @@ def take_lock(out) -> int:
     """One writer per run folder: an exclusive flock on out/.lock, held until release_lock or the process's end
     (a file descriptor). A second process gets exit 2 with the live PID. Retried for half a second, so that
     another process's look at the lock (lock_holder) is not mistaken for a writer."""
-    fd = os.open(Path(out) / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(Path(out) / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        fail(f"cannot use --out {repo_path(out)}: {e.strerror or e}", 2)
     for _ in range(10):
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -186,8 +202,8 @@ class RunFolder:
     resumed."""
 
     FILES = ("config.json", "progress.csv", "filter.csv", "summary.json", "eval.npz", "model.pt", "state.pt",
-             "model.zip", "vecnormalize.pkl")
-    IGNORED = {"out", "device", "threads", "force"}  # keys that do not change what a run computes
+             "model.zip", "vecnormalize.pkl", CHECKSUMS)
+    IGNORED = {"out", "device", "threads", "force", "allow_env_mismatch", "strict"}  # keys that do not change what a run computes
 
     def __init__(self, out, config: dict, force: bool = False):
         self.out = Path(out)
@@ -232,26 +248,51 @@ class RunFolder:
     def differences(cls, old, new) -> list:
         if old is None:
             return ["config.json (missing or unreadable)"]
-        keys = (set(old) | set(new)) - cls.IGNORED - {"argv", "git_commit", "device_used", "versions"}
+        # the data set is the same when its SHA-256 is: the path it was spelled with (../d.npz) does not count
+        keys = (set(old) | set(new)) - cls.IGNORED - {"argv", "git_commit", "device_used", "versions", "dataset"}
         return sorted(k for k in keys if json.dumps(old.get(k)) != json.dumps(new.get(k)))
 
     def save_torch(self, name, obj):
+        """torch.save, atomically, once the bytes' SHA-256 is in checksums.json. The record keeps the previous
+        hash too, so a kill between the two writes leaves a file that still matches its record."""
         import torch
 
-        atomic_write(self.out / name, lambda p: torch.save(obj, p))
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        data = buf.getvalue()
+        sums = read_json(self.out / CHECKSUMS) or {}
+        sums[name] = [hashlib.sha256(data).hexdigest(), *sums.get(name, [])[:1]]
+        write_text(self.out / CHECKSUMS, strict_json(sums))
+        atomic_write(self.out / name, lambda p: p.write_bytes(data))
 
     def load_state(self):
+        """The saved training state, or None (with a warning: the run starts over) when state.pt is unreadable or
+        does not match its recorded SHA-256 (damaged bytes)."""
         import torch
 
+        path = self.out / "state.pt"
         try:
-            return torch.load(self.out / "state.pt", map_location="cpu", weights_only=False)
+            if not matches_checksum(path):
+                print(f"warning: {path} does not match its SHA-256 in {CHECKSUMS} (damaged); starting over", file=sys.stderr)
+                return None
+            return torch.load(path, map_location="cpu", weights_only=False)
         except Exception as e:  # noqa: BLE001 - any unreadable state: start over
-            print(f"warning: {self.out / 'state.pt'} is unreadable ({type(e).__name__}); starting over", file=sys.stderr)
+            print(f"warning: {path} is unreadable ({type(e).__name__}); starting over", file=sys.stderr)
             return None
 
     def save(self, progress, returns: dict, model=None, state=None, filter_log=None, key="iterations"):
         """One evaluation's files, each whole: progress.csv, filter.csv, eval.npz (returns: {key: episode
-        returns}), model.pt (the weights to use) and, last, state.pt (what a resume needs)."""
+        returns}), model.pt (the weights to use) and, last, state.pt (what a resume needs). A full disk is one
+        line and exit 1: the files of the previous save stay whole, so the rerun resumes from there."""
+        try:
+            self.write_all(progress, returns, model, state, filter_log, key)
+        except OSError as e:
+            if e.errno != errno.ENOSPC:
+                raise
+            fail(f"disk full while saving in {repo_path(self.out)}; the last save is whole: free space and rerun the "
+                 f"same command to resume", 1)
+
+    def write_all(self, progress, returns, model, state, filter_log, key):
         self.write_csv("progress.csv", PROGRESS, progress)
         if filter_log is not None:
             self.write_csv("filter.csv", FILTER_LOG, filter_log)
@@ -326,7 +367,7 @@ def launch(args, variant: str, run, summarize) -> dict:
     seed_everything(args.seed)
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     env = make_env(args.env)
-    data = load_dataset(args.dataset, env)
+    data = load_dataset(args.dataset, env, allow_env_mismatch=args.allow_env_mismatch, strict=args.strict)
     config = run_config(args, variant, device)
     with StopSignals() as signals:
         with signals.held():
@@ -364,12 +405,15 @@ class Interrupted(BaseException):
 
 class StopSignals:
     def __init__(self):
-        self.pending, self.depth, self.old = None, 0, {}
+        self.pending, self.depth, self.old, self.stopping = None, 0, {}, False
 
     def _handler(self, signum, frame):
+        if self.stopping:
+            return  # a second signal while the first one's stop is under way (Ctrl-C twice, two SIGTERMs)
         if self.depth:
             self.pending = signum  # raised when the save in progress is complete
         else:
+            self.stopping = True
             raise Interrupted(signum)
 
     def __enter__(self):
@@ -389,6 +433,6 @@ class StopSignals:
             yield
         finally:
             self.depth -= 1
-            if not self.depth and self.pending is not None:
-                signum, self.pending = self.pending, None
+            if not self.depth and self.pending is not None and not self.stopping:
+                signum, self.pending, self.stopping = self.pending, None, True
                 raise Interrupted(signum)

@@ -152,6 +152,45 @@ def test_sigterm_during_the_first_evaluation_then_resume(tiny_dataset, tmp_path)
     assert strict_load(out / "summary.json")["status"] == "finished"
 
 
+def test_two_signals_in_a_row_stop_the_run_once_and_cleanly(tiny_dataset, tmp_path):
+    out = tmp_path / "twice"
+    proc = start("smile.py", "--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE[:1], "100000", *RESUMABLE[2:])
+    wait_for(lambda: n_rows(out) >= 2)
+    proc.send_signal(signal.SIGTERM)
+    time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "Traceback" not in err, err[-2000:]
+    assert strict_load(out / "summary.json")["status"] == "interrupted"
+
+
+def test_data_made_for_another_task_is_refused_unless_allowed(tiny_dataset, tmp_path, capsys):
+    """HalfCheetah's data has Walker2d's shapes (17, 6): the env id the file records decides, before anything is
+    written; --allow-env-mismatch trains on it with a warning."""
+    argv = ["--env", "Walker2d-v4", "--dataset", str(tiny_dataset), *TINY]
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "no")]))
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "made for HalfCheetah-v4, not Walker2d-v4" in err and not (tmp_path / "no").exists()
+    assert smile.main(smile.parse_args([*argv, "--allow-env-mismatch", "--out", str(tmp_path / "yes")]))["status"] == "finished"
+    assert "training on Walker2d-v4 (--allow-env-mismatch)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file"])
+def test_an_out_that_cannot_be_a_folder_is_one_line(tiny_dataset, tmp_path, where):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    out = blocker if where == "a file" else blocker / "run"
+    res = run_cli("--dataset", str(tiny_dataset), "--out", str(out), *TINY)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith(f"error: cannot use --out {out}")
+
+
+def test_an_env_without_box_spaces_is_one_line(tmp_path):
+    res = run_cli("--env", "CartPole-v1", "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and "Traceback" not in res.stderr and "Box" in res.stderr.strip().splitlines()[-1]
+
+
 def test_sigint_mid_run_keeps_progress_and_weights(tiny_dataset, tmp_path):
     out = tmp_path / "int"
     proc = start("smile.py", "--dataset", str(tiny_dataset), "--out", str(out), "--iterations", "1000000",
@@ -204,6 +243,11 @@ def test_a_changed_data_set_is_another_configuration(tiny_dataset, tmp_path, cap
     out = tmp_path / "r"
     smile.main(smile.parse_args(["--dataset", str(path), "--out", str(out), *TINY]))
     (out / "summary.json").unlink()  # as after SIGKILL
+    elsewhere = tmp_path / "sub" / ".." / "d.npz"  # the same file spelled another way is the same data set
+    (tmp_path / "sub").mkdir()
+    assert smile.main(smile.parse_args(["--dataset", str(elsewhere), "--out", str(out), *TINY]))["status"] == "finished"
+    assert "resuming" in capsys.readouterr().err
+    (out / "summary.json").unlink()
     data["actions"] = data["actions"] * 0.5
     np.savez(path, **data)
     with pytest.raises(SystemExit) as e:
@@ -232,6 +276,9 @@ def bad_file(tiny_dataset, tmp_path, kind):
         data["actions"][[3, 7, 9], 0] = np.nan
     elif kind == "inf_obs":
         data["observations"][0, 0] = np.inf
+    elif kind == "huge_float64":  # finite in float64, inf once cast to the float32 the networks see
+        data["observations"] = data["observations"].astype(np.float64)
+        data["observations"][[4, 8], 1] = 1e39
     elif kind == "fractional_lengths":
         data["traj_lengths"] = np.array([24.5, 25.5, 25, 25])
     elif kind == "inconsistent_lengths":
@@ -244,7 +291,9 @@ def bad_file(tiny_dataset, tmp_path, kind):
 
 @pytest.mark.parametrize("kind,message", [
     ("truncated", "cannot read"), ("not_npz", "cannot read"), ("missing_key", "lacks ['actions']"),
-    ("wrong_shape", "(N, 6)"), ("nan", "actions holds 3 non-finite"), ("inf_obs", "observations holds 1 non-finite"),
+    ("wrong_shape", "(N, 6)"), ("nan", "actions holds 3 values that are not finite"),
+    ("inf_obs", "observations holds 1 values that are not finite"),
+    ("huge_float64", "observations holds 2 values that are not finite in float32"),
     ("fractional_lengths", "whole numbers"), ("inconsistent_lengths", "sum to 99"), ("no_trajectory", "no trajectory"),
 ])
 def test_bad_data_is_one_clear_line_before_anything_is_written(tiny_dataset, tmp_path, capsys, kind, message):
@@ -260,6 +309,36 @@ def test_bad_data_is_one_clear_line_before_anything_is_written(tiny_dataset, tmp
 def test_bad_data_from_the_command_line_has_no_traceback(tiny_dataset, tmp_path):
     res = run_cli("--dataset", str(bad_file(tiny_dataset, tmp_path, "truncated")), "--out", str(tmp_path / "x"), *TINY)
     assert res.returncode == 1 and "Traceback" not in res.stderr and "cannot read" in res.stderr
+
+
+def test_observation_rows_far_out_of_scale_are_reported_or_refused(tiny_dataset, tmp_path, capsys):
+    """2 of 100 rows at 1e30 in one column would set its std and squash the other 98 rows to 0 after
+    standardisation: a warning with the count, or exit 1 with --strict before anything is written."""
+    data = dict(np.load(tiny_dataset))
+    data["observations"][[10, 60], 3] = 1e30
+    np.savez(tmp_path / "huge.npz", **data)
+    argv = ["--dataset", str(tmp_path / "huge.npz"), *TINY]
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args([*argv, "--strict", "--out", str(tmp_path / "strict")]))
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "2 of 100 rows hold observations far out of scale in column(s) [3]" in err
+    assert not (tmp_path / "strict").exists()
+    smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "warned")]))
+    assert "warning: " in capsys.readouterr().err
+    import gymnasium as gym
+
+    demos.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
+    assert "far out of scale" not in capsys.readouterr().err
+
+
+def test_a_data_set_of_the_shipped_expert_is_not_out_of_scale(tmp_path):
+    """The out-of-scale rule on real demonstrations: every noise level of HalfCheetah's shipped expert, including
+    the noisiest, does not trip it (the six full data sets were checked the same way: docs/running.md)."""
+    import collect_demos
+
+    out = collect_demos.collect(collect_demos.parse_args(["--env", "HalfCheetah-v4", "--n-per-level", "1",
+                                                          "--out", str(tmp_path / "d.npz")]))
+    assert demos.out_of_scale_rows(np.load(out)["observations"]) is None
 
 
 def test_float64_is_cast_and_far_outside_actions_are_reported(tiny_dataset, tmp_path, capsys):
@@ -377,6 +456,65 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
     with pytest.raises(SystemExit) as e:  # a diverged run is not rerun without --force
         smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
     assert e.value.code == 2
+    with pytest.raises(ValueError, match="status is 'diverged'"):  # nor are its weights loaded unasked
+        smile.load_run(out)
+    _, _, policy = smile.load_run(out, allow_unfinished=True)
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
+
+
+def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """ENOSPC while saving: exit 1 with one line; the files of the previous save are whole, and the rerun resumes
+    from them to the numbers of an uninterrupted run."""
+    argv = ["--dataset", str(tiny_dataset), *TINY]
+    smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
+    saves, real = [0], rundir.atomic_write
+
+    def half_then_full(tmp):
+        tmp.write_bytes(b"half")
+        raise OSError(28, "No space left on device")
+
+    def full_on_the_third(path, write):
+        if Path(path).name == "state.pt":
+            saves[0] += 1
+            if saves[0] == 3:  # the disk fills half-way through writing the third state
+                return real(path, half_then_full)
+        return real(path, write)
+    monkeypatch.setattr(rundir, "atomic_write", full_on_the_third)
+    out = tmp_path / "full"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    err = re.split(r"[\r\n]", capsys.readouterr().err)  # the progress bar's lines end in \r
+    assert e.value.code == 1 and "Traceback" not in "\n".join(err) and no_temporary_files(out)
+    assert [line for line in err if line.startswith("error")] == [
+        f"error: disk full while saving in {out}; the last save is whole: free space and rerun the same command to resume"]
+    assert torch.load(out / "state.pt", weights_only=False)["iteration"] == 20  # the second save, whole
+    monkeypatch.setattr(rundir, "atomic_write", real)
+    smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    assert outcome(out) == outcome(tmp_path / "ref")
+
+
+def test_damaged_weights_or_state_are_never_used_silently(tiny_dataset, tmp_path, capsys):
+    """40 flipped bytes in state.pt: its SHA-256 no longer matches, the rerun says so and starts over (to the
+    numbers of an uninterrupted run); in model.pt, load_run refuses it."""
+    argv = ["--dataset", str(tiny_dataset), *TINY]
+    smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
+    out = tmp_path / "r"
+    smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    (out / "summary.json").unlink()  # as after SIGKILL
+    raw = bytearray((out / "state.pt").read_bytes())
+    raw[-200:-160] = bytes(b ^ 0xFF for b in raw[-200:-160])
+    (out / "state.pt").write_bytes(bytes(raw))
+    capsys.readouterr()
+    smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    assert "does not match its SHA-256 in checksums.json (damaged); starting over" in capsys.readouterr().err
+    assert outcome(out) == outcome(tmp_path / "ref")
+    smile.load_run(out)
+    raw = bytearray((out / "model.pt").read_bytes())
+    raw[100] ^= 0xFF
+    (out / "model.pt").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="damaged"):
+        smile.load_run(out)
 
 
 def test_strict_json_writes_null_for_nan():
@@ -415,7 +553,7 @@ def test_load_run_reads_weights_saved_on_cuda(tiny_dataset, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="CUDA"):
             torch.load(dst)  # what load_run did before map_location
-    args, den, pol = smile.load_run(dst.parent)
+    args, den, pol = smile.load_run(dst.parent, allow_unfinished=True)  # a folder of weights only
     ref = torch.load(src)
     for k, v in pol.state_dict().items():
         torch.testing.assert_close(v, ref["policy"][k])
