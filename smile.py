@@ -551,7 +551,9 @@ def run(args: Args, folder, signals, env, data, device) -> tuple:
         with signals.held():  # a signal now waits until every file is whole
             folder.save(state.progress, state.evals, model, state.state_dict() if with_state else None, state.filter_log)
 
-    hooks = Hooks(evaluate=evaluate, save=save, step=lambda: bar.update(1), log=lambda line: bar.write(line, file=sys.stderr))
+    advice = demos.divergence_advice(data)  # the loop's one line is divergence: say what to try
+    hooks = Hooks(evaluate=evaluate, save=save, step=lambda: bar.update(1),
+                  log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr))
     try:
         status = train(args, state, obs_all, act_all, traj_id, hooks)
         if status == "diverged":

@@ -774,6 +774,17 @@ def test_train_logs_the_losses_every_100_iterations_and_counts_its_time(monkeypa
     assert train_with(iterations=100, filter=False)[0].progress[-1][7] == f"{100:.5f}"  # at 100 exactly
 
 
+def test_wall_time_counts_every_segment_of_a_resumed_run():
+    """A run resumed after 50 s of wall time goes on counting from 50 s (progress.csv's wall_s, summary's wall_s)."""
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(batch_size=16, hidden=16, eval_every=10, iterations=20, filter=False)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    state.wall_s, state.evals = 50.0, {0: np.zeros(1)}  # as loaded from a state saved after 50 s
+    smile.train(args, state, obs, act, traj_id)
+    assert [row[0] for row in state.progress] == [10, 20]
+    assert 50 <= state.wall_s < 80 and all(50 <= float(row[8]) < 80 for row in state.progress)
+
+
 def test_train_counts_its_training_time_over_every_iteration(monkeypatch):
     """train_s sums the time of every iteration (its updates, EMA and bookkeeping), not that of the last one."""
     class Clock:  # perf_counter advances by 0.5 at each call (twice an iteration): 0.5 "seconds" an iteration

@@ -330,8 +330,8 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
             idx = S["train_rows"][torch.randint(len(S["train_rows"]), (args.batch_size,), generator=gen, device=device)]
             loss = loss_fn(idx)
             if not torch.isfinite(loss):
-                print(f"\ndiverged at iteration {it}: loss {float(loss)}; the last finite weights are kept "
-                      f"(try a lower --lr)", file=sys.stderr)
+                print(f"\ndiverged at iteration {it}: loss {float(loss)}; {demos.divergence_advice(data)}",
+                      file=sys.stderr)
                 status = "diverged"
                 break
             opt.zero_grad(set_to_none=True)

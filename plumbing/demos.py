@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import sys
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -80,7 +81,15 @@ def load_dataset(path, env, extra=(), allow_env_mismatch: bool = False, strict: 
     if data_env and data_env != env_id:
         print(f"warning: {path} was made for {data_env}, training on {env_id} (--allow-env-mismatch)", file=sys.stderr)
     expert = float(data["expert_return"]) if "expert_return" in data and np.isfinite(data["expert_return"]) else None
-    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "expert_return": expert}
+    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "expert_return": expert,
+            "out_of_scale": outliers}
+
+
+def divergence_advice(data: dict) -> str:
+    """What to try after a non-finite loss: the data when it has rows far out of scale, else the step size."""
+    if data.get("out_of_scale"):
+        return "the data set has observation rows far out of scale (the warning at the start): check the data"
+    return "the last finite weights are kept; try a lower --lr"
 
 
 def as_tensors(data: dict, device):
@@ -92,7 +101,10 @@ def as_tensors(data: dict, device):
     return torch.as_tensor(data["observations"], device=device), torch.as_tensor(data["actions"], device=device), traj_id
 
 
-OUT_OF_SCALE = 10.0  # a column whose std is this many times its std without its 0.1% most extreme rows
+# A column whose std is this many times its std without its 0.1% most extreme rows. The six data sets of the shipped
+# experts reach at most 621, in Humanoid's contact forces (columns 305-315, 358-363: zero but in 0.1-0.2% of the
+# rows, up to 1020), which are data; a glitch of 1e6 in 5 of 4132 rows of a unit column gives 3.5e4.
+OUT_OF_SCALE = 1e4
 TAIL = 0.001  # the share of rows (at least one) left out for the robust std
 
 
@@ -100,12 +112,13 @@ def out_of_scale_rows(obs: np.ndarray):
     """(rows, columns) where a few rows dominate a column's spread, else None. A column trips when its standard
     deviation is more than OUT_OF_SCALE times the one without its TAIL most extreme rows (far from the median), and
     that one is not 0 (a column that is constant but for a few contacts is data, not damage); the rows counted
-    lie more than 100 robust deviations from the median. None of the shipped data sets trips it (a test checks)."""
+    lie more than 100 robust deviations from the median. None of the six shipped experts' data sets trips it."""
     N = len(obs)
     k = max(1, int(np.ceil(TAIL * N)))
     if N <= k + 1:
         return None
-    with np.errstate(over="ignore", invalid="ignore"):  # a value near float32's limit overflows the square: inf
+    with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():  # near float32's limit: inf
+        warnings.simplefilter("ignore", RuntimeWarning)  # a constant column has no rows left for the robust std
         dev = np.abs(obs - np.median(obs, axis=0))  # (N, obs_dim)
         cutoff = np.partition(dev, N - k, axis=0)[N - k]  # per column: the k-th largest deviation
         robust = np.nanstd(np.where(dev < cutoff, obs, np.nan), axis=0)

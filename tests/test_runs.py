@@ -327,8 +327,10 @@ def test_observation_rows_far_out_of_scale_are_reported_or_refused(tiny_dataset,
     assert "warning: " in capsys.readouterr().err
     import gymnasium as gym
 
-    demos.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
-    assert "far out of scale" not in capsys.readouterr().err
+    clean = demos.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
+    assert "far out of scale" not in capsys.readouterr().err and "lower --lr" in demos.divergence_advice(clean)
+    huge = demos.load_dataset(tmp_path / "huge.npz", gym.make("HalfCheetah-v4"))
+    assert huge["out_of_scale"] == (2, [3]) and "check the data" in demos.divergence_advice(huge)  # not the lr
 
 
 def test_a_data_set_of_the_shipped_expert_is_not_out_of_scale(tmp_path):
@@ -447,7 +449,8 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
     out = tmp_path / "d"
     with pytest.raises(SystemExit) as e:
         smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
-    assert e.value.code == 1 and "diverged at iteration 29" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "diverged at iteration 29" in err and "try a lower --lr" in err
     summary = strict_load(out / "summary.json")
     assert summary["status"] == "diverged" and summary["iterations"] == 29
     weights = torch.load(out / "model.pt")
