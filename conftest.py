@@ -1,8 +1,10 @@
-"""Fixtures and helpers shared by the tests: a tiny HalfCheetah data set and the CLI runner."""
+"""Fixtures and helpers shared by the tests: a tiny HalfCheetah data set, the CLI runner, the run tests' helpers."""
 
 import csv
+import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -51,3 +53,51 @@ def run_cli(*argv, timeout=300, script="smile.py"):
 def read_progress(out):
     with open(Path(out) / "progress.csv") as f:
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+
+# Helpers of the run tests (tests/test_runs.py, tests/test_run_folders.py)
+RESUMABLE = ["--iterations", "600", "--eval-every", "50", "--filter-every", "50", "--eval-episodes", "2",
+             "--max-episode-steps", "15", "--ema-start", "5", "--min-trajectories", "2", "--batch-size", "32"]
+
+
+def start(script, *argv):
+    return subprocess.Popen([*command(script), *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+
+def wait_for(cond, timeout=120):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    raise TimeoutError
+
+
+def n_rows(out):
+    try:
+        return len((Path(out) / "progress.csv").read_text().splitlines()) - 1
+    except OSError:
+        return 0
+
+
+def strict_load(path):
+    """json.loads that refuses NaN / Infinity tokens (invalid JSON)."""
+    def refuse(token):
+        raise ValueError(f"invalid JSON token {token}")
+    return json.loads(Path(path).read_text(), parse_constant=refuse)
+
+
+def outcome(out):
+    """What a run computed: progress without wall time, the filter log, the summary's numbers."""
+    s = strict_load(Path(out) / "summary.json")
+    filt = (Path(out) / "filter.csv").read_text() if (Path(out) / "filter.csv").exists() else None
+    keys = ("status", "final_return_mean", "final_return_std", "best_return_mean", "best_iteration", "iterations",
+            "n_trajectories_final", "kept_trajectories")
+    return read_progress(out), filt, {k: s.get(k) for k in keys}
+
+
+def no_temporary_files(out):
+    from plumbing import rundir
+
+    return not [p for p in Path(out).iterdir() if p.name.startswith(rundir.TMP_PREFIX)]

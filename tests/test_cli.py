@@ -129,8 +129,9 @@ def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, t
     assert read_progress(out) != read_progress(raw)
     w_raw = torch.load(raw / "model.pt")
     assert "obs_mean" not in w_raw["policy"] and not json.loads((raw / "config.json").read_text())["normalize_obs"]
-    del w_raw["args"]["normalize_obs"]  # as saved before the flag existed
+    del w_raw["args"]["normalize_obs"]  # as saved before the flag existed (and before checksums were kept)
     torch.save(w_raw, raw / "model.pt")
+    (raw / "checksums.json").unlink()
     args, den, pol = smile.load_run(raw)
     assert not args.normalize_obs and not hasattr(pol, "obs_mean")
     s = torch.as_tensor(obs[:5])
