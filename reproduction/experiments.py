@@ -4,7 +4,7 @@
     python -m reproduction.experiments --profile quick --jobs 2    # make the data sets, launch every missing run
     python -m reproduction.experiments --profile quick --aggregate # (re)write results/quick/ from finished runs
 
-A run is a command line of smile.py or baselines.py with its own --out folder under
+A run is a command line of smile.py or `python -m baselines` with its own --out folder under
 runs/<profile>/. The launcher dispatches the runs as Ray tasks, one CPU each (`--jobs N` on this
 machine; `--address` joins a Ray cluster). A run whose summary.json says "finished" is never redone,
 so a profile can be completed over several sittings; an unfinished one (interrupted, killed, or with a
@@ -16,7 +16,7 @@ clone renders the committed quick profile without the raw runs.
 
 Profiles:
   smoke     one task, one seed, tiny budgets and tiny data sets (CI runs it; a few minutes)
-  quick     a tenth of the budget, one or two seeds, for 2 CPU cores (see QUICK below and the README)
+  quick     a tenth of the budget, one or two seeds, for 2 CPU cores (see QUICK below and docs/reproducing.md)
   main3     the main claims at the full budget, 3 seeds, six tasks; the rest at reduced budgets (MAIN3 below)
   ablation  SMILE with one of BC's choices at a time, vs BC, 3 seeds at 2e6 samples (why SMILE trails BC early)
   paper     six tasks, five seeds, 2e7 samples / 1e6 env steps, every method on every setup (a Ray cluster:
@@ -41,7 +41,7 @@ from reproduction.conditioned_q import conditioned_q_curves
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
-                  "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (README)
+                  "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (results/REPORT.md)
                   "naive_reverse": ["--naive-reverse"]}
 # The SMILE-vs-BC ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
 SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],
@@ -68,8 +68,8 @@ class Profile:
     long_runs: list  # (env, method): default-budget seed-0 runs for Fig. 3 and Tab. 1
     fig5_task: str  # Fig. 5: conditioned Q of the seed-0 SMILE run of this task
     smile_budget: list  # flags added to every smile.py run
-    baseline_budget: list  # flags added to every offline baselines.py run
-    online_budget: list  # flags added to every online baselines.py run
+    baseline_budget: list  # flags added to every offline baseline run
+    online_budget: list  # flags added to every online baseline run
     fraction_online_budget: list  # online flags for Fig. 7 (RIL-Co)
     data_flags: list  # flags added to every collect_demos.py call
     data_dir: str | None  # None: the default data/<env>/; else a folder of this profile's own data sets
@@ -127,7 +127,7 @@ PROFILES = {
         ablation_methods=["smile", *SMILE_ABLATIONS, "bc"],
         ablation_long=[("HalfCheetah-v4", "noise", "smile"), ("HalfCheetah-v4", "noise", "smile_normalize_obs")]),
     # MAIN3: the paper's main claims at the full budget on this machine, 3 seeds; the rest reduced where
-    # the full budget does not fit (README, "Profiles and core-hours": about 44 core-hours by measured run times)
+    # the full budget does not fit (docs/reproducing.md: about 42 core-hours by measured run times)
     "main3": Profile(
         tasks=TASKS, seeds=[0, 1, 2], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed",
                                               "coil"],
@@ -432,6 +432,9 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                  object_store_memory=100 * 2**20)
 
     def execute(argv, cwd, log):  # in a Ray worker; a nested function, so Ray ships it by value
+        """Run the CLI, its output appended to the run's log; returns (exit code, the last lines it printed). The
+        lines come from this process, not from the log, which another launcher may be writing to at the same time."""
+        import collections
         import ctypes
         import signal
         import subprocess
@@ -439,10 +442,17 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         def die_with_worker():  # Linux: the CLI gets SIGTERM if this worker dies (Ray may SIGKILL it first; either
             # way no run outlives its launcher, and a rerun resumes it from its last save)
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        last = collections.deque(maxlen=15)
         with open(log, "a") as f:
             f.write(f"$ {' '.join(argv)}\n")
             f.flush()
-            return subprocess.run(argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=die_with_worker).returncode
+            proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                    errors="replace", preexec_fn=die_with_worker)
+            for line in proc.stdout:
+                f.write(line)
+                f.flush()
+                last.append(line.rstrip("\n").split("\r")[-1])
+            return proc.wait(), "\n".join(last)
 
     task = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=1)(execute)  # max_retries: the worker died
     log_dir, tries, pending = ROOT / "runs" / profile / "logs", {}, {}
@@ -467,9 +477,9 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             (ref,), _ = ray.wait(list(pending), num_returns=1)
             r, log = pending.pop(ref)
             try:
-                rc = ray.get(ref)
+                rc, tail = ray.get(ref)
             except ray.exceptions.RayError as e:  # the worker died twice
-                rc = type(e).__name__
+                rc, tail = type(e).__name__, log_tail(log)
             state, died = run_state(r.out), not isinstance(rc, int) or rc < 0 or rc in (137, 143)  # a signal, or Ray
             if state == "unfinished" and died and tries[r.name] < 2:
                 bar.write(f"{r.name}: ended unfinished (exit {rc}); retrying once, from its last save")
@@ -477,10 +487,10 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                 continue
             if state == "finished":
                 status[r.name] = "done"
-            elif rc == 2 and IN_USE in log_tail(log, 3):  # another process took the folder after the check above
-                status[r.name] = "already running elsewhere: " + log_tail(log, 1).strip()
+            elif rc == 2 and IN_USE in tail:  # another process took the folder after the check above
+                status[r.name] = "already running elsewhere: " + next(line for line in tail.splitlines() if IN_USE in line)
             else:
-                status[r.name] = f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{log_tail(log)}"
+                status[r.name] = f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{tail}"
             if state == "finished":
                 try:  # results/<profile>/runs/: ready to commit as each run lands
                     aggregate_run(profile, r)
