@@ -127,7 +127,7 @@ def matches_checksum(path) -> bool:
 
 
 LOCK = ".lock"  # in every run folder: the advisory lock of its one writer, and that writer's PID
-IN_USE = "is in use by process"  # the refusal's words, which the launcher reads in a run's log
+IN_USE = "is in use by process"  # the refusal's words, which the launcher looks for in the output of a CLI it ran
 
 
 def pid_alive(pid: int) -> bool:
