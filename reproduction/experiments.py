@@ -415,7 +415,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
 
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
     todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
-    status = {r.name: f"already running elsewhere (process {lock_holder(r.out)})" for r in todo if lock_holder(r.out)}
+    holders = {r.name: lock_holder(r.out) for r in todo}
+    status = {name: f"already running elsewhere (process {pid})" for name, pid in holders.items() if pid}
     todo = [r for r in todo if r.name not in status]  # another process writes its folder: never run it twice
     make_datasets(profile, todo)
     print(f"{profile}: {len(runs) - len(todo) - len(status)} of {len(runs)} runs finished, {len(status)} running "
