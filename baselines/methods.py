@@ -500,10 +500,10 @@ def train_online(args: Args, env, data, device, signals) -> dict:
     from stable_baselines3.common.vec_env import VecNormalize
 
     low, high = env.action_space.low, env.action_space.high
-    demos = torch.as_tensor(np.concatenate([data["observations"], np.clip(data["actions"], low, high)], -1),
-                            dtype=torch.float32)  # NOTE: clipped, or D could tell them apart by |a| > 1
+    demo_pairs = torch.as_tensor(np.concatenate([data["observations"], np.clip(data["actions"], low, high)], -1),
+                                 dtype=torch.float32)  # NOTE: clipped, or D could tell them apart by |a| > 1
     gen = torch.Generator().manual_seed(args.seed)
-    discs = Discriminators(args, demos, demos.mean(0), demos.std(0) + 1e-3, gen)
+    discs = Discriminators(args, demo_pairs, demo_pairs.mean(0), demo_pairs.std(0) + 1e-3, gen)
     venv = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed)  # Monitor inside: true returns
     venv = reward_wrapper_class()(venv, discs.reward)
     venv = VecNormalize(venv, norm_obs=True, norm_reward=args.algo == "gail")  # RIL-Co's code: no reward scaling
@@ -546,7 +546,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
             self.bar.update(args.n_envs)
             n = self.model.num_timesteps
             if n // args.eval_every_samples > (n - args.n_envs) // args.eval_every_samples:
-                log.eval(n // (args.n_envs * args.n_steps), n, len(data["traj_lengths"]), len(demos))
+                log.eval(n // (args.n_envs * args.n_steps), n, len(data["traj_lengths"]), len(demo_pairs))
                 log.save()
                 S["save_due"] = True  # the training state follows at the end of this rollout
             return True
@@ -567,7 +567,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         if saved is not None:
             restore(saved)
         else:
-            log.eval(0, 0, len(data["traj_lengths"]), len(demos))
+            log.eval(0, 0, len(data["traj_lengths"]), len(demo_pairs))
             log.save(state=state())
         model.learn(args.env_steps - model.num_timesteps, callback=Loop(), reset_num_timesteps=saved is None)
     except rundir.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
@@ -578,7 +578,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         raise SystemExit(stop.exit_code)
     if model.num_timesteps not in log.evals:
         log.eval(model.num_timesteps // (args.n_envs * args.n_steps), model.num_timesteps,
-                 len(data["traj_lengths"]), len(demos))
+                 len(data["traj_lengths"]), len(demo_pairs))
     with signals.held():
         log.save()
         rundir.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))

@@ -75,10 +75,10 @@ def load_dataset(path, env, extra=(), allow_env_mismatch: bool = False, strict: 
     for k in extra:
         if k in data and data[k].shape != (len(lengths),):
             fail(f"{path}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
-    if data_env and data_env != env_id and not allow_env_mismatch:
-        fail(f"{path} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to train "
-             f"on it anyway")
     if data_env and data_env != env_id:
+        if not allow_env_mismatch:
+            fail(f"{path} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to "
+                 f"train on it anyway")
         print(f"warning: {path} was made for {data_env}, training on {env_id} (--allow-env-mismatch)", file=sys.stderr)
     expert = float(data["expert_return"]) if "expert_return" in data and np.isfinite(data["expert_return"]) else None
     return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "expert_return": expert,

@@ -288,18 +288,18 @@ def data_changed(run: Run) -> bool:
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
-def cli_of(argv: list):
-    """The module whose parse_args reads a run's command: smile (python smile.py ...), the baselines (python -m
-    baselines ...), or None for another command."""
+def cli_of(argv: list) -> tuple:
+    """(the module whose parse_args reads a run's command, the command's flags): smile (python smile.py ...), the
+    baselines (python -m baselines ...), or (None, []) for another command."""
     if len(argv) > 1 and Path(argv[1]).name == "smile.py":
         import smile
 
-        return smile
+        return smile, argv[2:]
     if argv[1:3] == ["-m", "baselines"]:
         from baselines import methods
 
-        return methods
-    return None
+        return methods, argv[3:]
+    return None, []
 
 
 def command_changed(run: Run) -> bool:
@@ -312,7 +312,7 @@ def command_changed(run: Run) -> bool:
 
     from plumbing.rundir import RunFolder
 
-    cli = cli_of(run.argv)
+    cli, flags = cli_of(run.argv)
     if cli is None:
         return False
     try:
@@ -321,7 +321,7 @@ def command_changed(run: Run) -> bool:
         return False
     if not isinstance(made, dict):
         return False
-    want = asdict(cli.parse_args(run.argv[2 if Path(run.argv[1]).name == "smile.py" else 3:]))
+    want = asdict(cli.parse_args(flags))
     skip = RunFolder.IGNORED | {"dataset"}
     return any(k in made and json.dumps(made[k]) != json.dumps(v) for k, v in want.items() if k not in skip)
 
