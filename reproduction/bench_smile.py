@@ -38,6 +38,7 @@ if __name__ == "__main__":
     p.add_argument("--iterations", type=int, default=3000)
     p.add_argument("--repeats", type=int, default=2, help="alternating runs of each")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="auto", help="'auto' (cuda if available), 'cpu' or 'cuda'")
     p.add_argument("--save-iterations", type=int, default=10_000,
                    help="length of the default-settings run that times the saves of the training state")
     p.add_argument("--out", default=str(ROOT / "results" / "bench_fused_vs_loop.json"))
@@ -49,7 +50,7 @@ if __name__ == "__main__":
             for name in ("fused", "loop"):
                 argv = ["--env", a.env, "--no-filter", "--iterations", str(a.iterations),
                         "--eval-every", str(10 * a.iterations), "--eval-episodes", "1",
-                        "--threads", str(a.threads), "--out", f"{tmp}/{name}{r}"]
+                        "--threads", str(a.threads), "--device", a.device, "--out", f"{tmp}/{name}{r}"]
                 speeds[name].append(run(argv, reference=name == "loop")["train_iterations_per_s"])
         # what saving the whole training state costs: a default run (evaluation and save every 2500 iterations)
         saves, real_save = [], rundir.RunFolder.save
@@ -60,17 +61,19 @@ if __name__ == "__main__":
             saves.append(time.perf_counter() - t0)
         rundir.RunFolder.save = timed_save
         t0 = time.perf_counter()
-        run(["--env", a.env, "--iterations", str(a.save_iterations), "--out", f"{tmp}/saves"], reference=False)
+        run(["--env", a.env, "--iterations", str(a.save_iterations), "--device", a.device, "--out", f"{tmp}/saves"],
+            reference=False)
         wall = time.perf_counter() - t0
         rundir.RunFolder.save = real_save
+        device = json.loads(Path(f"{tmp}/fused0/config.json").read_text())["device_used"]  # what the runs ran on
     result = {name: max(v) for name, v in speeds.items()}
     result["saving"] = {"iterations": a.save_iterations, "saves": len(saves), "save_s_total": sum(saves),
                         "save_s_mean": sum(saves) / len(saves), "run_wall_s": wall, "share_of_wall": sum(saves) / wall}
     result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
-                  threads=a.threads, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
+                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
                   git_commit=commit)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x; saving the "
+    print(f"on {device}: fused {result['fused']:.1f} it/s, loop {result['loop']:.1f} it/s, ratio {result['ratio']:.2f}x; saving the "
           f"state: {result['saving']['save_s_mean'] * 1000:.0f} ms per evaluation, "
           f"{100 * result['saving']['share_of_wall']:.2f}% of the run's wall time")
