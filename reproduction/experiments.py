@@ -79,6 +79,7 @@ class Profile:
     ablation_methods: list = field(default_factory=list)  # ... x these methods (SMILE_ABLATIONS, smile, bc) x seeds
     ablation_long: list = field(default_factory=list)  # (env, setup, method): seed 0 at the default budget (2e7)
     reduced: dict = field(default_factory=dict)  # method or group prefix -> budget flags of its offline runs
+    adopt: str | None = None  # a profile whose aggregates of the same runs count as this one's (see adopt())
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -146,6 +147,16 @@ PROFILES = {
         fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="HalfCheetah-v4", smile_budget=[],
         baseline_budget=[], online_budget=["--env-steps", "5000000"], fraction_online_budget=[], data_flags=[],
         data_dir=None),
+    # MAIN5: the verdicts at the paper's 5 seeds and equal budgets (results/main5/claims.md): SMILE, w/o filtering,
+    # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup at 2e7 on Hopper
+    # and HalfCheetah, GAIL and RIL-Co at their default 1e6 env steps. Seeds 0-2 of runs main3 made with the same
+    # command on a clean tree are adopted from results/main3/ (adopt()); `--estimate` gives the rest's core-hours
+    "main5": Profile(
+        tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl_median", "bc", "ileed", "coil"],
+        online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
+        ckpt_tasks=["Hopper-v4", "HalfCheetah-v4"], ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
+        fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[],
+        online_budget=[], fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
     "paper": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],
@@ -401,6 +412,42 @@ def make_datasets(profile: str, runs: list) -> None:
                 print(f"  could not make it: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
 
 
+def command_words(command: str) -> list:
+    """A recorded command as words, without its --out folder (and the baselines' old `baselines.py` spelling)."""
+    words = command.split()
+    if "--out" in words:
+        k = words.index("--out")
+        words = words[:k] + words[k + 2:]
+    return [w for x in words for w in (["-m", "baselines"] if x == "baselines.py" else [x])]
+
+
+def adopt(profile: str) -> int:
+    """Copy into results/<profile>/runs/ the aggregates of PROFILES[profile].adopt (main5: main3) that are the same
+    run: the same name (group, task, method, seed), the same command but its --out, made on a clean tree from
+    start to end, from the shipped expert. Each keeps its own command, commit and curve, and gains "adopted_from".
+    A run of this profile that already has a folder or an aggregate is left alone. Returns how many were adopted."""
+    from plumbing.rundir import recorded_argv, write_text
+
+    source = PROFILES[profile].adopt
+    if source is None:
+        return 0
+    n = 0
+    for r in plan(profile):
+        mine, theirs = results_dir(profile) / "runs" / f"{r.name}.json", results_dir(source) / "runs" / f"{r.name}.json"
+        if mine.exists() or not theirs.exists() or run_state(r.out) != "unfinished" or (r.out / "config.json").exists():
+            continue
+        agg = json.loads(theirs.read_text())
+        commits = [agg.get("git_commit", "-dirty"), agg["summary"].get("git_commit", "-dirty")]
+        if (any(c.endswith("-dirty") for c in commits) or replaced_expert(r.env, agg.get("expert_return"))
+                or command_words(agg["command"]) != command_words(" ".join(["python"] + recorded_argv(r.argv[1:])))):
+            continue
+        agg["adopted_from"] = f"results/{source}/runs/{r.name}.json"
+        mine.parent.mkdir(parents=True, exist_ok=True)
+        write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")
+        n += 1
+    return n
+
+
 def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: str | None = None,
                 gpus_per_run: float = 0.0, runs: list | None = None) -> dict:
     """Make the missing data sets, then run every unfinished run of the plan as a Ray task: `ray.init` on this
@@ -413,6 +460,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
 
     from plumbing.rundir import IN_USE, lock_holder
 
+    adopt(profile)
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
     todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
     holders = {r.name: lock_holder(r.out) for r in todo}
@@ -545,6 +593,7 @@ def aggregate(profile: str) -> dict:
     """results/<profile>/runs/<group>/<env>/<method>_seed<k>.json for every finished run (kept if the raw run
     is gone), results/<profile>/fig5_conditioned_q.json and bench_decisions_<env>.json."""
     res, done = results_dir(profile), 0
+    adopt(profile)
     for r in plan(profile):
         done += aggregate_run(profile, r)
     p = PROFILES[profile]
@@ -574,9 +623,9 @@ def budget_of(run: Run) -> float:
     return 1e6 if run.method in ONLINE else 2e7
 
 
-def estimate(profile: str, measured: str = "quick") -> dict:
+def estimate(profile: str, measured: str = "main3") -> dict:
     """Core-hours of the profile's unfinished runs, from the wall time per sample of the runs measured in
-    results/<measured>/runs/ (this machine, one core per run): same method and task, else the method's mean over
+    results/<measured>/runs/ (main3: full budgets, this machine, one core per run, two runs at a time): same method and task, else the method's mean over
     tasks, else SMILE's (a SMILE variant) or BC's (a baseline). An upper bound where a run stops early (COIL,
     naive SPL's median rule)."""
     rate, by_method = {}, {}
@@ -614,11 +663,15 @@ def main(argv=None):
     ap.add_argument("--list", action="store_true", help="print the plan with each run's state and exit")
     ap.add_argument("--aggregate", action="store_true", help="only (re)write results/<profile>/ from finished runs")
     ap.add_argument("--estimate", action="store_true", help="print the core-hours of the unfinished runs and exit")
+    ap.add_argument("--measured", default="main3", help="--estimate: the profile whose run times give the rates (main3: "
+                    "full-budget runs, two at a time on this 2-core machine)")
     a = ap.parse_args(argv)
     if a.jobs < 1 or a.gpus_per_run < 0:
         ap.error("--jobs must be positive and --gpus-per-run not negative")
+    if a.estimate or a.list:
+        adopt(a.profile)
     if a.estimate:
-        e = estimate(a.profile)
+        e = estimate(a.profile, a.measured)
         for m, h in sorted(e["per_method"].items(), key=lambda kv: -kv[1]):
             print(f"{m:24s} {h:6.1f} core-hours")
         print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs (rates measured in {e['measured_on']})")

@@ -1,17 +1,32 @@
-"""Statistics behind the reproduction's verdicts: normalised scores, rliable intervals, claims.
+"""Statistics behind the reproduction's verdicts: normalised scores, intervals, permutation tests, claims.
 
-Every "A beats B" and "reaches the expert" verdict in results/<profile>/claims.md comes from here:
+Every verdict in results/<profile>/claims.md comes from here. The rule, fixed before the 5-seed runs:
 
-    score of a run     mean evaluation return over the second half of the run (the evaluations at or after
-                       half its samples): one evaluation of 10 episodes moves too much to decide on
-                       (Hopper BC once ended at 997 with a best of 3095)
-    normalised score   (score - random) / (expert - random): 0 = uniform random policy, 1 = the data set's expert
-    intervals          rliable: IQM and mean over runs (and tasks) with stratified-bootstrap 95% intervals;
-                       probability of improvement P(A > B) with its interval
-    verdicts           "reaches the expert": holds if the interval of the mean normalised score lies above
-                       1 - TOLERANCE, does not hold if it lies below, else inconclusive; "A beats B": holds if
-                       the interval of P(A > B) lies above 0.5, does not hold if below, else inconclusive.
-                       Fewer than MIN_SEEDS seeds: inconclusive whatever the numbers.
+    score of a run     the primary metric, fixed in advance: the mean evaluation return over the second half of
+                       the run (the evaluations at or after half its samples), normalised per task:
+                       (score - random) / (expert - random), 0 = uniform random policy, 1 = the data set's expert
+    "A beats B"        per task, on the difference of the mean normalised scores d = mean(A) - mean(B) and its 95%
+                       Welch t interval: "holds" when the interval lies above +MARGIN, "level" when it lies within
+                       [-MARGIN, +MARGIN], "does not hold" when it lies below -MARGIN (B beats A by the same rule),
+                       else "inconclusive". MARGIN = 0.02 of the expert-random gap: the difference a reader of the
+                       paper's curves could not see, and about the seed-to-seed spread of a converged task here.
+    "reaches the expert"  the 95% one-sample t interval of the mean normalised score against 1 - TOLERANCE
+    p-values           an exact two-sided permutation test of d = 0 (every split of the pooled seeds) beside each
+                       interval, and Holm's step-down correction over every p-value of one claims table
+    over tasks         d averaged over tasks, its interval from a bootstrap that resamples tasks, then seeds within
+                       each method and task; the per-task verdicts are listed, and any task that reverses the
+                       aggregate's direction makes it "mixed"
+    budgets            a row compares runs at equal budgets only: offline runs at the same number of samples (the
+                       longer run's curve is cut there: naive SPL against SMILE at the same iterations, as the
+                       paper does), the online baselines at their full default of 1e6 environment steps; anything
+                       else is "not comparable"
+    seeds              fewer than MIN_SEEDS per method: inconclusive whatever the numbers
+
+Why Welch t and not rliable's percentile bootstrap: the former rule (the bootstrap interval of P(A > B) against
+0.5, no margin) called two identical methods different about 20% of the time at 3 seeds (11% "holds", 9% "does
+not hold", simulated); a percentile bootstrap over 3 values is far narrower than the uncertainty. The t interval
+keeps each direction's false verdict at or below 2.5% (error_rates, tested at 3 and 5 seeds). rliable still gives
+the IQM and mean intervals of the aggregate figure.
 
     python -m reproduction.stats                     # the random policies' returns, results/random_returns.json (cached)
 """
@@ -28,7 +43,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
 TOLERANCE = 0.05  # "reaches the expert": within 5% of the expert's normalised score
+MARGIN = 0.02  # "A beats B" needs a difference of more than 2% of the expert-random gap; within it: "level"
 MIN_SEEDS = 3  # fewer seeds decide nothing
+ALPHA = 0.05  # Holm's family-wise level
+OFFLINE_BUDGET, ONLINE_BUDGET = 2e7, 1e6  # the paper's budgets: samples (offline), environment steps (GAIL, RIL-Co)
+ONLINE = ("gail", "rilco")
 REPS = 2000  # bootstrap resamples
 CONFIDENCE = 0.95
 warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)  # arch 7, via rliable
@@ -108,29 +127,169 @@ def improvement(x: np.ndarray, y: np.ndarray) -> tuple:
 
 # === Verdicts ========================================================================================
 def verdict(lo: float, hi: float, threshold: float, n_seeds: int) -> str:
-    """holds if the interval lies above the threshold, does not hold if below, inconclusive otherwise."""
+    """One-sided claims ("reaches the expert"): holds if the interval lies above the threshold, does not hold if
+    below, inconclusive otherwise."""
     if n_seeds < MIN_SEEDS:
         return f"inconclusive ({n_seeds} seed{'s' if n_seeds != 1 else ''} < {MIN_SEEDS})"
     return "holds" if lo > threshold else "does not hold" if hi < threshold else "inconclusive"
 
 
+def difference_verdict(lo: float, hi: float, n_seeds: int, margin: float = MARGIN) -> str:
+    """"A beats B" from the interval of d = A - B: holds above +margin, level within +-margin, does not hold below
+    -margin, else inconclusive."""
+    if n_seeds < MIN_SEEDS:
+        return f"inconclusive ({n_seeds} seed{'s' if n_seeds != 1 else ''} < {MIN_SEEDS})"
+    if lo > margin:
+        return "holds"
+    if hi < -margin:
+        return "does not hold"
+    return "level" if -margin <= lo and hi <= margin else "inconclusive"
+
+
+def t_interval(x, confidence: float = CONFIDENCE) -> tuple:
+    """(mean, lo, hi): the one-sample t interval of the mean of x."""
+    from scipy import stats as sps
+
+    x = np.asarray(x, float)
+    se = x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else np.inf
+    half = sps.t.ppf(0.5 + confidence / 2, len(x) - 1) * se if se > 0 else 0.0
+    return float(x.mean()), float(x.mean() - half), float(x.mean() + half)
+
+
+def welch_interval(a, b, confidence: float = CONFIDENCE) -> tuple:
+    """(d, lo, hi): d = mean(a) - mean(b) with its Welch t interval (unequal variances, Satterthwaite's df)."""
+    from scipy import stats as sps
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = float(a.mean() - b.mean())
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se = np.sqrt(va + vb)
+    if se == 0:
+        return d, d, d
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    half = sps.t.ppf(0.5 + confidence / 2, df) * se
+    return d, d - half, d + half
+
+
+def permutation_p(a, b) -> float:
+    """Exact two-sided permutation p-value of mean(a) - mean(b) = 0 over every split of the pooled values
+    (3 vs 3 seeds: 20 splits, so p >= 0.1; 5 vs 5: 252, p >= 0.008)."""
+    from itertools import combinations
+
+    pooled, na = np.concatenate([np.asarray(a, float), np.asarray(b, float)]), len(a)
+    total, observed = pooled.sum(), abs(np.mean(a) - np.mean(b))
+    diffs = [abs(pooled[list(idx)].sum() / na - (total - pooled[list(idx)].sum()) / (len(pooled) - na))
+             for idx in combinations(range(len(pooled)), na)]
+    return float(np.mean(np.asarray(diffs) >= observed - 1e-12))
+
+
+def holm(pvalues) -> np.ndarray:
+    """Holm's step-down adjusted p-values (family-wise error over all of them); NaN entries are left out."""
+    p = np.asarray(pvalues, float)
+    out, ok = np.full(len(p), np.nan), np.flatnonzero(~np.isnan(p))
+    order = ok[np.argsort(p[ok])]
+    adjusted = np.minimum(1.0, np.maximum.accumulate((len(order) - np.arange(len(order))) * p[order]))
+    out[order] = adjusted
+    return out
+
+
+def budget_of(agg: dict) -> tuple:
+    """(unit, amount) a run was given: environment steps for GAIL and RIL-Co, samples (updates x batch) else, from
+    its command's flags or the CLI's default. A run that ended by its own rule before it (COIL's empty pool, naive
+    SPL's empty data set) has run its method to the end, so it counts at the budget it was given."""
+    words = agg.get("command", "").split()
+    flag = lambda name: float(words[words.index(name) + 1]) if name in words else None  # noqa: E731
+    online = agg["summary"].get("variant") in ONLINE
+    if online:
+        return "env steps", flag("--env-steps") or ONLINE_BUDGET
+    if flag("--iterations"):
+        return "samples", flag("--iterations") * (flag("--batch-size") or 128)
+    return "samples", flag("--num-samples") or OFFLINE_BUDGET
+
+
+def cut_at(agg: dict, samples: float) -> dict:
+    """The run as it stood at `samples`: its curve up to there (naive SPL against SMILE at the same iterations)."""
+    return {**agg, "progress": [p for p in agg["progress"] if p["samples"] <= samples]}
+
+
+def comparable(runs_a: list, runs_b: list) -> tuple:
+    """(runs_a, runs_b, budget text) at one budget, or (None, None, reason) when they cannot be compared: an online
+    run below its full default, or offline runs of different lengths where the shorter did not run to its end."""
+    ba, bb = {budget_of(r) for r in runs_a}, {budget_of(r) for r in runs_b}
+    if len(ba) > 1 or len(bb) > 1:
+        return None, None, "seeds of one method ran different budgets"
+    (ua, xa), (ub, xb) = ba.pop(), bb.pop()
+    for unit, amount in ((ua, xa), (ub, xb)):
+        if unit == "env steps" and amount < ONLINE_BUDGET * 0.99:
+            return None, None, f"online baseline at {amount:.1g} env steps, below its default {ONLINE_BUDGET:.0e}"
+    if ua == ub == "samples" and abs(xa - xb) > 0.01 * max(xa, xb):
+        cut = min(xa, xb)
+        runs_a = [cut_at(r, cut) for r in runs_a] if xa > cut else runs_a
+        runs_b = [cut_at(r, cut) for r in runs_b] if xb > cut else runs_b
+        return runs_a, runs_b, f"{cut:.1g} samples (the {'first' if xa > cut else 'second'} method's curve cut there)"
+    fmt = lambda u, x: f"{x:.1g} {u}"  # noqa: E731
+    return runs_a, runs_b, fmt(ua, xa) if ua == ub else f"{fmt(ua, xa)} vs {fmt(ub, xb)}"
+
+
 def reaches_expert(runs: list, env: str) -> dict:
     """Claim "SMILE reaches the expert" on one task from its runs' aggregates."""
     expert, scores = runs[0]["expert_return"], [run_score(r) for r in runs]
-    mean, lo, hi = aggregate_intervals({"m": normalised(scores, env, expert)[:, None]})["m"]["mean"]
+    mean, lo, hi = t_interval(normalised(scores, env, expert))
     return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean(scores)),
             "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
 
 
 def beats(runs_a: list, runs_b: list, env: str) -> dict:
-    """Claim "A beats B" on one task: P(A > B) over the runs' second-half scores."""
+    """Claim "A beats B" on one task: the difference of the mean normalised second-half scores at equal budgets."""
+    runs_a, runs_b, budget = comparable(runs_a, runs_b) if "summary" in runs_a[0] else (runs_a, runs_b, "")
+    if runs_a is None:
+        return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "mean_a": float("nan"),
+                "mean_b": float("nan"), "budget": budget, "verdict": "not comparable"}
     expert = runs_a[0]["expert_return"]
-    xa = normalised([run_score(r) for r in runs_a], env, expert)[:, None]
-    xb = normalised([run_score(r) for r in runs_b], env, expert)[:, None]
-    p, lo, hi = improvement(xa, xb)
+    xa = normalised([run_score(r) for r in runs_a], env, expert)
+    xb = normalised([run_score(r) for r in runs_b], env, expert)
+    d, lo, hi = welch_interval(xa, xb)
     n = min(len(runs_a), len(runs_b))
-    return {"n": (len(runs_a), len(runs_b)), "p": p, "ci": (lo, hi), "mean_a": float(xa.mean()),
-            "mean_b": float(xb.mean()), "verdict": verdict(lo, hi, 0.5, n)}
+    return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xa, xb),
+            "mean_a": float(xa.mean()), "mean_b": float(xb.mean()), "budget": budget,
+            "verdict": difference_verdict(lo, hi, n)}
+
+
+def beats_over_tasks(scores_a: dict, scores_b: dict, reps: int = REPS, seed: int = 0) -> dict:
+    """"A beats B over tasks": {task: normalised scores of A's seeds} and the same for B. d is the mean over tasks
+    of the per-task differences; its interval resamples tasks, then seeds within each method and task. Per-task
+    verdicts are listed; a task whose verdict goes the other way than the aggregate's makes the claim "mixed"."""
+    tasks = sorted(scores_a)
+    per_task = {e: difference_verdict(*welch_interval(scores_a[e], scores_b[e])[1:],
+                                      min(len(scores_a[e]), len(scores_b[e]))) for e in tasks}
+    rng = np.random.default_rng(seed)
+    d = float(np.mean([np.mean(scores_a[e]) - np.mean(scores_b[e]) for e in tasks]))
+    boot = np.empty(reps)
+    for k in range(reps):
+        chosen = rng.choice(tasks, len(tasks))
+        boot[k] = np.mean([rng.choice(scores_a[e], len(scores_a[e])).mean() - rng.choice(scores_b[e], len(scores_b[e])).mean()
+                           for e in chosen])
+    lo, hi = (float(x) for x in np.quantile(boot, [(1 - CONFIDENCE) / 2, (1 + CONFIDENCE) / 2]))
+    n = min(min(len(scores_a[e]), len(scores_b[e])) for e in tasks)
+    overall = difference_verdict(lo, hi, n)
+    wins = sum(v == "holds" for v in per_task.values()), sum(v == "does not hold" for v in per_task.values())
+    if (overall == "holds" and wins[1]) or (overall == "does not hold" and wins[0]) or (wins[0] and wins[1]):
+        overall = "mixed"
+    return {"d": d, "ci": (lo, hi), "per_task": per_task, "wins": wins, "n_tasks": len(tasks), "verdict": overall}
+
+
+def error_rates(n_seeds: int, sims: int = 4000, spread: float = 0.05, seed: int = 0) -> dict:
+    """How often the rule calls two identical methods different: both methods' seeds are drawn from one normal
+    distribution (std `spread` of the expert-random gap; the rule's worst case is a spread much wider than MARGIN).
+    Returns the shares of false "holds" and false "does not hold"."""
+    rng = np.random.default_rng(seed)
+    holds = against = 0
+    for _ in range(sims):
+        a, b = rng.normal(0.8, spread, n_seeds), rng.normal(0.8, spread, n_seeds)
+        v = difference_verdict(*welch_interval(a, b)[1:], n_seeds)
+        holds, against = holds + (v == "holds"), against + (v == "does not hold")
+    return {"n_seeds": n_seeds, "sims": sims, "spread": spread,
+            "false_holds": holds / sims, "false_does_not_hold": against / sims}
 
 
 def main(argv=None):

@@ -23,7 +23,8 @@ def summarize(run: Path) -> dict:
     out = {"run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
            "command": " ".join(["python"] + recorded_argv(config["argv"])),
            "seed": config["seed"],
-           "git_commit": config["git_commit"], "summary": summary, "progress": curve}
+           "git_commit": config["git_commit"], "dataset": config["dataset"],
+           "dataset_sha256": config.get("dataset_sha256"), "summary": summary, "progress": curve}
     data = np.load(ROOT / config["dataset"])  # recorded relative to the repository
     out["expert_return"] = float(data["expert_return"]) if "expert_return" in data else None
     out["traj_returns"] = data["traj_returns"].tolist()  # the data set's labels (Fig. 3, Tab. 1)

@@ -53,7 +53,7 @@ def test_notebook_smoke_profile(monkeypatch):
     assert str(ex.ROOT) not in json.dumps(bench) and bench["run"].startswith("runs/")  # repo-relative paths
     # Table 2 has a row per task and the smoke task's numbers
     t2 = (res / "table2_naive_spl.csv").read_text().splitlines()
-    assert t2[1].startswith("HalfCheetah-v4,") or any(l.startswith("HalfCheetah-v4,") for l in t2)
+    assert t2[1].startswith("HalfCheetah-v4,") or any(line.startswith("HalfCheetah-v4,") for line in t2)
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
@@ -316,3 +316,34 @@ def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_da
         rundir.release_lock(fd)
     assert list(status) == [r.name] and status[r.name].startswith("already running elsewhere: error:")
     assert f"in use by process {os.getpid()}" in status[r.name] and not (r.out / "config.json").exists()
+
+
+def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tmp_path, monkeypatch):
+    """main5 counts a main3 aggregate as its own run when it is the same run: same name, same command but --out,
+    a clean tree at start and end. A dirty one, one with other flags (main3's GAIL at 3e5 env steps, main5's at
+    1e6), or one main5 already has, is not adopted; an adopted aggregate says where it came from."""
+    monkeypatch.setattr(ex, "results_dir", lambda profile: tmp_path / "results" / profile)
+    monkeypatch.setattr(ex, "replaced_expert", lambda env, made_from: False)
+    plan5 = {r.name: r for r in ex.plan("main5")}
+    plan3 = {r.name: r for r in ex.plan("main3")}
+    from plumbing.rundir import recorded_argv
+
+    def write3(name, commit="abc", summary_commit="abc"):
+        r = plan3[name]
+        agg = {"command": " ".join(["python"] + recorded_argv(r.argv[1:])), "git_commit": commit,
+               "summary": {"git_commit": summary_commit, "status": "finished"}, "expert_return": 1.0}
+        f = tmp_path / "results" / "main3" / "runs" / f"{name}.json"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps(agg))
+
+    clean, dirty, other = "main/Hopper-v4/smile_seed0", "main/Hopper-v4/bc_seed1", "main/Hopper-v4/gail_seed0"
+    assert clean in plan5 and other in plan5 and plan5[clean].out != plan3[clean].out
+    write3(clean)
+    write3(dirty, summary_commit="abc-dirty")
+    write3(other)
+    assert ex.adopt("main5") == 1
+    mine = tmp_path / "results" / "main5" / "runs"
+    assert json.loads((mine / f"{clean}.json").read_text())["adopted_from"].endswith(f"main3/runs/{clean}.json")
+    assert not (mine / f"{dirty}.json").exists() and not (mine / f"{other}.json").exists()
+    assert ex.adopt("main5") == 0  # once
+    assert ex.adopt("main3") == 0  # a profile without `adopt`

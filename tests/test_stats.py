@@ -6,10 +6,13 @@ import pytest
 from reproduction import stats
 
 
-def fake_run(returns, samples_per_eval=100, expert=1000.0):
+def fake_run(returns, samples_per_eval=100, expert=1000.0, variant="smile"):
     """A run aggregate with one evaluation per entry of `returns`, at 0, 100, 200, ... samples."""
+    budget = (len(returns) - 1) * samples_per_eval
+    flag = "--env-steps" if variant in ("gail", "rilco") else "--num-samples"
     return {"progress": [{"samples": k * samples_per_eval, "return_mean": r} for k, r in enumerate(returns)],
-            "expert_return": expert}
+            "expert_return": expert, "command": f"python smile.py --env X {flag} {budget}",
+            "summary": {"variant": variant, "samples": budget}}
 
 
 @pytest.fixture(autouse=True)
@@ -48,16 +51,105 @@ def test_reaches_expert_on_known_runs():
     assert stats.reaches_expert(at_expert[:2], "X")["verdict"].startswith("inconclusive (2 seeds")
 
 
-def test_beats_uses_the_probability_of_improvement():
+def test_beats_compares_the_difference_against_the_margin():
     rng = np.random.default_rng(1)
     good = [fake_run(900 + rng.normal(0, 10, 4)) for _ in range(5)]
     bad = [fake_run(400 + rng.normal(0, 10, 4)) for _ in range(5)]
     res = stats.beats(good, bad, "X")
-    assert res["verdict"] == "holds" and res["p"] == pytest.approx(1.0)
+    assert res["verdict"] == "holds" and res["d"] == pytest.approx(0.5, abs=0.02) and res["ci"][0] > stats.MARGIN
+    assert res["p"] == pytest.approx(2 / 252)  # exact: only the true split and its mirror are as extreme
     assert stats.beats(bad, good, "X")["verdict"] == "does not hold"
+    # 0.5% apart with a tight spread: a real but negligible difference is "level", not "holds"
+    close_a = [fake_run(np.full(4, 905.0 + k)) for k in range(5)]
+    close_b = [fake_run(np.full(4, 900.0 + k)) for k in range(5)]
+    res = stats.beats(close_a, close_b, "X")
+    assert res["ci"][0] > 0 and res["verdict"] == "level"
     same = [fake_run(700 + rng.normal(0, 50, 4)) for _ in range(5)]
     other = [fake_run(700 + rng.normal(0, 50, 4)) for _ in range(5)]
     assert stats.beats(same, other, "X")["verdict"] == "inconclusive"
+    assert stats.beats(good[:2], bad[:2], "X")["verdict"].startswith("inconclusive (2 seeds")
+
+
+def test_difference_verdict_cases():
+    m = stats.MARGIN
+    assert stats.difference_verdict(m + 0.001, 0.5, 5) == "holds"
+    assert stats.difference_verdict(-0.5, -m - 0.001, 5) == "does not hold"
+    assert stats.difference_verdict(-m, m, 5) == "level"
+    assert stats.difference_verdict(0.0, m + 0.001, 5) == "inconclusive"
+    assert stats.difference_verdict(m - 0.001, 0.5, 5) == "inconclusive"
+
+
+def test_welch_interval_and_t_interval_match_scipy():
+    from scipy import stats as sps
+
+    a, b = np.array([0.91, 0.95, 0.97, 0.90]), np.array([0.80, 0.88, 0.83])
+    d, lo, hi = stats.welch_interval(a, b)
+    ci = sps.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert d == pytest.approx(a.mean() - b.mean()) and (lo, hi) == pytest.approx((ci.low, ci.high))
+    mean, lo, hi = stats.t_interval(a)
+    ci = sps.ttest_1samp(a, 0).confidence_interval(0.95)
+    assert mean == pytest.approx(a.mean()) and (lo, hi) == pytest.approx((ci.low, ci.high))
+    assert stats.welch_interval([1.0, 1.0, 1.0], [0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)  # no spread: the point
+
+
+def test_permutation_p_is_exact():
+    assert stats.permutation_p([1, 2, 3], [4, 5, 6]) == pytest.approx(2 / 20)  # the floor at 3 vs 3 seeds
+    assert stats.permutation_p([1, 2, 3, 4, 5], [6, 7, 8, 9, 10]) == pytest.approx(2 / 252)
+    assert stats.permutation_p([1, 2, 3], [1, 2, 3]) == 1.0
+    # [0, 1, 5] vs [2, 3, 4]: d = (2S - 15) / 3 for a split whose first group sums to S, observed |d| = 1, so the
+    # splits with S <= 6 or S >= 9 count: 7 + 7 of the 20 three-element subsets of {0..5}
+    assert stats.permutation_p([0, 1, 5], [2, 3, 4]) == pytest.approx(14 / 20)
+
+
+def test_holm_adjusts_step_down():
+    np.testing.assert_allclose(stats.holm([0.01, 0.04, 0.03, np.nan, 0.2]), [0.04, 0.09, 0.09, np.nan, 0.2])
+    np.testing.assert_allclose(stats.holm([0.5, 0.6]), [1.0, 1.0])
+
+
+@pytest.mark.parametrize("n_seeds", [3, 5])
+@pytest.mark.parametrize("spread", [0.01, 0.05, 0.3])
+def test_rule_calls_identical_methods_different_at_most_5_percent_of_the_time(n_seeds, spread):
+    rates = stats.error_rates(n_seeds, sims=3000, spread=spread)
+    assert rates["false_holds"] <= 0.05 and rates["false_does_not_hold"] <= 0.05
+    assert rates["false_holds"] + rates["false_does_not_hold"] <= 0.05  # 95%: 2.5% each way at most, margin aside
+
+
+def test_rule_finds_a_real_difference():
+    rng = np.random.default_rng(3)
+    hits = sum(stats.difference_verdict(*stats.welch_interval(rng.normal(0.9, 0.01, 5), rng.normal(0.8, 0.01, 5))[1:], 5)
+               == "holds" for _ in range(200))
+    assert hits == 200
+
+
+def test_unequal_budgets_are_cut_or_not_comparable():
+    # SMILE ran 4x longer than naive SPL: its curve is cut at naive SPL's budget (its late 1000s do not count)
+    smile = [fake_run([0, 500, 500, 500, 500, 1000, 1000, 1000, 1000], samples_per_eval=100) for _ in range(3)]
+    spl = [fake_run([0, 480, 500], samples_per_eval=100, variant="naive_spl") for _ in range(3)]
+    res = stats.beats(smile, spl, "X")
+    assert res["budget"].startswith("2e+02 samples") and res["mean_a"] == pytest.approx(0.5)
+    gail = [fake_run([0, 100, 200], samples_per_eval=100_000, variant="gail") for _ in range(3)]  # 2e5 env steps
+    assert stats.beats(smile, gail, "X")["verdict"] == "not comparable"
+    gail_full = [fake_run([0, 100, 200], samples_per_eval=500_000, variant="gail") for _ in range(3)]  # 1e6
+    assert stats.beats(smile, gail_full, "X")["verdict"] != "not comparable"
+    # COIL ends by its own rule before its budget: it counts at the budget it was given, nothing is cut
+    coil = [fake_run([0, 300, 400], variant="coil") for _ in range(3)]
+    for r in coil:
+        r["command"] = "python -m baselines --algo coil --num-samples 800"
+    res = stats.beats(smile, coil, "X")
+    assert res["budget"] == "8e+02 samples" and res["mean_a"] == pytest.approx(0.9)  # SMILE's whole second half
+    assert stats.budget_of({"command": "python -m baselines --algo gail", "summary": {"variant": "gail"}}) == ("env steps", 1e6)
+    assert stats.budget_of({"command": "python smile.py --iterations 10", "summary": {}}) == ("samples", 1280)
+
+
+def test_over_tasks_is_mixed_when_a_task_reverses():
+    rng = np.random.default_rng(4)
+    a = {e: rng.normal(0.9, 0.005, 5) for e in "ABCD"}
+    b = {e: rng.normal(0.8, 0.005, 5) for e in "ABCD"}
+    res = stats.beats_over_tasks(a, b, reps=500)
+    assert res["verdict"] == "holds" and res["wins"] == (4, 0) and res["ci"][0] > stats.MARGIN
+    b["D"] = rng.normal(0.99, 0.005, 5)  # B wins one task outright
+    res = stats.beats_over_tasks(a, b, reps=500)
+    assert res["per_task"]["D"] == "does not hold" and res["verdict"] == "mixed"
 
 
 def test_aggregate_intervals_bracket_the_iqm_and_mean():
