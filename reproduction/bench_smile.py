@@ -70,7 +70,7 @@ if __name__ == "__main__":
     result["saving"] = {"iterations": a.save_iterations, "saves": len(saves), "save_s_total": sum(saves),
                         "save_s_mean": sum(saves) / len(saves), "run_wall_s": wall, "share_of_wall": sum(saves) / wall}
     result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
-                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + sys.argv), seed=0,
+                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + rundir.recorded_argv(sys.argv)), seed=0,
                   git_commit=commit)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
