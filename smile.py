@@ -53,8 +53,10 @@ from plumbing.flags import arg
 # === Hyperparameters (the paper's defaults; every field cites its source) ===========================
 @dataclass
 class Args:
-    env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id (-v4)")
-    dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz, made if missing)")
+    env: str | None = arg(None, "gymnasium MuJoCo task id, -v4 (the paper's) or -v5 (default: the one the data set "
+                          "records, else HalfCheetah-v4)")
+    dataset: str | None = arg(None, "demonstrations: an .npz (default data/<env>/noise.npz, made if missing), "
+                              "minari:<dataset_id> (local Minari store) or a D4RL-layout .hdf5")
     seed: int = arg(0, "random seed (torch, numpy, data sampling, eval start noise)", ">=0")
     out: str | None = arg(None, "run folder (default runs/<env>/<variant>/seed<k>)")
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
@@ -110,6 +112,7 @@ class Args:
             raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
         if not (self.beta_start <= self.beta_end and self.filter_threshold <= self.T):
             raise ValueError(f"need --beta-start <= --beta-end and --filter-threshold <= T (= {self.T})")
+        self.env = flags.env_or_datasets(self.env, self.dataset)
         flags.check_env_id(self.env)
         flags.check_device(self.device)
         self.variant = ("smile_no_filter" if not self.filter else "naive_reverse" if self.naive_reverse

@@ -46,8 +46,10 @@ arg = flags.arg
 @dataclass
 class Args:
     algo: str = arg("bc", f"one of {', '.join(ALGOS)}")
-    env: str = arg("HalfCheetah-v4", "gymnasium MuJoCo task id")
-    dataset: str | None = arg(None, "demonstrations .npz (default data/<env>/noise.npz)")
+    env: str | None = arg(None, "gymnasium MuJoCo task id, -v4 or -v5 (default: the one the data set records, else "
+                          "HalfCheetah-v4)")
+    dataset: str | None = arg(None, "demonstrations: an .npz (default data/<env>/noise.npz), minari:<dataset_id> or a "
+                              "D4RL-layout .hdf5")
     seed: int = arg(0, "random seed", ">=0")
     out: str | None = arg(None, "run folder (default runs/<env>/<algo>/seed<k>)")
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
@@ -97,6 +99,7 @@ class Args:
         if self.algo not in ALGOS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
         flags.check_ranges(self)
+        self.env = flags.env_or_datasets(self.env, self.dataset)
         flags.check_env_id(self.env)
         flags.check_device(self.device)
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))

@@ -1,4 +1,9 @@
-"""Demonstrations: the collect_demos.py .npz format, checked at load before a run writes anything."""
+"""Demonstrations, checked at load before a run writes anything. Three sources give the same arrays:
+    data/<env>/noise.npz    the collect_demos.py .npz format
+    minari:<dataset_id>     a Minari data set in the local store (MINARI_DATASETS_PATH, else ~/.minari/datasets);
+                            never downloaded
+    <file>.hdf5             D4RL's layout: observations, actions, rewards, terminals, timeouts, one row per step,
+                            trajectories split after each terminal or timeout"""
 
 from __future__ import annotations
 
@@ -14,22 +19,124 @@ import numpy as np
 from plumbing.flags import fail
 
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
+MINARI = "minari:"
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+
+
+def from_episodes(episodes: list, env_id: str | None) -> dict:
+    """The .npz layout from [(observations (T, obs_dim), actions (T, act_dim), rewards, terminals, timeouts)]."""
+    cat = lambda i: np.concatenate([np.asarray(e[i]) for e in episodes])  # noqa: E731
+    data = {k: cat(i) for i, k in enumerate(D4RL_KEYS)}
+    data["traj_lengths"] = np.array([len(e[1]) for e in episodes], np.int64)
+    data["traj_returns"] = np.array([float(np.sum(e[2])) for e in episodes])
+    data["traj_noise"] = np.full(len(episodes), np.nan)  # no labels of expertise: SMILE needs none
+    if env_id:
+        data["env_id"] = np.array(env_id)
+    return data
+
+
+def read_minari(dataset_id: str) -> dict:
+    """A Minari data set from the local store, never downloaded. Observations (T+1 per episode in Minari: the
+    last is the state after the final step) are cut to the T that were acted on."""
+    try:
+        import minari
+    except ImportError:
+        fail("--dataset minari:...: the minari package is missing (pip install -r requirements.txt)")
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    try:
+        ds = minari.load_dataset(dataset_id, download=False)
+    except FileNotFoundError:
+        fail(f"no Minari data set {dataset_id!r} in the local store {get_dataset_path()} (set MINARI_DATASETS_PATH "
+             f"to the folder that holds it; nothing is downloaded)")
+    except Exception as e:  # a malformed id or a damaged store: minari's own errors vary by version
+        fail(f"cannot read the Minari data set {dataset_id!r}: {type(e).__name__}: {str(e).splitlines()[0]}")
+    if ds.observation_space.shape is None or len(ds.observation_space.shape) != 1:
+        fail(f"minari:{dataset_id}: observations are {ds.observation_space}; SMILE needs flat Box observations")
+    episodes = []
+    for ep in ds.iterate_episodes():
+        if len(ep.actions) == 0:
+            fail(f"minari:{dataset_id}: episode {ep.id} has no steps")
+        episodes.append((ep.observations[:len(ep.actions)], ep.actions, ep.rewards, ep.terminations, ep.truncations))
+    if not episodes:
+        fail(f"minari:{dataset_id} holds no episode")
+    return from_episodes(episodes, ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
+
+
+def read_d4rl_hdf5(path: Path) -> dict:
+    """A D4RL-layout HDF5 file; a trajectory ends after each terminal or timeout (the last one at the file's end).
+    An env id is read from the file's attributes 'env_id' or 'env' where it has one."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in D4RL_KEYS if k not in f]
+            if missing:
+                fail(f"{path} lacks {missing}; expected D4RL's layout {list(D4RL_KEYS)}")
+            arrays = {k: f[k][()] for k in D4RL_KEYS}
+            env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
+    except OSError as e:
+        fail(f"cannot read {path}: not a complete HDF5 file ({str(e).splitlines()[0]})")
+    N = len(arrays["actions"])
+    if N == 0:
+        fail(f"{path} holds no steps")
+    if any(np.shape(arrays[k])[:1] != (N,) for k in D4RL_KEYS):
+        fail(f"{path}: {', '.join(f'{k} {np.shape(v)}' for k, v in arrays.items())} do not have one row per step")
+    ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    bounds = [0, *ends[ends < N], N]
+    episodes = [tuple(arrays[k][a:b] for k in D4RL_KEYS) for a, b in zip(bounds[:-1], bounds[1:])]
+    return from_episodes(episodes, env_id.decode() if isinstance(env_id, bytes) else env_id)
+
+
+def read_npz(path: Path) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        fail(f"cannot read {path}: not a complete .npz data set ({type(e).__name__}: {str(e).splitlines()[0]})")
+
+
+def read_demonstrations(source) -> dict:
+    """The arrays of a data set in the .npz layout, from an .npz, a minari:<id> or a D4RL .hdf5."""
+    if str(source).startswith(MINARI):
+        return read_minari(str(source)[len(MINARI):])
+    path = Path(source)
+    if not path.exists():
+        return None
+    return read_d4rl_hdf5(path) if path.suffix in (".hdf5", ".h5") else read_npz(path)
+
+
+def env_of(source) -> str | None:
+    """The env id a data set records (an .npz's env_id, a Minari data set's env spec, an HDF5 file's attribute)."""
+    data = read_demonstrations(source)
+    if data is None:
+        fail(f"no data set at {source}")
+    return str(data["env_id"]) if "env_id" in data else None
+
+
+def source_sha256(source) -> str:
+    """SHA-256 of a data set's bytes: the file, or for minari:<id> every file of the data set in the store."""
+    if not str(source).startswith(MINARI):
+        return file_sha256(source)
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    h = hashlib.sha256()
+    for f in sorted(p for p in Path(get_dataset_path(str(source)[len(MINARI):])).rglob("*") if p.is_file()):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
 FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
 
 
 def load_dataset(path, env, extra=(), allow_env_mismatch: bool = False, strict: bool = False) -> dict:
-    """Read and check a data set (format in collect_demos.py) against env's spaces; floats become float32.
+    """Read (an .npz, minari:<id> or a D4RL .hdf5) and check a data set against env's spaces; floats become float32.
     `extra` names per-trajectory keys a caller needs (the baselines), None where absent.
     Every problem is one line and exit 1, before the run writes anything."""
-    path = Path(path)
     env_id = env.spec.id
-    if not path.exists():
+    data = read_demonstrations(path)
+    path = path if str(path).startswith(MINARI) else Path(path)
+    if data is None:
         fail(f"no data set at {path}. Make one with:\n    python collect_demos.py --env {env_id}   (or pass --dataset PATH)")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
-        fail(f"cannot read {path}: not a complete .npz data set ({type(e).__name__}: {str(e).splitlines()[0]})")
     missing = [k for k in DATA_KEYS if k not in data]
     if missing:
         fail(f"{path} lacks {missing}; expected the collect_demos.py format")

@@ -67,6 +67,21 @@ def seed_everything(seed: int):
     torch.manual_seed(seed)
 
 
+def env_or_datasets(env: str | None, dataset: str | None, default: str = "HalfCheetah-v4") -> str:
+    """--env, else the env id the data set records (a Minari data set's env spec, an .npz's env_id), else the
+    default task when no data set is given either."""
+    if env:
+        return env
+    if dataset is None:
+        return default
+    from plumbing import demos
+
+    recorded = demos.env_of(dataset)
+    if not recorded:
+        raise ValueError(f"--dataset {dataset} records no env id: pass --env")
+    return recorded
+
+
 def check_env_id(env_id: str):
     """Reject pre-v4 MuJoCo ids before gymnasium's own (confusing) error about gymnasium-robotics."""
     m = re.fullmatch(r"(.+)-v([0-3])", env_id)

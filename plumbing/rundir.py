@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from plumbing import ROOT
-from plumbing.demos import file_sha256, load_dataset
+from plumbing.demos import load_dataset, source_sha256
 from plumbing.evaluation import make_env
 from plumbing.flags import fail, seed_everything
 
@@ -320,7 +320,7 @@ def run_config(args, variant: str, device, **extra) -> dict:
     import torch
 
     return {**asdict(args), "dataset": repo_path(args.dataset), "out": repo_path(args.out),
-            "dataset_sha256": file_sha256(args.dataset), "variant": variant,
+            "dataset_sha256": source_sha256(args.dataset), "variant": variant,
             "argv": recorded_argv(sys.argv), "git_commit": git_commit(),
             "device_used": str(device), "versions": {"torch": torch.__version__, "gymnasium": gymnasium.__version__,
                                                      "stable_baselines3": stable_baselines3.__version__}, **extra}
