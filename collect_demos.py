@@ -9,6 +9,7 @@
     python collect_demos.py --env Hopper-v4 --expert-fraction 0.05   # data/.../noise_expert0.05.npz
     python collect_demos.py --env Hopper-v4 --train-expert --steps 300000
     python collect_demos.py --env Hopper-v4 --ship-checkpoint 500000  # a checkpoint of that run as the expert
+    python collect_demos.py --env Hopper-v4 --to-minari smile/hopper-noise-v0  # data/.../noise.npz as a Minari data set
 
 Noise model (Sec. 4.1, the authors' SAC_collect.py): for each noise level sigma in
 {0, .05, .1, .2, .3, .4, .6, .7, .8, .9, 1.0} we record 10 trajectories of at most 1000 steps with
@@ -96,6 +97,10 @@ class Args:
     """ship this checkpoint (its step count) of the --train-expert run in --expert-dir as the expert"""
     import_sb3: str | None = None
     """an SB3 SAC model file (.zip, SB3 1.x or 2.x; or a bare policy state dict) to ship as this env's expert"""
+    to_minari: str | None = None
+    """write the data set (--from-npz, default data/<env>/<setup>.npz) as this Minari data set id in the local store"""
+    from_npz: str | None = None
+    """the .npz that --to-minari writes"""
 
 
 def parse_args(argv=None) -> Args:
@@ -128,6 +133,11 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--import-sb3", default=None, metavar="FILE",
                    help="one SB3 SAC model (.zip of SB3 1.x or 2.x, e.g. the authors' experts) to ship as this env's "
                         "expert; only its policy.pth is read (its pickled gym spaces are never unpickled)")
+    p.add_argument("--to-minari", default=None, metavar="DATASET_ID",
+                   help="write the data set as a Minari data set (e.g. smile/hopper-noise-v0) in the local store "
+                        "(MINARI_DATASETS_PATH, else ~/.minari/datasets)")
+    p.add_argument("--from-npz", default=None, metavar="PATH", help="the .npz --to-minari writes (default "
+                   "data/<env>/<setup>.npz)")
     a = p.parse_args(argv)
     args = Args(**{k.replace("-", "_"): v for k, v in vars(a).items()})
     args.levels = tuple(args.levels)
@@ -617,6 +627,46 @@ def collect(args: Args) -> Path:
     return out
 
 
+LABELS = ("traj_noise", "traj_checkpoint", "traj_returns")  # per trajectory; kept in a Minari data set's step infos
+
+
+def to_minari(args: Args) -> None:
+    """An .npz data set as a Minari data set in the local store, for sharing in the ecosystem's format. Minari keeps
+    T+1 observations an episode (the state after the last step); the .npz keeps the T that were acted on, so the
+    last is stored twice (every reader that trains on (s, a) pairs, ours included, drops it). The trajectories'
+    labels (noise level, checkpoint, return) go in every step's infos, so ILEED and COIL can use them."""
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    from plumbing.rundir import repo_path
+
+    src = Path(args.from_npz or ROOT / "data" / args.env / f"{args.setup}.npz")
+    if not src.exists():
+        raise SystemExit(f"error: no data set at {repo_path(src)} (make it first: python collect_demos.py --env {args.env})")
+    with np.load(src) as f:
+        data = {k: f[k] for k in f.files}
+    ends = np.cumsum(data["traj_lengths"])
+    buffers = []
+    for k, (a, b) in enumerate(zip(ends - data["traj_lengths"], ends)):
+        obs = data["observations"][a:b]
+        buffers.append(EpisodeBuffer(
+            id=k, observations=np.concatenate([obs, obs[-1:]]), actions=data["actions"][a:b],
+            rewards=data["rewards"][a:b].tolist(), terminations=data["terminals"][a:b].tolist(),
+            truncations=data["timeouts"][a:b].tolist(),
+            infos={key: np.full(b - a + 1, data[key][k]) for key in LABELS if key in data}))
+    env_id = str(data["env_id"]) if "env_id" in data else args.env
+    try:
+        minari.create_dataset_from_buffers(
+            args.to_minari, buffers, env=env_id, algorithm_name="collect_demos.py",
+            description=f"{repo_path(src)} of the SMILE reference implementation: {len(buffers)} trajectories "
+                        f"(labels in the step infos: {', '.join(k for k in LABELS if k in data)}); each episode's last "
+                        f"observation is stored twice (the .npz keeps no state after the last step)")
+    except ValueError as e:  # a malformed id, or one the store already holds
+        raise SystemExit(f"error: --to-minari {args.to_minari}: {e}")
+    print(f"wrote Minari data set {args.to_minari} ({len(buffers)} episodes) from {repo_path(src)}; train on it with: "
+          f"python smile.py --dataset minari:{args.to_minari}")
+
+
 def make_default_dataset(path, env_id: str) -> None:
     """The command lines' default data set, data/<env>/noise.npz, made with the shipped expert when it is missing.
     smile.py and the baselines call it before they seed anything: making the data draws random numbers, and a
@@ -640,6 +690,8 @@ def main(argv=None):
         import_run(args)
     elif args.ship_checkpoint is not None:
         ship_checkpoint(args)
+    elif args.to_minari:
+        to_minari(args)
     elif args.train_expert:
         train_expert(args)
     else:

@@ -21,6 +21,7 @@ from plumbing.flags import fail
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
 MINARI = "minari:"
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+LABELS = ("traj_noise", "traj_checkpoint", "traj_returns")  # per-trajectory labels (collect_demos.py --to-minari)
 
 
 def from_episodes(episodes: list, env_id: str | None) -> dict:
@@ -53,14 +54,19 @@ def read_minari(dataset_id: str) -> dict:
         fail(f"cannot read the Minari data set {dataset_id!r}: {type(e).__name__}: {str(e).splitlines()[0]}")
     if ds.observation_space.shape is None or len(ds.observation_space.shape) != 1:
         fail(f"minari:{dataset_id}: observations are {ds.observation_space}; SMILE needs flat Box observations")
-    episodes = []
+    episodes, labels = [], {}
     for ep in ds.iterate_episodes():
         if len(ep.actions) == 0:
             fail(f"minari:{dataset_id}: episode {ep.id} has no steps")
         episodes.append((ep.observations[:len(ep.actions)], ep.actions, ep.rewards, ep.terminations, ep.truncations))
+        for key in LABELS:  # a data set written by collect_demos.py --to-minari keeps its labels in the step infos
+            if isinstance(ep.infos, dict) and key in ep.infos:
+                labels.setdefault(key, []).append(np.asarray(ep.infos[key])[0])
     if not episodes:
         fail(f"minari:{dataset_id} holds no episode")
-    return from_episodes(episodes, ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
+    data = from_episodes(episodes, ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
+    data.update({k: np.array(v) for k, v in labels.items() if len(v) == len(episodes)})
+    return data
 
 
 def read_d4rl_hdf5(path: Path) -> dict:

@@ -136,3 +136,23 @@ def test_load_dataset_refuses_bad_input_with_one_line(store, tmp_path, monkeypat
         demos.load_dataset(source, gym.make(env))
     err = capsys.readouterr().err
     assert e.value.code == 1 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_to_minari_round_trip_gives_the_same_arrays(tiny_dataset, tmp_path, monkeypatch):
+    """collect_demos.py --to-minari writes an .npz as a Minari data set; reading it back gives the .npz's arrays and
+    per-trajectory labels (the last observation Minari adds is dropped)."""
+    import collect_demos
+    from plumbing import demos
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
+    data = dict(np.load(tiny_dataset))
+    data["traj_noise"] = np.array([0.0, 0.1, 0.2, 0.3])
+    data["terminals"][24] = True  # a trajectory that ends in a terminal state
+    np.savez(tmp_path / "labelled.npz", **data)
+    collect_demos.main(["--to-minari", "smile-tests/round-trip-v0", "--from-npz", str(tmp_path / "labelled.npz")])
+    back = demos.read_minari("smile-tests/round-trip-v0")
+    for k in ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths", "traj_noise"):
+        np.testing.assert_array_equal(back[k], data[k], err_msg=k)
+    assert str(back["env_id"]) == "HalfCheetah-v4"
+    with pytest.raises(SystemExit, match="--to-minari smile-tests/round-trip-v0"):  # the store already holds it
+        collect_demos.main(["--to-minari", "smile-tests/round-trip-v0", "--from-npz", str(tmp_path / "labelled.npz")])
