@@ -1,0 +1,120 @@
+"""Why SMILE falls short of the expert on Ant, Humanoid and Reacher: what main3's committed runs already say.
+
+    python -m reproduction.shortfall            # results/shortfall/diagnosis.{json,md}, figures/shortfall/*.png
+
+From the aggregates of results/main3/runs/main/ (2e7 samples, 3 seeds; Hopper, Walker2d and HalfCheetah as the
+tasks where SMILE reaches the expert), per task:
+  still rising?    the slope of each seed's evaluations over the last quarter of the run (return per 1e6
+                   samples), with its 95% t interval over seeds: above 0, the curve is still rising at 2e7
+  falls?           the spread of the evaluation's 10 episodes over the second half, relative to the expert's
+                   return: large where some episodes end early (a fall) and others run the whole time limit
+  the filter       the share of each noise level's trajectories the filter keeps at every pass, and when the
+                   expert's own trajectories (noise 0) are first dropped and when they are all gone
+Nothing here is trained; the held-out loss and the ablation need new runs (docs/reproducing.md)."""
+
+import argparse
+import json
+
+import numpy as np
+from pathlib import Path
+
+from plumbing import ROOT, rundir
+from reproduction import stats
+
+TASKS = ["Ant-v4", "Humanoid-v4", "Reacher-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]
+METHODS = ["smile", "smile_no_filter", "bc", "ileed"]
+
+
+def last_quarter_slope(agg: dict) -> float:
+    """Least-squares slope of the evaluations in the last quarter of the run, in return per 1e6 samples."""
+    end = agg["progress"][-1]["samples"]
+    pts = [(p["samples"], p["return_mean"]) for p in agg["progress"] if p["samples"] >= 0.75 * end]
+    x, y = np.array(pts, float).T
+    return float(np.polyfit(x / 1e6, y, 1)[0])
+
+
+def noise0_filter(agg: dict) -> dict:
+    """When the filter first drops one of the 10 noise-0 trajectories, and when none is left (iteration, return)."""
+    passes = agg.get("filter_by_noise_level") or []
+    curve = {int(p["iteration"]): p["return_mean"] for p in agg["progress"]}
+    n0 = [(p["iteration"], p["kept"].get("0", 0)) for p in passes]
+    first = next((it for it, k in n0 if k < n0[0][1]), None) if n0 else None
+    gone = next((it for it, k in n0 if k == 0), None)
+    return {"first_dropped_at": first, "all_dropped_at": gone, "return_when_all_dropped": curve.get(gone),
+            "kept_at_end": passes[-1]["kept"] if passes else None}
+
+
+def diagnose(root=ROOT / "results" / "main3" / "runs" / "main") -> dict:
+    out = {}
+    for env in TASKS:
+        task = {}
+        for m in METHODS:
+            runs = [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]
+            if not runs:
+                continue
+            expert = runs[0]["expert_return"]
+            slopes = [last_quarter_slope(r) for r in runs]
+            mean, lo, hi = stats.t_interval(slopes)
+            spread = [np.mean([p["return_std"] for p in r["progress"] if p["samples"] >= r["progress"][-1]["samples"] / 2])
+                      for r in runs]
+            task[m] = {"seeds": len(runs), "expert": expert,
+                       "score": float(np.mean([stats.run_score(r) for r in runs])),
+                       "slope_last_quarter_per_1e6": {"mean": mean, "ci": (lo, hi), "per_seed": slopes},
+                       "still_rising": "yes" if lo > 0 else "no (falling)" if hi < 0 else "flat or unclear",
+                       "episode_std_over_expert": float(np.mean(spread) / abs(expert)),
+                       **({"noise0_filter": [noise0_filter(r) for r in runs]} if m == "smile" else {}),
+                       "commits": sorted({r["git_commit"][:10] for r in runs})}
+        out[env] = task
+    return out
+
+
+def figure(root, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4), sharey=True)
+    for ax, env in zip(axes, ["Reacher-v4", "Humanoid-v4", "Ant-v4"]):
+        r = json.loads((root / env / "smile_seed0.json").read_text())
+        passes = r["filter_by_noise_level"]
+        levels = sorted({k for p in passes for k in p["kept"]} | {"0"}, key=float)
+        for lv in levels:
+            ax.plot([p["iteration"] * 128 for p in passes], [p["kept"].get(lv, 0) / 10 for p in passes],
+                    label=f"noise {lv}", lw=2.5 if lv == "0" else 1, color="k" if lv == "0" else None)
+        ax.set(title=f"{env}, SMILE seed 0", xlabel="samples")
+    axes[0].set_ylabel("share of each noise level kept")
+    axes[-1].legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def markdown(d: dict) -> str:
+    lines = ["| task | method | score (normalised) | slope, last quarter (return / 1e6 samples) [95%] | still rising? | "
+             "episode std / expert | noise-0 trajectories: first dropped / all dropped (iteration) |",
+             "|---|---|---|---|---|---|---|"]
+    for env, task in d.items():
+        for m, v in task.items():
+            s = v["slope_last_quarter_per_1e6"]
+            n0 = "; ".join(f"{x['first_dropped_at']} / {x['all_dropped_at']}" for x in v.get("noise0_filter", []))
+            norm = stats.normalised(v["score"], env, v["expert"])
+            lines.append(f"| {env} | {m} | {v['score']:.0f} ({norm:.3f}) | {s['mean']:+.1f} [{s['ci'][0]:+.1f}, "
+                         f"{s['ci'][1]:+.1f}] | {v['still_rising']} | {v['episode_std_over_expert']:.2f} | {n0} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(ROOT / "results" / "shortfall"))
+    a = ap.parse_args()
+    root = ROOT / "results" / "main3" / "runs" / "main"
+    d = diagnose(root)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"command": "python -m reproduction.shortfall", "git_commit": rundir.git_commit(),
+            "source": "results/main3/runs/main (2e7 samples, 3 seeds)"}
+    (out / "diagnosis.json").write_text(json.dumps({**meta, "tasks": d}, indent=1) + "\n")
+    (out / "diagnosis.md").write_text(f"Made by `{meta['command']}` at commit {meta['git_commit'][:10]} from "
+                                      f"{meta['source']}.\n\n{markdown(d)}\n")
+    figure(root, ROOT / "figures" / "shortfall" / "filter_by_noise_level.png")
+    print(markdown(d))
