@@ -72,9 +72,12 @@ def env_or_datasets(env: str | None, dataset: str | None, default: str = "HalfCh
     default task when no data set is given either."""
     if env:
         return env
-    if dataset is None:
-        return default
+    from pathlib import Path
+
     from plumbing import demos
+
+    if dataset is None or not (str(dataset).startswith(demos.MINARI) or Path(dataset).exists()):
+        return default  # no file: loading it says how to make one
 
     recorded = demos.env_of(dataset)
     if not recorded:

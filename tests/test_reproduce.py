@@ -57,7 +57,7 @@ def test_notebook_smoke_profile(monkeypatch):
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
-    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6")]:  # the two single studies
+    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5")]:  # single studies
         plan = ex.plan(profile)
         assert len({r.out for r in plan}) == len(plan), profile  # no two runs share a folder
         groups = {r.group for r in plan}
@@ -70,6 +70,10 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert len(smile_runs) == 30 and all("--num-samples" not in r.argv for r in smile_runs)  # the paper's 2e7
     quick = [r for r in ex.plan("quick") if r.group == "main" and r.method == "smile"]
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
+    main5 = ex.plan("main5")  # the verdicts at five seeds and equal budgets: every run at its method's default budget
+    assert len({r.out for r in main5}) == len(main5) and {r.seed for r in main5} == {0, 1, 2, 3, 4}
+    assert {r.group for r in main5} == {"main", "checkpoints"} and {r.env for r in main5} == set(ex.TASKS)
+    assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5)
 
 
 def test_online5e6_plan():
@@ -322,6 +326,7 @@ def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tmp_path, monke
     """main5 counts a main3 aggregate as its own run when it is the same run: same name, same command but --out,
     a clean tree at start and end. A dirty one, one with other flags (main3's GAIL at 3e5 env steps, main5's at
     1e6), or one main5 already has, is not adopted; an adopted aggregate says where it came from."""
+    monkeypatch.setattr(ex, "ROOT", tmp_path)  # run folders and data sets under tmp_path, away from live runs
     monkeypatch.setattr(ex, "results_dir", lambda profile: tmp_path / "results" / profile)
     monkeypatch.setattr(ex, "replaced_expert", lambda env, made_from: False)
     plan5 = {r.name: r for r in ex.plan("main5")}
