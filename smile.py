@@ -64,6 +64,8 @@ class Args:
     threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1")
     allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env")
     strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)")
+    tensorboard: str | None = arg(None, "also write progress.csv's scalars (return, losses, trajectories left) as "
+                                  "TensorBoard events to this folder")
     # variants (the paper's ablations)
     filter: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)")
     naive_reverse: bool = arg(False, "act by T-step denoising with eps_theta instead of pi_phi (App., Fig. 4)")

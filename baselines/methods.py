@@ -57,6 +57,8 @@ class Args:
     threads: int = arg(1, "torch CPU threads", ">=1")
     allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env")
     strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)")
+    tensorboard: str | None = arg(None, "also write progress.csv's scalars (return, losses, trajectories left) as "
+                                  "TensorBoard events to this folder")
     eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)", ">=1")
     eval_episodes: int = arg(10, "deterministic evaluation episodes", ">=1")
     max_episode_steps: int = arg(1000, "evaluation episode limit", ">=1")
@@ -123,7 +125,7 @@ class RunLog:
             "gail", "rilco") else "updates x batch size")
         self.args, self.signals, self.commit = args, signals, config["git_commit"]
         with signals.held():
-            self.folder = rundir.RunFolder(args.out, config, args.force)
+            self.folder = rundir.RunFolder(args.out, config, args.force, args.tensorboard)
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
         self.actor = evaluation.Actor(act_fn, env.action_space, device)
         self.eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)

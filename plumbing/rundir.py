@@ -203,11 +203,12 @@ class RunFolder:
 
     FILES = ("config.json", "progress.csv", "filter.csv", "summary.json", "eval.npz", "model.pt", "state.pt",
              "model.zip", "vecnormalize.pkl", CHECKSUMS)
-    IGNORED = {"out", "device", "threads", "force", "allow_env_mismatch", "strict"}  # keys that do not change what a run computes
+    IGNORED = {"out", "device", "threads", "force", "allow_env_mismatch", "strict", "tensorboard"}  # keys that do
+    # not change what a run computes
 
-    def __init__(self, out, config: dict, force: bool = False):
+    def __init__(self, out, config: dict, force: bool = False, tensorboard: str | None = None):
         self.out = Path(out)
-        self.resume = False
+        self.resume, self.board = False, None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -215,6 +216,8 @@ class RunFolder:
         self.lock = take_lock(self.out)  # before anything is read or written
         try:
             self.open(config, force)
+            if tensorboard:
+                self.board = TensorBoard(tensorboard, resume=self.resume)
         except BaseException:
             self.close()
             raise
@@ -241,6 +244,8 @@ class RunFolder:
 
     def close(self):
         """Give up the folder's lock: another process may write there now."""
+        if self.board is not None:
+            self.board.close()
         release_lock(self.lock)
         self.lock = None
 
@@ -286,6 +291,8 @@ class RunFolder:
         line and exit 1: the files of the previous save stay whole, so the rerun resumes from there."""
         try:
             self.write_all(progress, returns, model, state, filter_log, key)
+            if self.board is not None:
+                self.board.write(progress)
         except OSError as e:
             if e.errno != errno.ENOSPC:
                 raise
@@ -311,6 +318,43 @@ class RunFolder:
 
     def write_json(self, name, obj):
         write_text(self.out / name, strict_json(obj))
+
+
+class TensorBoard:
+    """--tensorboard DIR: progress.csv's scalars as TensorBoard events (torch.utils.tensorboard), one point per
+    evaluation, the step being the samples used; a NaN (no loss yet) is left out. A resumed run writes only the
+    rows after the last step already in DIR: a kill between the two writes loses no point and repeats none."""
+
+    TAGS = {"return_mean": "return/mean", "return_std": "return/std", "n_trajectories": "data/trajectories",
+            "n_transitions": "data/transitions", "denoiser_loss": "loss/denoiser", "policy_loss": "loss/policy"}
+
+    def __init__(self, logdir, resume: bool = False):
+        try:
+            from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            fail("--tensorboard needs the tensorboard package (pip install -r requirements.txt)")
+        self.last_step = -1
+        for f in sorted(Path(logdir).glob("events.out.tfevents.*")) if resume else []:
+            events = EventAccumulator(str(f))
+            events.Reload()
+            if "return/mean" in events.Tags()["scalars"]:
+                self.last_step = max([self.last_step] + [e.step for e in events.Scalars("return/mean")])
+        self.writer = SummaryWriter(str(logdir))
+
+    def write(self, rows):
+        for row in rows:
+            r = dict(zip(PROGRESS, row))
+            if int(r["samples"]) <= self.last_step:
+                continue
+            for column, tag in self.TAGS.items():
+                if np.isfinite(float(r[column])):
+                    self.writer.add_scalar(tag, float(r[column]), int(r["samples"]))
+            self.last_step = int(r["samples"])
+        self.writer.flush()
+
+    def close(self):
+        self.writer.close()
 
 
 def run_config(args, variant: str, device, **extra) -> dict:
@@ -371,7 +415,7 @@ def launch(args, variant: str, run, summarize) -> dict:
     config = run_config(args, variant, device)
     with StopSignals() as signals:
         with signals.held():
-            folder = RunFolder(args.out, config, args.force)
+            folder = RunFolder(args.out, config, args.force, getattr(args, "tensorboard", None))
         with closing(folder):  # its lock is given up when the run ends, however it ends
             try:
                 status, saved = run(args, folder, signals, env, data, device)

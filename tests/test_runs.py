@@ -29,18 +29,32 @@ def test_sigkill_then_rerun_ends_with_the_uninterrupted_numbers(tiny_dataset, tm
     argv = ["--dataset", str(tiny_dataset), *argv]
     ref = run_cli(*argv, "--out", str(tmp_path / "ref"), script=script)
     assert ref.returncode == 0, ref.stderr[-2000:]
-    out = tmp_path / "killed"
-    proc = start(script, *argv, "--out", str(out))
+    out, board = tmp_path / "killed", ["--tensorboard", str(tmp_path / "tb")]  # live curves across the resume
+    proc = start(script, *argv, "--out", str(out), *board)
     wait_for(lambda: n_rows(out) >= 4)  # several evaluations (and saves) in
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
     assert not (out / "summary.json").exists(), "the run finished before it was killed: make it longer"
     rows_at_kill = n_rows(out)
-    res = run_cli(*argv, "--out", str(out), script=script)
+    res = run_cli(*argv, "--out", str(out), *board, script=script)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "resuming" in res.stderr and rows_at_kill >= 4
     assert outcome(out) == outcome(tmp_path / "ref")
     assert no_temporary_files(out)
+    returns = [(int(r["samples"]), float(r["return_mean"])) for r in read_progress(out)]
+    assert tensorboard_scalars(tmp_path / "tb", "return/mean") == returns  # each evaluation once, as in progress.csv
+
+
+def tensorboard_scalars(logdir, tag):
+    """(step, value) of one tag over every event file in logdir, in step order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    points = []
+    for f in sorted(logdir.glob("events.out.tfevents.*")):
+        acc = EventAccumulator(str(f))
+        acc.Reload()
+        points += [(e.step, round(e.value, 2)) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+    return sorted(points)
 
 
 def test_sigterm_during_the_first_evaluation_then_resume(tiny_dataset, tmp_path):
