@@ -97,6 +97,8 @@ class Args:
     """ship this checkpoint (its step count) of the --train-expert run in --expert-dir as the expert"""
     import_sb3: str | None = None
     """an SB3 SAC model file (.zip, SB3 1.x or 2.x; or a bare policy state dict) to ship as this env's expert"""
+    carry_over_from: str | None = None
+    """use this task version's expert for --env (same spaces), with its return measured on --env in the card"""
     to_minari: str | None = None
     """write the data set (--from-npz, default data/<env>/<setup>.npz) as this Minari data set id in the local store"""
     from_npz: str | None = None
@@ -107,7 +109,7 @@ def parse_args(argv=None) -> Args:
     d = Args()
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default=d.env, help=f"task id, one of {', '.join(ENVS)} (or any -v4 MuJoCo id)")
+    p.add_argument("--env", default=d.env, help=f"task id, one of {', '.join(ENVS)}, their -v5 versions (an expert carried over with --carry-over-from, or trained), or another MuJoCo id")
     p.add_argument("--setup", default=d.setup, choices=["noise", "checkpoints"], help="data set kind")
     p.add_argument("--expert-fraction", type=float, default=None, help="share of noise-0 trajectories, in (0, 1)")
     p.add_argument("--n-per-level", type=int, default=d.n_per_level, help="trajectories per level/checkpoint")
@@ -133,6 +135,8 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--import-sb3", default=None, metavar="FILE",
                    help="one SB3 SAC model (.zip of SB3 1.x or 2.x, e.g. the authors' experts) to ship as this env's "
                         "expert; only its policy.pth is read (its pickled gym spaces are never unpickled)")
+    p.add_argument("--carry-over-from", default=None, metavar="ENV", help="use ENV's expert (e.g. HalfCheetah-v4) for "
+                   "--env (e.g. HalfCheetah-v5) when the spaces match; its return on --env is measured into the card")
     p.add_argument("--to-minari", default=None, metavar="DATASET_ID",
                    help="write the data set as a Minari data set (e.g. smile/hopper-noise-v0) in the local store "
                         "(MINARI_DATASETS_PATH, else ~/.minari/datasets)")
@@ -168,7 +172,34 @@ def make_env(env_id: str):
 
 
 def expert_path(args: Args) -> Path:
-    return Path(args.expert_dir) / args.env / "expert.pt"
+    """experts/<env>/expert.pt, or the actor a carried-over expert's card points to (a -v5 task's -v4 expert)."""
+    card = Path(args.expert_dir) / args.env / "card.json"
+    carried = json.loads(card.read_text()).get("expert_from") if card.exists() else None
+    return Path(args.expert_dir) / carried if carried else Path(args.expert_dir) / args.env / "expert.pt"
+
+
+def carry_over(args: Args) -> None:
+    """Use the expert of another version of the task (--carry-over-from HalfCheetah-v4 for --env HalfCheetah-v5) when
+    the spaces match: its return measured on --env goes into experts/<env>/card.json, which points to its weights
+    (no copy). Whether it is good enough there is the card's measured return: compare it with the source's."""
+    source = Path(args.expert_dir) / args.carry_over_from / "expert.pt"
+    env = make_env(args.env)
+    actor = load_actor(source, env)  # refuses other spaces
+    mean, std = evaluate_actor(actor, args.env, args.eval_episodes)
+    src_mean, src_std = evaluate_actor(actor, args.carry_over_from, args.eval_episodes)
+    out_dir = Path(args.expert_dir) / args.env
+    out_dir.mkdir(parents=True, exist_ok=True)
+    card = {"env_id": args.env, "expert_from": f"{args.carry_over_from}/expert.pt", "eval_return_mean": round(mean, 2),
+            "eval_return_std": round(std, 2), "eval_episodes": args.eval_episodes,
+            "eval": "evaluate_policy(deterministic=True) on a Monitor env, reset seed 2026",
+            "source_return_now": {"env": args.carry_over_from, "mean": round(src_mean, 2), "std": round(src_std, 2)},
+            **library_versions(),
+            "made_by": f"python collect_demos.py --env {args.env} --carry-over-from {args.carry_over_from}"}
+    (out_dir / "card.json").write_text(json.dumps(card, indent=1) + "\n")
+    from plumbing.rundir import repo_path
+
+    print(f"{args.env}: the {args.carry_over_from} expert returns {mean:.1f} +- {std:.1f} here ({src_mean:.1f} +- "
+          f"{src_std:.1f} on {args.carry_over_from}); wrote {repo_path(out_dir / 'card.json')}")
 
 
 def load_actor(path: Path, env):
@@ -569,7 +600,7 @@ def collect(args: Args) -> Path:
     except OSError as e:
         raise SystemExit(f"error: cannot write {out} ({e.strerror or e})") from None
     expert = load_actor(expert_path(args), env)
-    card_file = expert_path(args).parent / "card.json"
+    card_file = Path(args.expert_dir) / args.env / "card.json"  # a carried-over expert: its return on this task
     expert_return = json.loads(card_file.read_text())["eval_return_mean"] if card_file.exists() else float("nan")
 
     if args.setup == "noise":
@@ -674,7 +705,7 @@ def make_default_dataset(path, env_id: str) -> None:
     path = Path(path).resolve()
     if path.exists() or path != (ROOT / "data" / env_id / "noise.npz").resolve():
         return
-    if not (ROOT / "experts" / env_id / "expert.pt").exists():
+    if not expert_path(parse_args(["--env", env_id])).exists():
         return  # no shipped expert: load_dataset then says how to make a data set
     from plumbing.rundir import repo_path
 
@@ -692,6 +723,8 @@ def main(argv=None):
         ship_checkpoint(args)
     elif args.to_minari:
         to_minari(args)
+    elif args.carry_over_from:
+        carry_over(args)
     elif args.train_expert:
         train_expert(args)
     else:

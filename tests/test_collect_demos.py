@@ -283,3 +283,26 @@ def test_ship_checkpoint(tmp_path):
     assert card["steps_trained"] == 200 and card["checkpoints"] == [100, 200]
     assert card["made_by"].endswith("--train-expert --steps 300 && python collect_demos.py --env Reacher-v4 "
                                     "--ship-checkpoint 200") and "trained to 300 steps" in card["note"]
+
+
+def test_v5_noise_grid_from_the_carried_over_expert_trains(tmp_path):
+    """HalfCheetah-v5 uses the -v4 expert (experts/HalfCheetah-v5/card.json points to it, with its return measured
+    on -v5): a small noise grid on -v5, then a short SMILE run on it."""
+    import json
+
+    import numpy as np
+
+    from conftest import TINY, run_cli
+
+    card = json.loads((ROOT / "experts" / "HalfCheetah-v5" / "card.json").read_text())
+    assert card["expert_from"] == "HalfCheetah-v4/expert.pt" and card["eval_return_mean"] > 7000
+    out = tmp_path / "v5.npz"
+    res = run_cli("--env", "HalfCheetah-v5", "--n-per-level", "1", "--max-steps", "30", "--levels", "0", "0.5", "1",
+                  "--out", str(out), script="collect_demos.py")
+    assert res.returncode == 0, res.stderr
+    data = np.load(out)
+    assert str(data["env_id"]) == "HalfCheetah-v5" and float(data["expert_return"]) == card["eval_return_mean"]
+    assert data["traj_noise"].tolist() == [0.0, 0.5, 1.0]
+    res = run_cli("--dataset", str(out), "--out", str(tmp_path / "run"), *TINY)  # the task from the data set
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["env"] == "HalfCheetah-v5"
