@@ -80,6 +80,8 @@ class Args:
     authors_betas: bool = arg(False, "use the authors' arange(0.05, 0.6, 0.055), which stops at beta_T = 0.545")
     denoiser_loss: str = arg("l1", "'l1' (App.: 'l1-norm performs better') or 'l2' (Eq. 8)", choices=("l1", "l2"))
     hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)", ">=1")
+    activation: str = arg("gelu", "eps_theta's activation between blocks: 'gelu' (the authors' paper-era code) or 'tanh' "
+                          "(ours, for the shortfall ablation)", choices=("gelu", "tanh"))
     # one-step generator (Sec. 3.2)
     posterior_weight: bool = arg(False, "Eq. 10 as written: distance of the posterior means, i.e. weight (beta_t^2/sigma_t^2)^2")
     policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of a_0) or "
@@ -148,7 +150,7 @@ class Denoiser(nn.Module):
     The time path depends on t alone, and t takes T+1 values: it is computed once per forward for
     the whole table of steps and indexed, instead of once per row."""
 
-    def __init__(self, obs_dim: int, act_dim: int, T: int, hidden: int = 128, obs_stats=None):
+    def __init__(self, obs_dim: int, act_dim: int, T: int, hidden: int = 128, obs_stats=None, activation: str = "gelu"):
         super().__init__()
         add_obs_stats(self, obs_stats)
         self.act_dim, in_dim, half = act_dim, obs_dim + act_dim, (obs_dim + act_dim) // 2
@@ -160,7 +162,7 @@ class Denoiser(nn.Module):
         self.time_proj = nn.ModuleList(nn.Sequential(nn.GELU(), nn.Linear(in_dim, d)) for d in dims[:-1])
         self.norms = nn.ModuleList([nn.Identity()] + [nn.LayerNorm(d) for d in dims[1:-1]])
         self.linears = nn.ModuleList(nn.Linear(d_in, d_out) for d_in, d_out in zip(dims[:-1], dims[1:]))
-        self.act = nn.GELU()
+        self.act = nn.GELU() if activation == "gelu" else nn.Tanh()  # between the blocks
 
     def forward(self, obs, act_t, t):
         """(B, obs_dim), (B, act_dim), (B,) long -> predicted noise (B, act_dim)."""
@@ -333,7 +335,7 @@ class TrainState:
     def __init__(self, args: Args, obs_dim: int, act_dim: int, n_traj: int, n_rows: int, device, obs_stats=None):
         self.betas, self.sigmas = (x.to(device) for x in diffusion_schedule(args.T, args.beta_start, args.beta_end,
                                                                              args.authors_betas))  # Eq. 6-7
-        self.denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden, obs_stats).to(device)  # eps_theta
+        self.denoiser = Denoiser(obs_dim, act_dim, args.T, args.hidden, obs_stats, args.activation).to(device)  # eps_theta
         self.policy = Policy(obs_dim, act_dim, args.hidden, obs_stats).to(device)  # pi_phi
         self.opt_denoiser = torch.optim.Adam(self.denoiser.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
         self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=args.lr, fused=device.type in ("cpu", "cuda"))
@@ -585,7 +587,7 @@ def load_run(run_dir, device="cpu", allow_unfinished: bool = False) -> tuple:
     args = Args(**{k: v for k, v in w["args"].items() if k in {f.name for f in fields(Args)} and k != "device"})
     args.normalize_obs = "obs_mean" in w["policy"]  # from the weights: runs saved before the flag existed are raw
     stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below
-    denoiser = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats)
+    denoiser = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats, args.activation)
     policy = Policy(w["obs_dim"], w["act_dim"], args.hidden, stats)
     denoiser.load_state_dict(w["denoiser"]), policy.load_state_dict(w["policy"])
     return args, denoiser, policy

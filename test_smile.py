@@ -959,3 +959,18 @@ def test_filter_log_records_each_pass_decision(monkeypatch):
     assert state.filter_log == [[10, 0, 3, 1, 1], [10, 1, 0, 0, 1], [10, 2, 5, 1, 1], [10, 3, 1, 0, 1],
                                 [20, 0, 0, 1, 0], [20, 2, 0, 1, 0]]
     assert not state.filtering
+
+
+def test_activation_flag_changes_only_the_block_activation():
+    torch.manual_seed(0)
+    gelu = smile.Denoiser(4, 2, 10, hidden=16)
+    tanh = smile.Denoiser(4, 2, 10, hidden=16, activation="tanh")
+    tanh.load_state_dict(gelu.state_dict())  # the same weights: the activation has none
+    obs, act, t = torch.randn(8, 4), torch.randn(8, 2), torch.randint(1, 11, (8,))
+    assert isinstance(tanh.act, torch.nn.Tanh) and isinstance(gelu.act, torch.nn.GELU)
+    h = torch.cat([obs, act], -1) + gelu.time_proj[0](gelu.time_mlp(gelu.t_sinusoid))[t]
+    h = gelu.linears[0](h)  # the first block's pre-activation, the same in both
+    expected = tanh.linears[1](tanh.norms[1](torch.tanh(h) + tanh.time_proj[1](tanh.time_mlp(tanh.t_sinusoid))[t]))
+    expected = tanh.linears[2](tanh.norms[2](torch.tanh(expected) + tanh.time_proj[2](tanh.time_mlp(tanh.t_sinusoid))[t]))
+    torch.testing.assert_close(tanh(obs, act, t), expected)
+    assert not torch.allclose(gelu(obs, act, t), tanh(obs, act, t))

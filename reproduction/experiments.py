@@ -47,6 +47,10 @@ SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": 
 SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],
                    "smile_action_target": ["--policy-target", "action"], "smile_batch256": ["--batch-size", "256"],
                    "smile_no_ema": ["--ema-decay", "0", "--ema-every", "1"]}
+# Why SMILE falls short on Ant, Humanoid and Reacher: one choice changed per arm (docs/reproducing.md, the rule
+# fixed before the runs)
+SHORTFALL_ARMS = {"smile_hidden256": ["--hidden", "256"], "smile_batch256_full": ["--batch-size", "256"],
+                  "smile_tanh": ["--activation", "tanh"], "smile_passes5": ["--denoiser-passes", "5"]}
 BASELINES = ["bc", "gail", "rilco", "ileed", "coil"]
 ONLINE = {"gail", "rilco"}
 
@@ -157,6 +161,13 @@ PROFILES = {
         ckpt_tasks=["Hopper-v4", "HalfCheetah-v4"], ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[],
         online_budget=[], fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
+    # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
+    # the defaults' runs are main3's (adopted). Stage 2 (the other three tasks) only for an arm that passes stage 1
+    "shortfall": Profile(
+        tasks=["Humanoid-v4", "Ant-v4", "Reacher-v4"], seeds=[0, 1, 2], offline=["smile", *SHORTFALL_ARMS], online=[],
+        online_tasks=[], online_seeds=[], reverse_tasks=[], ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[],
+        fraction_methods=[], long_runs=[], fig5_task="Humanoid-v4", smile_budget=[], baseline_budget=[], online_budget=[],
+        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
     "paper": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],
@@ -212,10 +223,11 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
         for key, flags in p.reduced.items():  # a reduced budget for this method or group (main3)
             if method == key or group.startswith(key):
                 budget_smile = budget_base = flags
-    if method in SMILE_VARIANTS or method in SMILE_ABLATIONS:
+    arms = {**SMILE_VARIANTS, **SMILE_ABLATIONS, **SHORTFALL_ARMS}
+    if method in arms:
         # the ablation's arms switch one of BC's choices on at a time, on top of the paper's raw observations
         raw = ["--no-normalize-obs"] if group.startswith("ablation") else []
-        argv = [sys.executable, "smile.py", *common, *raw, *{**SMILE_VARIANTS, **SMILE_ABLATIONS}[method], *budget_smile]
+        argv = [sys.executable, "smile.py", *common, *raw, *arms[method], *budget_smile]
     else:
         argv = [sys.executable, "-m", "baselines", "--algo", method, *common,
                 *(budget_online if method in ONLINE else budget_base)]

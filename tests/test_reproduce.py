@@ -57,7 +57,7 @@ def test_notebook_smoke_profile(monkeypatch):
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
-    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5")]:  # single studies
+    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5", "shortfall")]:  # studies
         plan = ex.plan(profile)
         assert len({r.out for r in plan}) == len(plan), profile  # no two runs share a folder
         groups = {r.group for r in plan}
@@ -74,6 +74,9 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert len({r.out for r in main5}) == len(main5) and {r.seed for r in main5} == {0, 1, 2, 3, 4}
     assert {r.group for r in main5} == {"main", "checkpoints"} and {r.env for r in main5} == set(ex.TASKS)
     assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5)
+    shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main3
+    arms = {r.method: r.argv[r.argv.index("--out") + 2:] for r in shortfall}
+    assert arms == {"smile": [], **ex.SHORTFALL_ARMS} and {r.env for r in shortfall} == {"Humanoid-v4", "Ant-v4", "Reacher-v4"}
 
 
 def test_online5e6_plan():
