@@ -152,13 +152,15 @@ PROFILES = {
         baseline_budget=[], online_budget=["--env-steps", "5000000"], fraction_online_budget=[], data_flags=[],
         data_dir=None),
     # MAIN5: the verdicts at the paper's 5 seeds and equal budgets (results/main5/claims.md): SMILE, w/o filtering,
-    # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup at 2e7 on Hopper
-    # and HalfCheetah, GAIL and RIL-Co at their default 1e6 env steps. Seeds 0-2 of runs main3 made with the same
+    # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup (mixtures of
+    # real SAC policies, no added noise) at 2e7 on Hopper, HalfCheetah and Walker2d, GAIL and RIL-Co at their
+    # default 1e6 env steps. Seeds 0-2 of runs main3 made with the same
     # command on a clean tree are adopted from results/main3/ (adopt()); `--estimate` gives the rest's core-hours
     "main5": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
-        ckpt_tasks=["Hopper-v4", "HalfCheetah-v4"], ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
+        ckpt_tasks=["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
+        ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[],
         online_budget=[], fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
