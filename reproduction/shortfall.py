@@ -52,7 +52,7 @@ def diagnose(root=ROOT / "results" / "main3" / "runs" / "main") -> dict:
             runs = [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]
             if not runs:
                 continue
-            expert = runs[0]["expert_return"]
+            expert = stats.reference_of(runs, env)
             slopes = [last_quarter_slope(r) for r in runs]
             mean, lo, hi = stats.t_interval(slopes)
             spread = [np.mean([p["return_std"] for p in r["progress"] if p["samples"] >= r["progress"][-1]["samples"] / 2])

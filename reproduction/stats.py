@@ -4,7 +4,8 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
 
     score of a run     the primary metric, fixed in advance: the mean evaluation return over the second half of
                        the run (the evaluations at or after half its samples), normalised per task:
-                       (score - random) / (expert - random), 0 = uniform random policy, 1 = the data set's expert
+                       (score - random) / (expert - random), 0 = uniform random policy, 1 = the shipped expert's
+                       mean return over 30 episodes on the evaluation's start states (expert_reference)
     "A beats B"        per task, on the difference of the mean normalised scores d = mean(A) - mean(B) and its 95%
                        Welch t interval: "holds" when the interval lies above +MARGIN, "level" when it lies within
                        [-MARGIN, +MARGIN], "does not hold" when it lies below -MARGIN (B beats A by the same rule),
@@ -29,6 +30,7 @@ keeps each direction's false verdict at or below 2.5% (error_rates, tested at 3 
 the IQM and mean intervals of the aggregate figure.
 
     python -m reproduction.stats                     # the random policies' returns, results/random_returns.json (cached)
+    python -m reproduction.stats --reference         # and the experts' 30-episode references, results/expert_returns.json
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
+EXPERT_RETURNS = ROOT / "results" / "expert_returns.json"
+REFERENCE_EPISODES = 30  # the expert's reference: 30 episodes, the runs' 10 evaluation start states and 20 more
 TOLERANCE = 0.05  # "reaches the expert": within 5% of the expert's normalised score
 MARGIN = 0.02  # "A beats B" needs a difference of more than 2% of the expert-random gap; within it: "level"
 MIN_SEEDS = 3  # fewer seeds decide nothing
@@ -82,6 +86,43 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         RANDOM_RETURNS.parent.mkdir(parents=True, exist_ok=True)
         rundir.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
+
+
+def expert_reference(env: str, episodes: int = REFERENCE_EPISODES) -> float | None:
+    """The shipped expert's mean return over `episodes` deterministic episodes on the evaluation's start states
+    (seeds EVAL_SEED, EVAL_SEED + 1, ...: the runs' 10 and more), computed once and cached with provenance in
+    results/expert_returns.json; None where no expert is shipped. The data set's expert_return (10 episodes on
+    other start states) moves too much to be the 1 of the scale: Ant's is 4655 on its card, about 4170 here."""
+    cache = json.loads(EXPERT_RETURNS.read_text()) if EXPERT_RETURNS.exists() else {}
+    if env not in cache:
+        import gymnasium as gym
+
+        import collect_demos
+        from plumbing import demos, evaluation, rundir
+
+        path = collect_demos.expert_path(collect_demos.parse_args(["--env", env]))
+        if not path.exists():
+            return None
+        actor = collect_demos.load_actor(path, gym.make(env))
+        venv = evaluation.make_eval_env(env, episodes, 1000)
+        returns = evaluation.evaluate(actor, venv)  # SB3's Actor.predict: deterministic, in the action space
+        venv.close()
+        cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
+                      "min": float(np.min(returns)), "expert": str(path.relative_to(ROOT)),
+                      "expert_sha256": demos.file_sha256(path),
+                      "command": f"python -m reproduction.stats --reference {env}", "git_commit": rundir.git_commit()}
+        EXPERT_RETURNS.parent.mkdir(parents=True, exist_ok=True)
+        rundir.write_text(EXPERT_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
+    return cache[env]["mean"]
+
+
+def reference_of(runs: list, env: str) -> float:
+    """The 1 of the normalised scale for these runs: the shipped expert's 30-episode reference when the runs' data
+    set was made from that expert (its card's return), else the return the data set records."""
+    recorded = runs[0]["expert_return"]
+    card = ROOT / "experts" / env / "card.json"
+    same = card.exists() and np.isclose(json.loads(card.read_text())["eval_return_mean"], recorded, atol=0.01)
+    return (expert_reference(env) if same else None) or recorded
 
 
 def normalised(score, env: str, expert: float):
@@ -233,7 +274,7 @@ def comparable(runs_a: list, runs_b: list) -> tuple:
 
 def reaches_expert(runs: list, env: str) -> dict:
     """Claim "SMILE reaches the expert" on one task from its runs' aggregates."""
-    expert, scores = runs[0]["expert_return"], [run_score(r) for r in runs]
+    expert, scores = reference_of(runs, env), [run_score(r) for r in runs]
     mean, lo, hi = t_interval(normalised(scores, env, expert))
     return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean(scores)),
             "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
@@ -245,7 +286,7 @@ def beats(runs_a: list, runs_b: list, env: str) -> dict:
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "mean_a": float("nan"),
                 "mean_b": float("nan"), "budget": budget, "verdict": "not comparable"}
-    expert = runs_a[0]["expert_return"]
+    expert = reference_of(runs_a, env)
     xa = normalised([run_score(r) for r in runs_a], env, expert)
     xb = normalised([run_score(r) for r in runs_b], env, expert)
     d, lo, hi = welch_interval(xa, xb)
@@ -296,9 +337,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", nargs="+", default=["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4",
                                                  "Reacher-v4"])
+    ap.add_argument("--reference", nargs="*", default=None, help="also the experts' 30-episode references of these "
+                    "tasks (all of --env when given without a task)")
     a = ap.parse_args(argv)
     for env in a.env:
         print(f"{env}: random policy {random_return(env):.1f}")
+    for env in (a.env if a.reference == [] else a.reference or []):
+        print(f"{env}: expert reference {expert_reference(env):.1f} over {REFERENCE_EPISODES} episodes")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import read_progress, run_cli
+from conftest import read_progress
 
 TINY = ["--iterations", "40", "--eval-every", "20", "--filter-every", "20", "--eval-episodes", "2",
         "--max-episode-steps", "15", "--ema-start", "5", "--min-trajectories", "2", "--batch-size", "32"]
@@ -58,7 +58,6 @@ def store(tmp_path_factory):
 def cli(store, *argv, script="smile.py"):
     import os
     import subprocess
-    import sys
 
     from conftest import ROOT, command
 

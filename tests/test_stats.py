@@ -18,6 +18,7 @@ def fake_run(returns, samples_per_eval=100, expert=1000.0, variant="smile"):
 @pytest.fixture(autouse=True)
 def random_policy_at_zero(monkeypatch):
     monkeypatch.setattr(stats, "random_return", lambda env: 0.0)
+    monkeypatch.setattr(stats, "expert_reference", lambda env: None)  # the runs' recorded expert (1000)
 
 
 def test_run_score_is_the_mean_of_the_second_half():
@@ -174,3 +175,21 @@ def test_intervals_are_the_same_on_every_call_and_leave_numpys_rng_alone():
     assert (np.random.get_state()[1] == state).all()
     scores = {"a": np.random.RandomState(1).rand(3, 2)}
     assert stats.aggregate_intervals(scores) == stats.aggregate_intervals(scores)
+
+
+def test_the_scale_is_the_experts_30_episode_reference_when_the_data_came_from_it(tmp_path, monkeypatch):
+    """Runs whose data set records the shipped expert's card return are scored against that expert's cached
+    30-episode reference; runs of another expert's data keep the return their data set records."""
+    import json
+
+    monkeypatch.undo()
+    monkeypatch.setattr(stats, "random_return", lambda env: 0.0)
+    cache = tmp_path / "expert_returns.json"
+    cache.write_text(json.dumps({"Ant-v4": {"mean": 4000.0}}))
+    monkeypatch.setattr(stats, "EXPERT_RETURNS", cache)
+    card = json.loads((stats.ROOT / "experts" / "Ant-v4" / "card.json").read_text())["eval_return_mean"]
+    runs = [fake_run([0, 3000, 3000], expert=card) for _ in range(3)]
+    assert stats.reference_of(runs, "Ant-v4") == 4000.0
+    assert stats.reaches_expert(runs, "Ant-v4")["normalised_mean"] == pytest.approx(0.75)
+    other = [fake_run([0, 3000, 3000], expert=3500.0) for _ in range(3)]  # data made from another expert
+    assert stats.reference_of(other, "Ant-v4") == 3500.0
