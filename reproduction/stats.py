@@ -188,44 +188,45 @@ def difference_verdict(lo: float, hi: float, n_seeds: int, margin: float = MARGI
 
 
 def t_interval(x, confidence: float = CONFIDENCE) -> tuple:
-    """(mean, lo, hi): the one-sample t interval of the mean of x."""
+    """(mean, lo, hi): the one-sample t interval of the mean of x (scipy)."""
     from scipy import stats as sps
 
     x = np.asarray(x, float)
-    se = x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else np.inf
-    half = sps.t.ppf(0.5 + confidence / 2, len(x) - 1) * se if se > 0 else 0.0
-    return float(x.mean()), float(x.mean() - half), float(x.mean() + half)
+    if len(x) < 2 or x.std() == 0:
+        return float(x.mean()), float(x.mean() if len(x) > 1 else -np.inf), float(x.mean() if len(x) > 1 else np.inf)
+    with warnings.catch_warnings():  # seeds that agree to many digits: scipy warns, the interval is still right
+        warnings.filterwarnings("ignore", "Precision loss", RuntimeWarning)
+        ci = sps.ttest_1samp(x, 0.0).confidence_interval(confidence)
+    return float(x.mean()), float(ci.low), float(ci.high)
 
 
 def welch_interval(a, b, confidence: float = CONFIDENCE) -> tuple:
-    """(d, lo, hi): d = mean(a) - mean(b) with its Welch t interval (unequal variances, Satterthwaite's df)."""
+    """(d, lo, hi): d = mean(a) - mean(b) with its Welch t interval (unequal variances, Satterthwaite's df; scipy)."""
     from scipy import stats as sps
 
     a, b = np.asarray(a, float), np.asarray(b, float)
     d = float(a.mean() - b.mean())
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    se = np.sqrt(va + vb)
-    if se == 0:
-        return d, d, d
-    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    half = sps.t.ppf(0.5 + confidence / 2, df) * se
-    return d, d - half, d + half
+    if a.std() == 0 and b.std() == 0:
+        return d, d, d  # no spread at all: the point
+    with warnings.catch_warnings():  # seeds that agree to many digits: scipy warns, the interval is still right
+        warnings.filterwarnings("ignore", "Precision loss", RuntimeWarning)
+        ci = sps.ttest_ind(a, b, equal_var=False).confidence_interval(confidence)
+    return d, float(ci.low), float(ci.high)
 
 
 def permutation_p(a, b) -> float:
-    """Exact two-sided permutation p-value of mean(a) - mean(b) = 0 over every split of the pooled values
-    (3 vs 3 seeds: 20 splits, so p >= 0.1; 5 vs 5: 252, p >= 0.008)."""
-    from itertools import combinations
+    """Exact two-sided permutation p-value of mean(a) - mean(b) = 0 over every split of the pooled values (scipy's
+    permutation_test; 3 vs 3 seeds: 20 splits, so p >= 0.1; 5 vs 5: 252, p >= 0.008)."""
+    from scipy import stats as sps
 
-    pooled, na = np.concatenate([np.asarray(a, float), np.asarray(b, float)]), len(a)
-    total, observed = pooled.sum(), abs(np.mean(a) - np.mean(b))
-    diffs = [abs(pooled[list(idx)].sum() / na - (total - pooled[list(idx)].sum()) / (len(pooled) - na))
-             for idx in combinations(range(len(pooled)), na)]
-    return float(np.mean(np.asarray(diffs) >= observed - 1e-12))
+    res = sps.permutation_test((np.asarray(a, float), np.asarray(b, float)), lambda x, y: np.mean(x) - np.mean(y),
+                               permutation_type="independent", n_resamples=np.inf, alternative="two-sided")
+    return float(res.pvalue)
 
 
 def holm(pvalues) -> np.ndarray:
-    """Holm's step-down adjusted p-values (family-wise error over all of them); NaN entries are left out."""
+    """Holm's step-down adjusted p-values (family-wise error over all of them); NaN entries are left out.
+    Hand-written (six lines): scipy has no Holm, and statsmodels' multipletests is a large dependency for it."""
     p = np.asarray(pvalues, float)
     out, ok = np.full(len(p), np.nan), np.flatnonzero(~np.isnan(p))
     order = ok[np.argsort(p[ok])]

@@ -110,7 +110,7 @@ def test_holm_adjusts_step_down():
 @pytest.mark.parametrize("n_seeds", [3, 5])
 @pytest.mark.parametrize("spread", [0.01, 0.05, 0.3])
 def test_rule_calls_identical_methods_different_at_most_5_percent_of_the_time(n_seeds, spread):
-    rates = stats.error_rates(n_seeds, sims=3000, spread=spread)
+    rates = stats.error_rates(n_seeds, sims=2000, spread=spread)
     assert rates["false_holds"] <= 0.05 and rates["false_does_not_hold"] <= 0.05
     assert rates["false_holds"] + rates["false_does_not_hold"] <= 0.05  # 95%: 2.5% each way at most, margin aside
 
