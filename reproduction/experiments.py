@@ -439,7 +439,9 @@ def adopt(profile: str) -> int:
     """Copy into results/<profile>/runs/ the aggregates of PROFILES[profile].adopt (main5: main3) that are the same
     run: the same name (group, task, method, seed), the same command but its --out, made on a clean tree from
     start to end, from the shipped expert. Each keeps its own command, commit and curve, and gains "adopted_from".
-    A run of this profile that already has a folder or an aggregate is left alone. Returns how many were adopted."""
+    A run of this profile that already has a folder or an aggregate is left alone. Returns how many were adopted.
+    NOTE: the same method and flags, not always the same bits: main3's runs were made over several commits, and
+    one redone here (Hopper, w/o filtering, seed 0, first made on a dirty tree) ended at 3286 against 3297."""
     from plumbing.rundir import recorded_argv, write_text
 
     source = PROFILES[profile].adopt
