@@ -219,6 +219,8 @@ def permutation_p(a, b) -> float:
     permutation_test; 3 vs 3 seeds: 20 splits, so p >= 0.1; 5 vs 5: 252, p >= 0.008)."""
     from scipy import stats as sps
 
+    if min(len(a), len(b)) < 2:  # scipy needs two values a side; such rows decide nothing anyway (MIN_SEEDS)
+        return float("nan")
     res = sps.permutation_test((np.asarray(a, float), np.asarray(b, float)), lambda x, y: np.mean(x) - np.mean(y),
                                permutation_type="independent", n_resamples=np.inf, alternative="two-sided")
     return float(res.pvalue)

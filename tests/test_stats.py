@@ -97,6 +97,7 @@ def test_permutation_p_is_exact():
     assert stats.permutation_p([1, 2, 3], [4, 5, 6]) == pytest.approx(2 / 20)  # the floor at 3 vs 3 seeds
     assert stats.permutation_p([1, 2, 3, 4, 5], [6, 7, 8, 9, 10]) == pytest.approx(2 / 252)
     assert stats.permutation_p([1, 2, 3], [1, 2, 3]) == 1.0
+    assert np.isnan(stats.permutation_p([1.0], [2.0]))  # one seed a side: no test (the smoke profile)
     # [0, 1, 5] vs [2, 3, 4]: d = (2S - 15) / 3 for a split whose first group sums to S, observed |d| = 1, so the
     # splits with S <= 6 or S >= 9 count: 7 + 7 of the 20 three-element subsets of {0..5}
     assert stats.permutation_p([0, 1, 5], [2, 3, 4]) == pytest.approx(14 / 20)
