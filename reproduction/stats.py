@@ -157,15 +157,6 @@ def aggregate_intervals(scores: dict) -> dict:
             for m in scores}
 
 
-def improvement(x: np.ndarray, y: np.ndarray) -> tuple:
-    """P(X > Y) with its interval, X and Y (n_runs, n_tasks) (Agarwal et al. 2021, rliable)."""
-    from rliable import metrics
-
-    point, ci = bootstrap({"xy": (x, y)}, metrics.probability_of_improvement)
-    lo, hi = np.ravel(ci["xy"])
-    return float(point["xy"]), float(lo), float(hi)
-
-
 # === Verdicts ========================================================================================
 def verdict(lo: float, hi: float, threshold: float, n_seeds: int) -> str:
     """One-sided claims ("reaches the expert"): holds if the interval lies above the threshold, does not hold if

@@ -167,15 +167,13 @@ def test_aggregate_intervals_bracket_the_iqm_and_mean():
 def test_intervals_are_the_same_on_every_call_and_leave_numpys_rng_alone():
     """rliable draws its bootstrap indices from numpy's global RNG; stats.py seeds it per call, so an interval
     does not depend on what ran before it, and restores it afterwards."""
-    x, y = np.array([[0.50], [0.60], [0.55]]), np.array([[0.52], [0.58], [0.57]])
-    first = stats.improvement(x, y)
+    scores = {"a": np.random.RandomState(1).rand(3, 2), "b": np.random.RandomState(2).rand(3, 2)}
+    first = stats.aggregate_intervals(scores)
     np.random.seed(123)
     np.random.rand(1000)  # anything that moves the global RNG
     state = np.random.get_state()[1].copy()
-    assert stats.improvement(x, y) == first
+    assert stats.aggregate_intervals(scores) == first
     assert (np.random.get_state()[1] == state).all()
-    scores = {"a": np.random.RandomState(1).rand(3, 2)}
-    assert stats.aggregate_intervals(scores) == stats.aggregate_intervals(scores)
 
 
 def test_the_scale_is_the_experts_30_episode_reference_when_the_data_came_from_it(tmp_path, monkeypatch):
