@@ -2,18 +2,18 @@
 
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import smile
 from plumbing import ROOT, rundir
+from plumbing.demos import read_demonstrations
 
 
 def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
     """App. Fig. 5: mean Q_{t'}(pi^0 | pi^k) and Q_{t'}(pi^k | pi^0) over t' = 0..T on the run's data set.
     The demonstrations are pi^0 (as in the paper); pi^k is them diffused by k steps, a_k = a_0 + sigma_k eps."""
     args, den, _ = smile.load_run(run_dir)
-    data = np.load(args.dataset)
+    data = read_demonstrations(args.dataset)  # an .npz, minari:<id> or a D4RL .hdf5
     obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
     _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
     gen = torch.Generator().manual_seed(seed)

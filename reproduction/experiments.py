@@ -84,6 +84,7 @@ class Profile:
     ablation_long: list = field(default_factory=list)  # (env, setup, method): seed 0 at the default budget (2e7)
     reduced: dict = field(default_factory=dict)  # method or group prefix -> budget flags of its offline runs
     adopt: str | None = None  # a profile whose aggregates of the same runs count as this one's (see adopt())
+    sources: dict = field(default_factory=dict)  # env -> your own data set (minari:<id>, .hdf5, .npz) for the main group
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -170,6 +171,13 @@ PROFILES = {
         online_tasks=[], online_seeds=[], reverse_tasks=[], ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[],
         fraction_methods=[], long_runs=[], fig5_task="Humanoid-v4", smile_budget=[], baseline_budget=[], online_budget=[],
         fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
+    # CUSTOM: your own demonstrations, `--source ENV=minari:<id>` (or a D4RL .hdf5 / an .npz), one per task:
+    # SMILE, SMILE w/o filtering and BC, 3 seeds, at the default budget
+    "custom": Profile(
+        tasks=[], seeds=[0, 1, 2], offline=["smile", "smile_no_filter", "bc"], online=[], online_tasks=[],
+        online_seeds=[], reverse_tasks=[], ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[], fraction_methods=[],
+        long_runs=[], fig5_task="", smile_budget=[], baseline_budget=[], online_budget=[], fraction_online_budget=[],
+        data_flags=[], data_dir=None),
     "paper": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4],
@@ -200,8 +208,15 @@ class Run:
         return run_state(self.out) == "finished"
 
 
+def external(source) -> bool:
+    """A data set the user brings (a Minari id, a D4RL .hdf5, or an .npz given with --source), not collect_demos'."""
+    return str(source).startswith("minari:") or Path(str(source)).suffix in (".hdf5", ".h5")
+
+
 def dataset_path(profile: str, env: str, setup: str = "noise", fraction: float | None = None) -> Path:
     p = PROFILES[profile]
+    if setup == "noise" and fraction is None and env in p.sources:
+        return p.sources[env]  # --source: the user's own, used as given
     name = setup if fraction is None else f"{setup}_expert{fraction:g}"
     base = ROOT / p.data_dir if p.data_dir else ROOT / "data"
     return base / env / f"{name}.npz"
@@ -234,6 +249,14 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
         argv = [sys.executable, "-m", "baselines", "--algo", method, *common,
                 *(budget_online if method in ONLINE else budget_base)]
     return Run(group, env, method, seed, str(dataset), argv, out)
+
+
+def use_source(env: str, source: str) -> None:
+    """--source ENV=DATASET: the custom profile trains on this data set for ENV (a file path becomes absolute)."""
+    p = PROFILES["custom"]
+    p.sources[env] = source if source.startswith("minari:") else str(Path(source).resolve())
+    p.tasks = sorted(p.sources)
+    p.fig5_task = p.tasks[0]
 
 
 def plan(profile: str) -> list[Run]:
@@ -270,8 +293,8 @@ def datasets(profile: str) -> list[tuple[Path, list]]:
     """(path, collect_demos command) for every data set the plan reads, each once."""
     seen = {}
     for r in plan(profile):
-        if r.dataset in seen:
-            continue
+        if r.dataset in seen or external(r.dataset) or r.dataset in map(str, PROFILES[profile].sources.values()):
+            continue  # the user's own data set: nothing to make
         env, stem = Path(r.dataset).parent.name, Path(r.dataset).stem
         setup = "checkpoints" if stem == "checkpoints" else "noise"
         fraction = float(stem.split("_expert")[1]) if "_expert" in stem else None
@@ -310,6 +333,10 @@ def data_changed(run: Run) -> bool:
         made_on = json.loads((run.out / "config.json").read_text())["dataset_sha256"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
+    if str(run.dataset).startswith("minari:"):
+        from plumbing.demos import source_sha256
+
+        return made_on != source_sha256(run.dataset)
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
@@ -525,7 +552,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     def submit(r):
         log = log_dir / (r.name.replace("/", "_") + ".log")
         log.parent.mkdir(parents=True, exist_ok=True)
-        if not Path(r.dataset).exists():
+        if not (str(r.dataset).startswith("minari:") or Path(r.dataset).exists()):
             return False
         tries[r.name] = tries.get(r.name, 0) + 1
         argv = [*r.argv, "--force"] if outdated(r) else r.argv  # its folder holds a run of old data or flags: redo
@@ -675,6 +702,9 @@ def main(argv=None):
                     "the workers need the repository at the same path (a shared file system)")
     ap.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs each run asks Ray for (the CLIs' --device "
                     "auto then uses it)")
+    ap.add_argument("--source", action="append", default=[], metavar="ENV=DATASET",
+                    help="profile custom: train on your own data set for ENV (minari:<id>, a D4RL .hdf5 or an .npz); "
+                         "repeat for more tasks")
     ap.add_argument("--only", default=None, help="only runs whose name contains this, e.g. main/Hopper-v4")
     ap.add_argument("--list", action="store_true", help="print the plan with each run's state and exit")
     ap.add_argument("--aggregate", action="store_true", help="only (re)write results/<profile>/ from finished runs")
@@ -684,6 +714,13 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.jobs < 1 or a.gpus_per_run < 0:
         ap.error("--jobs must be positive and --gpus-per-run not negative")
+    if a.source and a.profile != "custom" or a.profile == "custom" and not a.source:
+        ap.error("--source goes with --profile custom, which needs at least one")
+    for item in a.source:
+        env, _, source = item.partition("=")
+        if not env or not source:
+            ap.error(f"--source {item!r}: expected ENV=DATASET, e.g. HalfCheetah-v5=minari:mujoco/halfcheetah/medium-v0")
+        use_source(env, source)
     if a.estimate or a.list:
         adopt(a.profile)
     if a.estimate:

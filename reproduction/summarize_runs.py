@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plumbing.demos import read_demonstrations
 from plumbing.rundir import recorded_argv
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
@@ -25,10 +26,11 @@ def summarize(run: Path) -> dict:
            "seed": config["seed"],
            "git_commit": config["git_commit"], "dataset": config["dataset"],
            "dataset_sha256": config.get("dataset_sha256"), "summary": summary, "progress": curve}
-    data = np.load(ROOT / config["dataset"])  # recorded relative to the repository
+    source = config["dataset"]  # recorded relative to the repository, or minari:<id>
+    data = read_demonstrations(source if str(source).startswith("minari:") else ROOT / source)
     out["expert_return"] = float(data["expert_return"]) if "expert_return" in data else None
     out["traj_returns"] = data["traj_returns"].tolist()  # the data set's labels (Fig. 3, Tab. 1)
-    out["traj_noise"] = [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]
+    out["traj_noise"] = [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]  # NaN: unlabelled
     if "traj_checkpoint" in data:
         out["traj_checkpoint"] = data["traj_checkpoint"].tolist()
     if (run / "filter.csv").exists():  # every pass: predicted step t(tau) of each scored trajectory

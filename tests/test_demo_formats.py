@@ -155,3 +155,24 @@ def test_to_minari_round_trip_gives_the_same_arrays(tiny_dataset, tmp_path, monk
     assert str(back["env_id"]) == "HalfCheetah-v4"
     with pytest.raises(SystemExit, match="--to-minari smile-tests/round-trip-v0"):  # the store already holds it
         collect_demos.main(["--to-minari", "smile-tests/round-trip-v0", "--from-npz", str(tmp_path / "labelled.npz")])
+
+
+def test_the_launcher_takes_your_own_data_set(store, tmp_path, monkeypatch):
+    """python -m reproduction.experiments --profile custom --source ENV=DATASET: the plan trains SMILE, w/o filtering
+    and BC on the data set as given (nothing to make for it), and a finished run on it is reduced to its aggregate."""
+    import dataclasses
+
+    from reproduction import experiments as ex
+    from reproduction.summarize_runs import summarize
+
+    monkeypatch.setitem(ex.PROFILES, "custom", dataclasses.replace(ex.PROFILES["custom"], sources={}, tasks=[]))
+    ex.use_source("HalfCheetah-v5", f"minari:{DATASET_ID}")
+    runs = ex.plan("custom")
+    assert {(r.env, r.method) for r in runs} == {("HalfCheetah-v5", m) for m in ("smile", "smile_no_filter", "bc")}
+    assert all(r.dataset == f"minari:{DATASET_ID}" for r in runs) and len(runs) == 9
+    assert ex.datasets("custom") == []  # the user's own: collect_demos makes nothing
+    res = cli(store, *runs[0].argv[2:runs[0].argv.index("--out")], "--out", str(tmp_path / "run"), *TINY)
+    assert res.returncode == 0, res.stderr
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(store[0]))
+    agg = summarize(tmp_path / "run")
+    assert agg["dataset"] == f"minari:{DATASET_ID}" and len(agg["traj_returns"]) == 4 and agg["expert_return"] is None

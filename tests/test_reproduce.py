@@ -57,7 +57,7 @@ def test_notebook_smoke_profile(monkeypatch):
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
-    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5", "shortfall")]:  # studies
+    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5", "shortfall", "custom")]:
         plan = ex.plan(profile)
         assert len({r.out for r in plan}) == len(plan), profile  # no two runs share a folder
         groups = {r.group for r in plan}
