@@ -36,9 +36,8 @@ def from_episodes(episodes: list, env_id: str | None) -> dict:
     return data
 
 
-def read_minari(dataset_id: str) -> dict:
-    """A Minari data set from the local store, never downloaded. Observations (T+1 per episode in Minari: the
-    last is the state after the final step) are cut to the T that were acted on."""
+def open_minari(dataset_id: str):
+    """minari.load_dataset from the local store, never downloading; a missing id or store is one line and exit 1."""
     try:
         import minari
     except ImportError:
@@ -46,12 +45,18 @@ def read_minari(dataset_id: str) -> dict:
     from minari.storage.datasets_root_dir import get_dataset_path
 
     try:
-        ds = minari.load_dataset(dataset_id, download=False)
+        return minari.load_dataset(dataset_id, download=False)
     except FileNotFoundError:
         fail(f"no Minari data set {dataset_id!r} in the local store {get_dataset_path()} (set MINARI_DATASETS_PATH "
              f"to the folder that holds it; nothing is downloaded)")
     except Exception as e:  # a malformed id or a damaged store: minari's own errors vary by version
         fail(f"cannot read the Minari data set {dataset_id!r}: {type(e).__name__}: {str(e).splitlines()[0]}")
+
+
+def read_minari(dataset_id: str) -> dict:
+    """A Minari data set from the local store, never downloaded. Observations (T+1 per episode in Minari: the
+    last is the state after the final step) are cut to the T that were acted on."""
+    ds = open_minari(dataset_id)
     if ds.observation_space.shape is None or len(ds.observation_space.shape) != 1:
         fail(f"minari:{dataset_id}: observations are {ds.observation_space}; SMILE needs flat Box observations")
     episodes, labels = [], {}
@@ -113,11 +118,24 @@ def read_demonstrations(source) -> dict:
 
 
 def env_of(source) -> str | None:
-    """The env id a data set records (an .npz's env_id, a Minari data set's env spec, an HDF5 file's attribute)."""
-    data = read_demonstrations(source)
-    if data is None:
-        fail(f"no data set at {source}")
-    return str(data["env_id"]) if "env_id" in data else None
+    """The env id a data set records (an .npz's env_id, a Minari data set's env spec, an HDF5 file's attribute),
+    read without loading its steps."""
+    if str(source).startswith(MINARI):
+        spec = open_minari(str(source)[len(MINARI):]).spec.env_spec
+        return spec.id if spec is not None else None
+    path = Path(source)
+    try:
+        if path.suffix in (".hdf5", ".h5"):
+            import h5py
+
+            with h5py.File(path, "r") as f:
+                env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
+            return env_id.decode() if isinstance(env_id, bytes) else env_id
+        with np.load(path, allow_pickle=False) as f:  # an .npz loads one array at a time
+            return str(f["env_id"]) if "env_id" in f.files else None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error):
+        read_demonstrations(source)  # a damaged file: reading it says what is wrong, in one line (exit 1)
+        raise
 
 
 def source_sha256(source) -> str:

@@ -78,7 +78,6 @@ def env_or_datasets(env: str | None, dataset: str | None, default: str = "HalfCh
 
     if dataset is None or not (str(dataset).startswith(demos.MINARI) or Path(dataset).exists()):
         return default  # no file: loading it says how to make one
-
     recorded = demos.env_of(dataset)
     if not recorded:
         raise ValueError(f"--dataset {dataset} records no env id: pass --env")
