@@ -74,6 +74,12 @@ def read_minari(dataset_id: str) -> dict:
     return data
 
 
+def hdf5_env_id(f) -> str | None:
+    """The env id an open HDF5 file records in its attributes 'env_id' or 'env', if any."""
+    env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
+    return env_id.decode() if isinstance(env_id, bytes) else env_id
+
+
 def read_d4rl_hdf5(path: Path) -> dict:
     """A D4RL-layout HDF5 file; a trajectory ends after each terminal or timeout (the last one at the file's end).
     An env id is read from the file's attributes 'env_id' or 'env' where it has one."""
@@ -85,7 +91,7 @@ def read_d4rl_hdf5(path: Path) -> dict:
             if missing:
                 fail(f"{path} lacks {missing}; expected D4RL's layout {list(D4RL_KEYS)}")
             arrays = {k: f[k][()] for k in D4RL_KEYS}
-            env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
+            env_id = hdf5_env_id(f)
     except OSError as e:
         fail(f"cannot read {path}: not a complete HDF5 file ({str(e).splitlines()[0]})")
     N = len(arrays["actions"])
@@ -96,7 +102,7 @@ def read_d4rl_hdf5(path: Path) -> dict:
     ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
     bounds = [0, *ends[ends < N], N]
     episodes = [tuple(arrays[k][a:b] for k in D4RL_KEYS) for a, b in zip(bounds[:-1], bounds[1:])]
-    return from_episodes(episodes, env_id.decode() if isinstance(env_id, bytes) else env_id)
+    return from_episodes(episodes, env_id)
 
 
 def read_npz(path: Path) -> dict:
@@ -107,8 +113,8 @@ def read_npz(path: Path) -> dict:
         fail(f"cannot read {path}: not a complete .npz data set ({type(e).__name__}: {str(e).splitlines()[0]})")
 
 
-def read_demonstrations(source) -> dict:
-    """The arrays of a data set in the .npz layout, from an .npz, a minari:<id> or a D4RL .hdf5."""
+def read_demonstrations(source) -> dict | None:
+    """The arrays of a data set in the .npz layout, from an .npz, a minari:<id> or a D4RL .hdf5 (None: no such file)."""
     if str(source).startswith(MINARI):
         return read_minari(str(source)[len(MINARI):])
     path = Path(source)
@@ -129,8 +135,7 @@ def env_of(source) -> str | None:
             import h5py
 
             with h5py.File(path, "r") as f:
-                env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
-            return env_id.decode() if isinstance(env_id, bytes) else env_id
+                return hdf5_env_id(f)
         with np.load(path, allow_pickle=False) as f:  # an .npz loads one array at a time
             return str(f["env_id"]) if "env_id" in f.files else None
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error):
