@@ -666,7 +666,7 @@ def budget_of(run: Run) -> float:
     return 1e6 if run.method in ONLINE else 2e7
 
 
-def estimate(profile: str, measured: str = "main3") -> dict:
+def estimate(profile: str, measured: str = "main3", only: str | None = None) -> dict:
     """Core-hours of the profile's unfinished runs, from the wall time per sample of the runs measured in
     results/<measured>/runs/ (main3: full budgets, this machine, one core per run, two runs at a time): same method and task, else the method's mean over
     tasks, else SMILE's (a SMILE variant) or BC's (a baseline). An upper bound where a run stops early (COIL,
@@ -683,7 +683,7 @@ def estimate(profile: str, measured: str = "main3") -> dict:
             by_method.setdefault(method, []).append(s["wall_s"] / s["samples"])
     hours, per_method = 0.0, {}
     for r in plan(profile):
-        if up_to_date(profile, r):
+        if up_to_date(profile, r) or only and only not in r.name:
             continue
         base = r.method if r.method in by_method else (
             "naive_spl" if r.method.startswith("naive_spl") else "smile" if r.method.startswith("smile") else "bc")
@@ -724,17 +724,19 @@ def main(argv=None):
     if a.estimate or a.list:
         adopt(a.profile)
     if a.estimate:
-        e = estimate(a.profile, a.measured)
+        e = estimate(a.profile, a.measured, a.only)
         for m, h in sorted(e["per_method"].items(), key=lambda kv: -kv[1]):
             print(f"{m:24s} {h:6.1f} core-hours")
-        print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs (rates measured in {e['measured_on']})")
+        which = f" matching {a.only!r}" if a.only else ""
+        print(f"{a.profile}: {e['core_hours']:.1f} core-hours of unfinished runs{which} (rates measured in "
+              f"{e['measured_on']})")
         return 0
     if a.list:
-        from plumbing.rundir import recorded_argv
-
-        from plumbing.rundir import lock_holder
+        from plumbing.rundir import lock_holder, recorded_argv
 
         for r in plan(a.profile):
+            if a.only and a.only not in r.name:
+                continue
             state = run_state(r.out)
             if (state == "finished" and data_changed(r)) or (state != "finished" and from_old_expert(a.profile, r)):
                 state = "old expert"

@@ -117,6 +117,8 @@ def test_main3_and_ablation_plans():
     est = ex.estimate("paper")  # never run here, so every run is still to do whatever main3 has finished
     assert est["core_hours"] > 0 and set(est["per_method"]) >= {"smile", "bc", "gail"}
     assert 0 <= ex.estimate("main3")["core_hours"] < est["core_hours"]  # only main3's unfinished runs count
+    part = ex.estimate("paper", only="Reacher-v4")  # --only narrows the estimate as it narrows the launch
+    assert 0 < part["core_hours"] < est["core_hours"] and ex.estimate("paper", only="no such run")["core_hours"] == 0
 
 
 def test_run_state_reads_the_summary_and_counts_damaged_files_as_unfinished(tmp_path):
