@@ -1,0 +1,184 @@
+"""Does SMILE overfit its demonstrations? Its losses on held-out trajectories over training, beside its return.
+
+    python -m reproduction.holdout --env Reacher-v4 --num-samples 4e6        # any smile.py flag goes through
+    python -m reproduction.holdout --env Humanoid-v4 --num-samples 4e6 --holdout-every 5
+
+Holds out every --holdout-every-th trajectory of each noise level (or checkpoint; default every 5th: a fifth of the
+data, every level kept in both parts), trains SMILE with smile.py's flags on the rest in this process (smile.train,
+the same loop), and at every evaluation measures on both parts, with draws of t and eps fixed for the whole run:
+  denoiser loss   Eq. 8 (the run's --denoiser-loss) on the trajectories' own actions
+  policy error    ||pi_phi(s) - a||^2 / |A| against the actions of the noise-0 (best) trajectories: how close the
+                  policy comes to the expert on states it was, and was not, trained on
+and the policy's return (the run's evaluation). A held-out loss that turns up while the training loss goes down is
+overfitting; `early_stop` gives the return at the evaluation with the lowest held-out denoiser loss (a stopping rule
+that needs no return), against the last one. Writes results/holdout/<name>.{json,md} and figures/holdout/<name>.png.
+The training set is 80% of the data: the numbers are this probe's, not the main runs'."""
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import smile
+from plumbing import ROOT, demos, evaluation, rundir
+from plumbing.flags import seed_everything
+
+PROBE_ROWS, PROBE_SEED = 20_000, 12345  # rows per part scored at each evaluation; their t and eps
+
+
+def split(group: np.ndarray, every: int) -> np.ndarray:
+    """Held-out trajectories: every `every`-th of each group, from its second on (so a group of one trains)."""
+    held = np.zeros(len(group), bool)
+    for g in np.unique(group):
+        idx = np.flatnonzero(group == g)
+        held[idx[1::every]] = True
+    return held
+
+
+def rows_of(lengths: np.ndarray, trajs: np.ndarray) -> np.ndarray:
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    return np.concatenate([np.arange(starts[k], starts[k] + lengths[k]) for k in trajs])
+
+
+def subset(data: dict, trajs: np.ndarray) -> dict:
+    """The data set of these trajectories only, in load_dataset's format."""
+    rows = rows_of(data["traj_lengths"], trajs)
+    out = {k: data[k][rows] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    return out | {"traj_lengths": data["traj_lengths"][trajs],
+                  **{k: np.asarray(data[k])[trajs] for k in ("traj_returns", "traj_noise") if data.get(k) is not None}}
+
+
+class Scorer:
+    """Eq. 8 and the policy error on a fixed sample of rows, with fixed t and eps."""
+
+    def __init__(self, part: dict, best: np.ndarray, args, T: int):
+        gen = torch.Generator().manual_seed(PROBE_SEED)
+        obs, act, _ = demos.as_tensors(part, "cpu")
+        pick = torch.randperm(len(obs), generator=gen)[:PROBE_ROWS]
+        self.obs, self.act = obs[pick], act[pick]
+        self.t, self.eps = smile.draw_t_eps(len(pick), act.shape[1], T, gen, "cpu")
+        best_rows = torch.as_tensor(rows_of(part["traj_lengths"], np.flatnonzero(best)))
+        self.best_obs, self.best_act = obs[best_rows], act[best_rows]
+        self.kind = args.denoiser_loss
+
+    def __call__(self, state) -> dict:
+        with torch.no_grad():
+            d = smile.denoiser_loss(state.ema_denoiser, self.obs, self.act, self.t, self.eps, state.sigmas, self.kind)
+            p = (state.ema_policy(self.best_obs) - self.best_act).pow(2).mean() if len(self.best_obs) else torch.tensor(float("nan"))
+        return {"denoiser_loss": float(d), "policy_error": float(p)}
+
+
+def run(args, every: int) -> dict:
+    from tqdm import tqdm
+
+    torch.set_num_threads(args.threads)
+    seed_everything(args.seed)
+    env = rundir.make_env(args.env)
+    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
+    ck, noise = data.get("traj_checkpoint"), data.get("traj_noise")
+    labelled = noise is not None and np.all(np.isfinite(np.asarray(noise, float)))
+    group = np.asarray(ck if ck is not None else noise if labelled else np.zeros(len(data["traj_lengths"])), float)
+    held = split(group, every)
+    if held.all() or not held.any():
+        raise SystemExit(f"--holdout-every {every} leaves no trajectory on one side of the split")
+    train_part, held_part = subset(data, np.flatnonzero(~held)), subset(data, np.flatnonzero(held))
+    # the best trajectories: noise 0, else the best checkpoint's, else every one
+    best_of = lambda part, mask: (np.asarray(part["traj_noise"]) == 0 if labelled else  # noqa: E731
+                                  group[mask] == group.max() if ck is not None else np.ones(mask.sum(), bool))
+    obs_all, act_all, traj_id = demos.as_tensors(train_part, "cpu")
+    obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None
+    state = smile.TrainState(args, obs_all.shape[1], act_all.shape[1], len(train_part["traj_lengths"]), len(obs_all),
+                             torch.device("cpu"), obs_stats)
+    scorers = {"train": Scorer(train_part, best_of(train_part, ~held), args, args.T),
+               "held_out": Scorer(held_part, best_of(held_part, held), args, args.T)}
+    eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+    bar, curve = tqdm(total=args.iterations, desc=f"SMILE on {args.env}, {held.sum()} trajectories held out",
+                      unit="it", mininterval=2), []
+
+    def evaluate(state, act_fn):
+        returns = evaluation.evaluate(evaluation.Actor(act_fn, env.action_space, "cpu"), eval_env)
+        curve.append({"iteration": state.iteration, "samples": state.iteration * args.batch_size,
+                      "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+                      "n_trajectories": int(state.kept_traj.sum()),
+                      **{f"{part}_{k}": v for part, s in scorers.items() for k, v in s(state).items()}})
+        bar.set_postfix(ret=f"{returns.mean():.1f}", held=f"{curve[-1]['held_out_denoiser_loss']:.4f}", refresh=False)
+        return returns
+
+    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(evaluate=evaluate, step=lambda: bar.update(1)))
+    bar.close()
+    eval_env.close()
+    trained = [c for c in curve if c["iteration"] > 0]
+    stop = min(trained, key=lambda c: c["held_out_denoiser_loss"])
+    return {"held_out_trajectories": np.flatnonzero(held).tolist(), "curve": curve,
+            "early_stop": {"iteration": stop["iteration"], "return_mean": stop["return_mean"],
+                           "last_return_mean": curve[-1]["return_mean"],
+                           "best_return_mean": max(c["return_mean"] for c in trained)}}
+
+
+def report(result: dict, md: Path, png: Path):
+    c, e = result["curve"], result["early_stop"]
+    lines = [f"# Held-out losses: {result['command']}", "",
+             f"seed {result['seed']}, commit {result['git_commit']}, data {result['dataset']} (SHA-256 "
+             f"{result['dataset_sha256'][:12]}...), {len(result['held_out_trajectories'])} trajectories held out", "",
+             f"Stopping at the lowest held-out denoiser loss (iteration {e['iteration']}): return {e['return_mean']:.1f}; "
+             f"at the end: {e['last_return_mean']:.1f}; best evaluation: {e['best_return_mean']:.1f}.", "",
+             "| iteration | return | trajectories | denoiser loss train / held out | policy error to the best, train / held out |",
+             "|---|---|---|---|---|"]
+    for r in c:
+        lines.append(f"| {r['iteration']} | {r['return_mean']:.1f} +- {r['return_std']:.1f} | {r['n_trajectories']} | "
+                     f"{r['train_denoiser_loss']:.4f} / {r['held_out_denoiser_loss']:.4f} | "
+                     f"{r['train_policy_error']:.4f} / {r['held_out_policy_error']:.4f} |")
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text("\n".join(lines) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.array([r["samples"] for r in c]) / 1e6
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    ax[0].plot(x, [r["return_mean"] for r in c], "k.-")
+    ax[0].axvline(e["iteration"] * c[-1]["samples"] / max(1, c[-1]["iteration"]) / 1e6, color="g", ls=":",
+                  label="lowest held-out loss")
+    ax[0].set(xlabel="samples (1e6)", ylabel="return", title="evaluation")
+    ax[0].legend(fontsize=7)
+    for a, key, title in [(ax[1], "denoiser_loss", "eps_theta loss (Eq. 8)"),
+                          (ax[2], "policy_error", "pi_phi error to the best trajectories")]:
+        a.plot(x[1:], [r[f"train_{key}"] for r in c][1:], label="train")
+        a.plot(x[1:], [r[f"held_out_{key}"] for r in c][1:], label="held out")
+        a.set(xlabel="samples (1e6)", title=title)
+        a.legend(fontsize=7)
+    fig.suptitle(result["command"], fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any other flag goes to smile.py's parser.")
+    ap.add_argument("--holdout-every", type=int, default=5, help="hold out every k-th trajectory of each level (k >= 2)")
+    ap.add_argument("--name", help="file name under results/holdout/ (default: <env>_<data set>_seed<k>)")
+    ap.add_argument("--root", type=Path, default=ROOT, help="write results/ and figures/ under this folder")
+    a, rest = ap.parse_known_args(argv)
+    if a.holdout_every < 2:
+        ap.error("--holdout-every must be at least 2")
+    args = smile.parse_args(rest)
+    probed = run(args, a.holdout_every)  # first: a bad data set is one line from load_dataset
+    result = {"command": " ".join(["python -m reproduction.holdout"] + rundir.recorded_argv(
+                  (["--holdout-every", str(a.holdout_every)] if a.holdout_every != 5 else []) + rest)),
+              "seed": args.seed, "git_commit": rundir.git_commit(), "dataset": rundir.repo_path(args.dataset),
+              "dataset_sha256": demos.source_sha256(args.dataset), **probed}
+    name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_seed{args.seed}"
+    md, png = a.root / "results" / "holdout" / f"{name}.md", a.root / "figures" / "holdout" / f"{name}.png"
+    md.parent.mkdir(parents=True, exist_ok=True)
+    rundir.write_text(md.with_suffix(".json"), rundir.strict_json(result) + "\n")
+    report(result, md, png)
+    print(f"wrote {rundir.repo_path(md.with_suffix(''))}.json and .md, and {rundir.repo_path(png)}", file=sys.stderr)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+"""The filter probe (reproduction/filter_probe.py): it replays smile.py's filter passes exactly, and its measures of
+where a trajectory lies mean what they say."""
+
+import numpy as np
+import pytest
+
+from conftest import TINY, run_cli
+from reproduction import filter_probe
+
+
+@pytest.fixture
+def labelled(tiny_dataset, tmp_path):
+    """The tiny data set with two 'checkpoints' (trajectories 0-1 and 2-3) and made-up returns."""
+    d = dict(np.load(tiny_dataset))
+    d["traj_checkpoint"], d["traj_returns"] = np.array([10, 10, 20, 20]), np.array([1.0, 2.0, 3.0, 4.0])
+    path = tmp_path / "labelled.npz"
+    np.savez(path, **d)
+    return path
+
+
+def test_the_probe_replays_the_runs_own_filter_passes(labelled, tmp_path):
+    flags = ["--dataset", str(labelled), *TINY]
+    run_cli(*flags, "--out", str(tmp_path / "run"))
+    r = filter_probe.main([*flags, "--compare-to", str(tmp_path / "run"), "--root", str(tmp_path), "--name", "p"])
+    assert r["grouped_by"] == "checkpoint" and len(r["passes"]) == 1  # TINY: 40 iterations, a pass at 20
+    assert r["rows_compared"] == 4  # every trajectory of D at the pass, each t(tau) equal to the run's filter.csv
+    for p in r["passes"]:
+        Q = np.array(p["Q_curve"])
+        assert (Q.argmax(1) == np.array(p["t_tau"])).all()  # t(tau) is the argmax of the mean Q curve (Sec. 3.3)
+        assert np.allclose(p["policy_gap"], -Q[:, 0], atol=1e-4)  # Q_0 = -||a - a^pi||^2 (Eq. 13, sigma_0 = 0)
+        assert np.allclose(p["gain"], Q.max(1) - Q[:, 0], atol=1e-4) and min(p["gain"]) >= 0
+        assert all(-1 <= x <= 1 for x in p["toward"]) and all(0 <= x <= 1 for x in p["samples_above"])
+    assert [g["group"] for g in r["groups"]] == [10, 20]  # weakest first
+    md = tmp_path / "results" / "filter_probe" / "p.md"
+    assert md.exists() and (tmp_path / "figures" / "filter_probe" / "p.png").exists()
+    text = md.read_text()
+    filter_probe.render(md.with_suffix(".json"), tmp_path)  # the report again from the .json alone: the same
+    assert md.read_text() == text
+    other = filter_probe.main([*flags, "--seed", "1", "--root", str(tmp_path), "--name", "q"])  # another run's passes
+    if other["passes"][0]["t_tau"] != r["passes"][0]["t_tau"]:
+        with pytest.raises(SystemExit, match="not the same run"):
+            filter_probe.compare(other["passes"], tmp_path / "run")
+
+
+def test_own_region_and_action_spread():
+    rng = np.random.default_rng(0)
+    lengths = np.full(4, 60)
+    obs = rng.normal(size=(240, 3)).astype(np.float32)
+    obs[120:] += 50  # the second group lies far from the first: every neighbour is from the same group
+    act = np.repeat(np.array([[0.5, 0.5]], np.float32), 240, 0)
+    apart = filter_probe.neighbourhood(obs, act, lengths, np.array([0, 0, 1, 1]))
+    assert np.allclose(apart["own_region"], 1) and np.allclose(apart["action_spread"], 0)  # one action everywhere
+    mixed = filter_probe.neighbourhood(obs[np.r_[0:60, 120:180, 60:120, 180:240]], act, lengths, np.array([0, 1, 1, 0]))
+    assert np.allclose(mixed["own_region"], 0)  # each region holds one trajectory of each group: no neighbour is of its own
+    act2 = act.copy()
+    act2[60:120] = -0.5  # trajectory 1 does otherwise where trajectory 0 goes
+    spread = filter_probe.neighbourhood(obs, act2, lengths, np.array([0, 0, 1, 1]))["action_spread"]
+    assert spread[0] == pytest.approx(2.0) and spread[1] == pytest.approx(2.0) and spread[2] == pytest.approx(0)
+
+
+def test_holdout_scores_a_copy_of_the_training_set_as_the_training_set(tiny_dataset, tmp_path):
+    """reproduction.holdout: trajectories 1 and 3 (every 2nd of each noise level) are held out; here they are copies of
+    0 and 2, so both parts hold the same rows and every loss must come out the same on both."""
+    from reproduction import holdout
+
+    d = dict(np.load(tiny_dataset))
+    rows = np.r_[0:25, 0:25, 50:75, 50:75]
+    for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        d[k] = d[k][rows]
+    d["traj_noise"] = np.array([0.0, 0.0, 0.5, 0.5])
+    np.savez(tmp_path / "copies.npz", **d)
+    r = holdout.main(["--dataset", str(tmp_path / "copies.npz"), *TINY, "--holdout-every", "2", "--root", str(tmp_path)])
+    assert r["held_out_trajectories"] == [1, 3]
+    for c in r["curve"]:
+        assert c["train_denoiser_loss"] == c["held_out_denoiser_loss"] and c["train_policy_error"] == c["held_out_policy_error"]
+    trained = [c for c in r["curve"] if c["iteration"] > 0]
+    assert r["early_stop"]["iteration"] == min(trained, key=lambda c: c["held_out_denoiser_loss"])["iteration"]
+    assert r["curve"][-1]["held_out_denoiser_loss"] < r["curve"][0]["held_out_denoiser_loss"]  # eps_theta learns
+    assert (tmp_path / "results" / "holdout" / "HalfCheetah-v4_copies_seed0.md").exists()
+
+
+def test_holdout_split_keeps_every_level_on_both_sides():
+    from reproduction import holdout
+
+    held = holdout.split(np.array([0] * 10 + [1] * 10 + [2]), 5)
+    assert held.tolist() == [i in (1, 6, 11, 16) for i in range(21)]  # a group of one stays in training
