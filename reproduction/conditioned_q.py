@@ -1,5 +1,13 @@
-"""App. Fig. 5: the conditioned Q-function (Eq. 13) of a trained eps_theta, against Prop. 3.3 and 3.4."""
+"""App. Fig. 5: the conditioned Q-function (Eq. 13) of a trained eps_theta, against Prop. 3.3 and 3.4.
 
+    python -m reproduction.conditioned_q --env Hopper-v4 --seed 3 --at 15625 156250   # results/fig5/
+
+The launcher calls conditioned_q_curves on a finished run. The command line replays a SMILE run (any smile.py flag;
+the same numbers as the command line, see reproduction/replay.py) and takes the curves of its EMA eps_theta at
+each iteration of --at: 15625 and 156250 are the models of 2e6 and 2e7 samples, from one replay."""
+
+import argparse
+import sys
 from pathlib import Path
 
 import torch
@@ -8,25 +16,89 @@ import smile
 from plumbing import ROOT, rundir
 from plumbing.demos import read_demonstrations
 
+STEPS = (3, 5, 7)  # the k of pi^k in the paper's Fig. 5
 
-def conditioned_q_curves(run_dir: Path, steps=(3, 5, 7), seed: int = 0) -> dict:
-    """App. Fig. 5: mean Q_{t'}(pi^0 | pi^k) and Q_{t'}(pi^k | pi^0) over t' = 0..T on the run's data set.
-    The demonstrations are pi^0 (as in the paper); pi^k is them diffused by k steps, a_k = a_0 + sigma_k eps."""
-    args, den, _ = smile.load_run(run_dir)
-    data = read_demonstrations(args.dataset)  # an .npz, minari:<id> or a D4RL .hdf5
-    obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
-    _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
-    gen = torch.Generator().manual_seed(seed)
-    out = {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
-           "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": rundir.git_commit(), "seed": seed,
-           "curves": {}}
+
+def curves(denoiser, obs, act_0, sigmas, steps=STEPS, seed: int = 0) -> dict:
+    """Mean Q_{t'}(pi^0 | pi^k) and Q_{t'}(pi^k | pi^0) over t' = 0..T. The demonstrations are pi^0 (as in the
+    paper); pi^k is them diffused by k steps, a_k = a_0 + sigma_k eps."""
+    gen, out = torch.Generator().manual_seed(seed), {}
     with torch.no_grad():
         for k in steps:
             act_k = smile.q_sample(act_0, sigmas[k], torch.randn(act_0.shape, generator=gen))
             # Prop. 3.3: data a_0 ~ pi^0, argument a~ ~ pi^k: argmax_t' should be k
-            q = smile.conditioned_q(den, obs, act_0, act_k, sigmas).mean(0)
-            out["curves"][f"pi0|pi{k}"] = q.tolist()
+            out[f"pi0|pi{k}"] = smile.conditioned_q(denoiser, obs, act_0, act_k, sigmas).mean(0).tolist()
             # Prop. 3.4: data a_k ~ pi^k, argument a~ ~ pi^0 (the cleaner one): argmax_t' should be 0
-            q = smile.conditioned_q(den, obs, act_k, act_0, sigmas).mean(0)
-            out["curves"][f"pi{k}|pi0"] = q.tolist()
+            out[f"pi{k}|pi0"] = smile.conditioned_q(denoiser, obs, act_k, act_0, sigmas).mean(0).tolist()
     return out
+
+
+def argmaxes(c: dict) -> dict:
+    """{name: (argmax t', the t' the proposition wants)}: Prop. 3.3 wants k for pi0|pik, Prop. 3.4 wants 0."""
+    return {n: (max(range(len(q)), key=q.__getitem__), int(n.split("|")[1][2:]) if n.startswith("pi0|") else 0)
+            for n, q in c.items()}
+
+
+def conditioned_q_curves(run_dir: Path, steps=STEPS, seed: int = 0) -> dict:
+    """App. Fig. 5 from a finished run's model.pt, on the run's data set."""
+    args, den, _ = smile.load_run(run_dir)
+    data = read_demonstrations(args.dataset)  # an .npz, minari:<id> or a D4RL .hdf5
+    obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
+    _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
+    return {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
+            "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": rundir.git_commit(), "seed": seed,
+            "curves": curves(den, obs, act_0, sigmas, steps, seed)}
+
+
+def replay_curves(args, at: list) -> dict:
+    """{iteration: curves} of the EMA eps_theta of a replayed run at each iteration of `at` (the last ends it)."""
+    from tqdm import tqdm
+
+    from reproduction.replay import prepare
+
+    _, data, _, state, (obs_all, act_all, traj_id) = prepare(args)
+    obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
+    out, bar = {}, tqdm(total=max(at), desc=f"replaying SMILE on {args.env}", unit="it", mininterval=2)
+
+    def save(state):  # every iteration (eval_every 1 below); the curves where asked
+        if state.iteration in at and state.iteration not in out:
+            out[state.iteration] = curves(state.ema_denoiser, obs, act_0, state.sigmas)
+
+    args.eval_every, args.iterations = 1, max(at)  # no evaluation is run (NaN): the numbers stay the run's
+    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(save=save, step=lambda: bar.update(1)))
+    bar.close()
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any other flag goes to smile.py's parser.")
+    ap.add_argument("--at", type=int, nargs="+", default=[15625, 156250], help="iterations whose eps_theta to take "
+                    "(default: 2e6 and 2e7 samples at the batch of 128)")
+    ap.add_argument("--root", type=Path, default=ROOT, help="write results/fig5/ under this folder")
+    a, rest = ap.parse_known_args(argv)
+    if min(a.at) < 1:
+        ap.error("--at takes positive iterations")
+    args = smile.parse_args(rest)
+    commit = rundir.git_commit()  # the code that runs, taken before the long part
+    by_iteration = replay_curves(args, sorted(set(a.at)))
+    result = {"command": " ".join(["python -m reproduction.conditioned_q"] + rundir.recorded_argv(rest)
+                                  + ["--at", *map(str, sorted(set(a.at)))]),
+              "env": args.env, "seed": args.seed, "T": args.T, "git_commit": commit,
+              "dataset": rundir.repo_path(args.dataset), "models": [
+                  {"iteration": it, "samples": it * args.batch_size, "curves": c,
+                   "argmax": {n: list(v) for n, v in argmaxes(c).items()}} for it, c in sorted(by_iteration.items())]}
+    from plumbing.demos import source_sha256
+
+    result["dataset_sha256"] = source_sha256(args.dataset)
+    out = a.root / "results" / "fig5" / f"{args.env}_seed{args.seed}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rundir.write_text(out, rundir.strict_json(result) + "\n")
+    for m in result["models"]:
+        print(f"{m['samples']:.0e} samples: " + ", ".join(f"{n} argmax {k} (want {w})" for n, (k, w) in m["argmax"].items()),
+              file=sys.stderr)
+    print(f"wrote {rundir.repo_path(out)}", file=sys.stderr)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -30,7 +30,7 @@ from scipy import stats as sstats
 
 import smile
 from plumbing import ROOT, demos, rundir
-from plumbing.flags import seed_everything
+from reproduction.replay import prepare
 
 K_NEIGHBOURS, STATES_PER_TRAJ = 10, 50
 
@@ -93,15 +93,7 @@ def replay(args, until: int) -> tuple:
     """Train SMILE as smile.py would up to `until` iterations and take every filter pass apart on the way."""
     from tqdm import tqdm
 
-    torch.set_num_threads(args.threads)
-    seed_everything(args.seed)  # as rundir.launch, before anything is built: the same initial weights
-    env = rundir.make_env(args.env)
-    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
-    device = torch.device("cpu")
-    obs_all, act_all, traj_id = demos.as_tensors(data, device)
-    obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None
-    state = smile.TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device,
-                             obs_stats)
+    _, data, _, state, (obs_all, act_all, traj_id) = prepare(args)
     passes, bar = [], tqdm(total=until, desc=f"replaying SMILE on {args.env}", unit="it", mininterval=2)
 
     def save(state):  # called after the filter pass of an evaluated iteration: the pass's models are unchanged
@@ -303,7 +295,7 @@ def main(argv=None):
     args = smile.parse_args(rest)
     if not args.filter or args.naive_spl:
         ap.error("the probe takes apart the self-motivated filter: drop --no-filter / --naive-spl")
-    until = args.iterations
+    until, commit = args.iterations, rundir.git_commit()  # the code that runs, taken before the long part
     data, passes = replay(args, until)
     if not passes:
         ap.error(f"no filter pass before iteration {until} (one every --filter-every {args.filter_every})")
@@ -311,7 +303,7 @@ def main(argv=None):
     where = neighbourhood(data["observations"], data["actions"], data["traj_lengths"], group, args.seed)
     traj = {"return": np.asarray(data["traj_returns"], float), **where}
     result = {"command": " ".join(["python -m reproduction.filter_probe"] + rundir.recorded_argv(rest)),
-              "seed": args.seed, "git_commit": rundir.git_commit(), "dataset": rundir.repo_path(args.dataset),
+              "seed": args.seed, "git_commit": commit, "dataset": rundir.repo_path(args.dataset),
               "dataset_sha256": demos.source_sha256(args.dataset), "iterations": until, "grouped_by": kind,
               "threshold": args.filter_threshold, "trajectories": {k: np.round(v, 5).tolist() for k, v in traj.items()},
               "group_of_trajectory": group.tolist(), "passes": passes}

@@ -23,7 +23,7 @@ import torch
 
 import smile
 from plumbing import ROOT, demos, evaluation, rundir
-from plumbing.flags import seed_everything
+from reproduction.replay import prepare
 
 PROBE_ROWS, PROBE_SEED = 20_000, 12345  # rows per part scored at each evaluation; their t and eps
 
@@ -73,26 +73,25 @@ class Scorer:
 def run(args, every: int) -> dict:
     from tqdm import tqdm
 
-    torch.set_num_threads(args.threads)
-    seed_everything(args.seed)
-    env = rundir.make_env(args.env)
-    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
-    ck, noise = data.get("traj_checkpoint"), data.get("traj_noise")
-    labelled = noise is not None and np.all(np.isfinite(np.asarray(noise, float)))
-    group = np.asarray(ck if ck is not None else noise if labelled else np.zeros(len(data["traj_lengths"])), float)
-    held = split(group, every)
-    if held.all() or not held.any():
-        raise SystemExit(f"--holdout-every {every} leaves no trajectory on one side of the split")
-    train_part, held_part = subset(data, np.flatnonzero(~held)), subset(data, np.flatnonzero(held))
-    # the best trajectories: noise 0, else the best checkpoint's, else every one
-    best_of = lambda part, mask: (np.asarray(part["traj_noise"]) == 0 if labelled else  # noqa: E731
-                                  group[mask] == group.max() if ck is not None else np.ones(mask.sum(), bool))
-    obs_all, act_all, traj_id = demos.as_tensors(train_part, "cpu")
-    obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None
-    state = smile.TrainState(args, obs_all.shape[1], act_all.shape[1], len(train_part["traj_lengths"]), len(obs_all),
-                             torch.device("cpu"), obs_stats)
-    scorers = {"train": Scorer(train_part, best_of(train_part, ~held), args, args.T),
-               "held_out": Scorer(held_part, best_of(held_part, held), args, args.T)}
+    held = {}
+
+    def select(data):  # the training part; the held-out one is kept for the scorers
+        ck, noise = data.get("traj_checkpoint"), data.get("traj_noise")
+        labelled = noise is not None and np.all(np.isfinite(np.asarray(noise, float)))
+        group = np.asarray(ck if ck is not None else noise if labelled else np.zeros(len(data["traj_lengths"])), float)
+        mask = split(group, every)
+        if mask.all() or not mask.any():
+            raise SystemExit(f"--holdout-every {every} leaves no trajectory on one side of the split")
+        # the best trajectories: noise 0, else the best checkpoint's, else every one
+        best = (np.asarray(noise) == 0 if labelled else group == group.max() if ck is not None
+                else np.ones(len(group), bool))
+        held.update(mask=mask, best=best, part=subset(data, np.flatnonzero(mask)))
+        return subset(data, np.flatnonzero(~mask))
+
+    env, data, train_part, state, (obs_all, act_all, traj_id) = prepare(args, select)
+    held_part, best = held["part"], held["best"]
+    held = held["mask"]
+    scorers = {"train": Scorer(train_part, best[~held], args, args.T), "held_out": Scorer(held_part, best[held], args, args.T)}
     eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
     bar, curve = tqdm(total=args.iterations, desc=f"SMILE on {args.env}, {held.sum()} trajectories held out",
                       unit="it", mininterval=2), []
@@ -166,10 +165,11 @@ def main(argv=None):
     if a.holdout_every < 2:
         ap.error("--holdout-every must be at least 2")
     args = smile.parse_args(rest)
+    commit = rundir.git_commit()  # the code that runs, taken before the long part
     probed = run(args, a.holdout_every)  # first: a bad data set is one line from load_dataset
     result = {"command": " ".join(["python -m reproduction.holdout"] + rundir.recorded_argv(
                   (["--holdout-every", str(a.holdout_every)] if a.holdout_every != 5 else []) + rest)),
-              "seed": args.seed, "git_commit": rundir.git_commit(), "dataset": rundir.repo_path(args.dataset),
+              "seed": args.seed, "git_commit": commit, "dataset": rundir.repo_path(args.dataset),
               "dataset_sha256": demos.source_sha256(args.dataset), **probed}
     name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_seed{args.seed}"
     md, png = a.root / "results" / "holdout" / f"{name}.md", a.root / "figures" / "holdout" / f"{name}.png"

@@ -84,3 +84,20 @@ def test_holdout_split_keeps_every_level_on_both_sides():
 
     held = holdout.split(np.array([0] * 10 + [1] * 10 + [2]), 5)
     assert held.tolist() == [i in (1, 6, 11, 16) for i in range(21)]  # a group of one stays in training
+
+
+def test_fig5_replay_gives_the_curves_of_the_runs_own_model(tiny_dataset, tmp_path):
+    """reproduction.conditioned_q's replay at the run's last iteration has the eps_theta the run saved."""
+    from reproduction import conditioned_q
+
+    flags = ["--dataset", str(tiny_dataset), *TINY]
+    run_cli(*flags, "--out", str(tmp_path / "run"))
+    saved = conditioned_q.conditioned_q_curves(tmp_path / "run")["curves"]
+    r = conditioned_q.main([*flags, "--at", "5", "40", "--root", str(tmp_path)])
+    assert [m["iteration"] for m in r["models"]] == [5, 40] and [m["samples"] for m in r["models"]] == [160, 1280]
+    for name, q in saved.items():
+        np.testing.assert_allclose(r["models"][1]["curves"][name], q, rtol=1e-5, atol=1e-6)
+        assert r["models"][1]["argmax"][name][0] == int(np.argmax(q))
+    assert r["models"][0]["curves"] != r["models"][1]["curves"]  # the 5-iteration model is another one (after 20 the filter may freeze eps_theta)
+    assert {n: w for n, (_, w) in r["models"][0]["argmax"].items()} == {
+        "pi0|pi3": 3, "pi3|pi0": 0, "pi0|pi5": 5, "pi5|pi0": 0, "pi0|pi7": 7, "pi7|pi0": 0}
