@@ -22,6 +22,8 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
                        paper does), the online baselines at their full default of 1e6 environment steps; anything
                        else is "not comparable"
     seeds              fewer than MIN_SEEDS per method: inconclusive whatever the numbers
+    Fig. 5's argmaxes  per seed, argmax_t' of the conditioned Q curve; Prop. 3.3 (= k) and 3.4 (= 0) hold when the t
+                       interval of the mean over seeds lies within one step of the wanted t' (argmax_within)
 
 Why Welch t and not rliable's percentile bootstrap: the former rule (the bootstrap interval of P(A > B) against
 0.5, no margin) called two identical methods different about 20% of the time at 3 seeds (11% "holds", 9% "does
@@ -272,6 +274,20 @@ def reaches_expert(runs: list, env: str) -> dict:
     mean, lo, hi = t_interval(normalised(scores, env, expert))
     return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean(scores)),
             "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
+
+
+def argmax_within(argmaxes, lo: float, hi: float) -> dict:
+    """Fig. 5's claims from one argmax t' per seed: "Prop. 3.3, argmax_t' Q(pi^0 | pi^k) = k" is decided as "within
+    [k - 1, k + 1]", Prop. 3.4's "= 0" as "within [0, 1]" (one step: t' is an integer and the schedule's steps are
+    small). Holds when the 95% t interval of the mean argmax lies inside [lo, hi], does not hold when it lies wholly
+    outside, else inconclusive. Seeds that all agree give a point interval."""
+    mean, a, b = t_interval(argmaxes)
+    n = len(argmaxes)
+    if n < MIN_SEEDS:
+        v = f"inconclusive ({n} seed{'s' if n != 1 else ''} < {MIN_SEEDS})"
+    else:
+        v = "holds" if lo <= a and b <= hi else "does not hold" if b < lo or a > hi else "inconclusive"
+    return {"n": n, "mean": mean, "ci": (a, b), "verdict": v}
 
 
 def beats(runs_a: list, runs_b: list, env: str) -> dict:

@@ -192,3 +192,12 @@ def test_the_scale_is_the_experts_30_episode_reference_when_the_data_came_from_i
     assert stats.reaches_expert(runs, "Ant-v4")["normalised_mean"] == pytest.approx(0.75)
     other = [fake_run([0, 3000, 3000], expert=3500.0) for _ in range(3)]  # data made from another expert
     assert stats.reference_of(other, "Ant-v4") == 3500.0
+
+
+def test_fig5_argmax_claims_within_one_step():
+    assert stats.argmax_within([5, 5, 5, 5, 5], 4, 6)["verdict"] == "holds"  # every seed at k: a point interval
+    assert stats.argmax_within([4, 5, 6, 5, 5], 4, 6)["verdict"] == "holds"
+    assert stats.argmax_within([2, 2, 3, 2, 2], 4, 6)["verdict"] == "does not hold"  # Prop. 3.3 missed by two steps
+    assert stats.argmax_within([0, 0, 0], 0, 1)["verdict"] == "holds"  # Prop. 3.4
+    assert stats.argmax_within([1, 4, 6], 4, 6)["verdict"] == "inconclusive"  # wide: neither inside nor outside
+    assert stats.argmax_within([5, 5], 4, 6)["verdict"].startswith("inconclusive (2 seeds")
