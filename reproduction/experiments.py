@@ -79,6 +79,7 @@ class Profile:
     data_dir: str | None  # None: the default data/<env>/; else a folder of this profile's own data sets
     task_seeds: dict | None = None  # env -> its seeds for Fig. 2 / Tab. 2 where fewer than `seeds`
     reverse_seeds: list | None = None  # seeds of the naive reverse runs (default: `seeds`)
+    fraction_seeds: list | None = None  # seeds of the Fig. 7 runs (default: `seeds`; one in smoke and quick)
     ablation_tasks: list = field(default_factory=list)  # the SMILE-vs-BC ablation: (env, setup) ...
     ablation_methods: list = field(default_factory=list)  # ... x these methods (SMILE_ABLATIONS, smile, bc) x seeds
     ablation_long: list = field(default_factory=list)  # (env, setup, method): seed 0 at the default budget (2e7)
@@ -155,15 +156,17 @@ PROFILES = {
     # MAIN5: the verdicts at the paper's 5 seeds and equal budgets (results/main5/claims.md): SMILE, w/o filtering,
     # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup (mixtures of
     # real SAC policies, no added noise) at 2e7 on Hopper, HalfCheetah and Walker2d, GAIL and RIL-Co at their
-    # default 1e6 env steps. Seeds 0-2 of runs main3 made with the same
+    # default 1e6 env steps; Fig. 7 (5% and 14% expert data, SMILE at 2e7 against RIL-Co at 1e6, for "beats and is
+    # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. Seeds 0-2 of runs main3 made with the same
     # command on a clean tree are adopted from results/main3/ (adopt()); `--estimate` gives the rest's core-hours
     "main5": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
         ckpt_tasks=["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
-        fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[],
-        online_budget=[], fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
+        fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], fraction_seeds=[0, 1, 2],
+        long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
+        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
     # the defaults' runs are main3's (adopted). Stage 2 (the other three tasks) only for an arm that passes stage 1
     "shortfall": Profile(
@@ -276,6 +279,8 @@ def plan(profile: str) -> list[Run]:
                      for m in p.ckpt_methods]
         for f in FRACTIONS:
             if profile in ("smoke", "quick") and seed != p.seeds[0]:  # Fig. 7: one seed in smoke and quick
+                continue
+            if p.fraction_seeds is not None and seed not in p.fraction_seeds:
                 continue
             for env in p.fraction_tasks:
                 runs += [make_run(profile, f"fraction{f:g}", env, m, seed, dataset_path(profile, env, "noise", f),

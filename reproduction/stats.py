@@ -276,6 +276,30 @@ def reaches_expert(runs: list, env: str) -> dict:
             "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
 
 
+def second_half_spread(agg: dict, env: str, expert: float) -> float:
+    """Fig. 7's stability of one run: the standard deviation of its normalised mean evaluation returns over the
+    second half of the run (the evaluations run_score averages)."""
+    end = agg["progress"][-1]["samples"]
+    x = [p["return_mean"] for p in agg["progress"] if p["samples"] >= end / 2]
+    return float(np.std(normalised(x, env, expert)))
+
+
+def steadier(runs_a: list, runs_b: list, env: str) -> dict:
+    """Claim "A is more stable than B" (Fig. 7): d = mean spread of B - mean spread of A over seeds (second_half_spread),
+    with the rule of beats (Welch t interval against +-MARGIN) and its budgets."""
+    runs_a, runs_b, budget = comparable(runs_a, runs_b)
+    if runs_a is None:
+        return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "spread_a": float("nan"),
+                "spread_b": float("nan"), "budget": budget, "verdict": "not comparable"}
+    expert = reference_of(runs_a, env)
+    xa = np.array([second_half_spread(r, env, expert) for r in runs_a])
+    xb = np.array([second_half_spread(r, env, expert) for r in runs_b])
+    d, lo, hi = welch_interval(xb, xa)
+    return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xb, xa),
+            "spread_a": float(xa.mean()), "spread_b": float(xb.mean()), "budget": budget,
+            "verdict": difference_verdict(lo, hi, min(len(runs_a), len(runs_b)))}
+
+
 def argmax_within(argmaxes, lo: float, hi: float) -> dict:
     """Fig. 5's claims from one argmax t' per seed: "Prop. 3.3, argmax_t' Q(pi^0 | pi^k) = k" is decided as "within
     [k - 1, k + 1]", Prop. 3.4's "= 0" as "within [0, 1]" (one step: t' is an integer and the schedule's steps are

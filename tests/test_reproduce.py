@@ -72,7 +72,11 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
     main5 = ex.plan("main5")  # the verdicts at five seeds and equal budgets: every run at its method's default budget
     assert len({r.out for r in main5}) == len(main5) and {r.seed for r in main5} == {0, 1, 2, 3, 4}
-    assert {r.group for r in main5} == {"main", "checkpoints"} and {r.env for r in main5} == set(ex.TASKS)
+    assert {r.group for r in main5} == {"main", "checkpoints", "fraction0.05", "fraction0.14"}
+    assert {r.env for r in main5} == set(ex.TASKS)
+    fraction = [r for r in main5 if r.group.startswith("fraction")]  # Fig. 7: 3 seeds, SMILE and RIL-Co, 2 tasks
+    assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco") for s in (0, 1, 2)}
+    assert {ex.budget_of(r) for r in fraction if r.method == "smile"} == {2e7}
     assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5)
     shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main3
     arms = {r.method: r.argv[r.argv.index("--out") + 2:] for r in shortfall}

@@ -201,3 +201,15 @@ def test_fig5_argmax_claims_within_one_step():
     assert stats.argmax_within([0, 0, 0], 0, 1)["verdict"] == "holds"  # Prop. 3.4
     assert stats.argmax_within([1, 4, 6], 4, 6)["verdict"] == "inconclusive"  # wide: neither inside nor outside
     assert stats.argmax_within([5, 5], 4, 6)["verdict"].startswith("inconclusive (2 seeds")
+
+
+def test_steadier_compares_the_spread_over_the_second_half():
+    # the same mean, but RIL-Co swings by +-300 between evaluations where SMILE holds still: SMILE is steadier
+    calm = [fake_run([0, 500, 800, 800, 800, 800 + k]) for k in range(5)]
+    swings = [fake_run([0, 400, 500, 1100, 500, 1100 - k], samples_per_eval=250_000, variant="rilco") for k in range(5)]
+    res = stats.steadier(calm, swings, "X")
+    assert res["verdict"] == "holds" and res["spread_a"] < 0.01 and res["spread_b"] == pytest.approx(np.std([1.1, 0.5, 1.1]), abs=0.002)
+    assert stats.steadier(swings, calm, "X")["verdict"] == "does not hold"
+    assert stats.second_half_spread(swings[0], "X", 1000.0) == pytest.approx(np.std([1.1, 0.5, 1.1]))  # from 625k on
+    short = [fake_run([0, 400, 500, 1100], samples_per_eval=100_000, variant="rilco") for _ in range(3)]  # 3e5 env steps
+    assert stats.steadier(calm, short, "X")["verdict"] == "not comparable"
