@@ -53,11 +53,11 @@ def subset(data: dict, trajs: np.ndarray) -> dict:
 class Scorer:
     """Eq. 8 and the policy error on a fixed sample of rows, with fixed t and eps."""
 
-    def __init__(self, part: dict, best: np.ndarray, args, T: int):
+    def __init__(self, part: dict, best: np.ndarray, args, T: int, in_d: bool = False):
         gen = torch.Generator().manual_seed(PROBE_SEED)
-        obs, act, _ = demos.as_tensors(part, "cpu")
+        obs, act, traj = demos.as_tensors(part, "cpu")
         pick = torch.randperm(len(obs), generator=gen)[:PROBE_ROWS]
-        self.obs, self.act = obs[pick], act[pick]
+        self.obs, self.act, self.traj, self.in_d = obs[pick], act[pick], traj[pick], in_d
         self.t, self.eps = smile.draw_t_eps(len(pick), act.shape[1], T, gen, "cpu")
         best_rows = torch.as_tensor(rows_of(part["traj_lengths"], np.flatnonzero(best)))
         self.best_obs, self.best_act = obs[best_rows], act[best_rows]
@@ -67,7 +67,12 @@ class Scorer:
         with torch.no_grad():
             d = smile.denoiser_loss(state.ema_denoiser, self.obs, self.act, self.t, self.eps, state.sigmas, self.kind)
             p = (state.ema_policy(self.best_obs) - self.best_act).pow(2).mean() if len(self.best_obs) else torch.tensor(float("nan"))
-        return {"denoiser_loss": float(d), "policy_error": float(p)}
+            out = {"denoiser_loss": float(d), "policy_error": float(p)}
+            if self.in_d:  # the training part: also on the rows of the trajectories still in D (what eps_theta trains on)
+                m = state.kept_traj[self.traj]
+                out["denoiser_loss_in_D"] = float(smile.denoiser_loss(state.ema_denoiser, self.obs[m], self.act[m], self.t[m],
+                                                                     self.eps[m], state.sigmas, self.kind))
+        return out
 
 
 def run(args, every: int) -> dict:
@@ -91,7 +96,8 @@ def run(args, every: int) -> dict:
     env, data, train_part, state, (obs_all, act_all, traj_id) = prepare(args, select)
     held_part, best = held["part"], held["best"]
     held = held["mask"]
-    scorers = {"train": Scorer(train_part, best[~held], args, args.T), "held_out": Scorer(held_part, best[held], args, args.T)}
+    scorers = {"train": Scorer(train_part, best[~held], args, args.T, in_d=True),
+               "held_out": Scorer(held_part, best[held], args, args.T)}
     eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
     bar, curve = tqdm(total=args.iterations, desc=f"SMILE on {args.env}, {held.sum()} trajectories held out",
                       unit="it", mininterval=2), []
@@ -123,11 +129,14 @@ def report(result: dict, md: Path, png: Path):
              f"{result['dataset_sha256'][:12]}...), {len(result['held_out_trajectories'])} trajectories held out", "",
              f"Stopping at the lowest held-out denoiser loss (iteration {e['iteration']}): return {e['return_mean']:.1f}; "
              f"at the end: {e['last_return_mean']:.1f}; best evaluation: {e['best_return_mean']:.1f}.", "",
-             "| iteration | return | trajectories | denoiser loss train / held out | policy error to the best, train / held out |",
+             "denoiser loss on D: on the training rows of the trajectories the filter still keeps (what eps_theta trains "
+             "on); train: on every training row.", "",
+             "| iteration | return | trajectories | denoiser loss on D / train / held out | policy error to the best, train / held out |",
              "|---|---|---|---|---|"]
     for r in c:
+        in_d = r.get("train_denoiser_loss_in_D", float("nan"))
         lines.append(f"| {r['iteration']} | {r['return_mean']:.1f} +- {r['return_std']:.1f} | {r['n_trajectories']} | "
-                     f"{r['train_denoiser_loss']:.4f} / {r['held_out_denoiser_loss']:.4f} | "
+                     f"{in_d:.4f} / {r['train_denoiser_loss']:.4f} / {r['held_out_denoiser_loss']:.4f} | "
                      f"{r['train_policy_error']:.4f} / {r['held_out_policy_error']:.4f} |")
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text("\n".join(lines) + "\n")
@@ -145,6 +154,8 @@ def report(result: dict, md: Path, png: Path):
     ax[0].legend(fontsize=7)
     for a, key, title in [(ax[1], "denoiser_loss", "eps_theta loss (Eq. 8)"),
                           (ax[2], "policy_error", "pi_phi error to the best trajectories")]:
+        if key == "denoiser_loss" and "train_denoiser_loss_in_D" in c[0]:
+            a.plot(x[1:], [r["train_denoiser_loss_in_D"] for r in c][1:], label="on D (kept)")
         a.plot(x[1:], [r[f"train_{key}"] for r in c][1:], label="train")
         a.plot(x[1:], [r[f"held_out_{key}"] for r in c][1:], label="held out")
         a.set(xlabel="samples (1e6)", title=title)

@@ -73,6 +73,8 @@ def test_holdout_scores_a_copy_of_the_training_set_as_the_training_set(tiny_data
     assert r["held_out_trajectories"] == [1, 3]
     for c in r["curve"]:
         assert c["train_denoiser_loss"] == c["held_out_denoiser_loss"] and c["train_policy_error"] == c["held_out_policy_error"]
+        if c["n_trajectories"] == 2:  # every training trajectory still in D: "on D" is the whole training part
+            assert c["train_denoiser_loss_in_D"] == pytest.approx(c["train_denoiser_loss"], rel=1e-6)
     trained = [c for c in r["curve"] if c["iteration"] > 0]
     assert r["early_stop"]["iteration"] == min(trained, key=lambda c: c["held_out_denoiser_loss"])["iteration"]
     assert r["curve"][-1]["held_out_denoiser_loss"] < r["curve"][0]["held_out_denoiser_loss"]  # eps_theta learns
