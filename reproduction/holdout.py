@@ -170,7 +170,7 @@ def report(result: dict, md: Path, png: Path):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any other flag goes to smile.py's parser.")
     ap.add_argument("--holdout-every", type=int, default=5, help="hold out every k-th trajectory of each level (k >= 2)")
-    ap.add_argument("--name", help="file name under results/holdout/ (default: <env>_<data set>_seed<k>)")
+    ap.add_argument("--name", help="file name under results/holdout/ (default: <env>_<data set>_<variant>_seed<k>)")
     ap.add_argument("--root", type=Path, default=ROOT, help="write results/ and figures/ under this folder")
     a, rest = ap.parse_known_args(argv)
     if a.holdout_every < 2:
@@ -182,7 +182,7 @@ def main(argv=None):
                   (["--holdout-every", str(a.holdout_every)] if a.holdout_every != 5 else []) + rest)),
               "seed": args.seed, "git_commit": commit, "dataset": rundir.repo_path(args.dataset),
               "dataset_sha256": demos.source_sha256(args.dataset), **probed}
-    name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_seed{args.seed}"
+    name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_{args.variant}_seed{args.seed}"
     md, png = a.root / "results" / "holdout" / f"{name}.md", a.root / "figures" / "holdout" / f"{name}.png"
     md.parent.mkdir(parents=True, exist_ok=True)
     rundir.write_text(md.with_suffix(".json"), rundir.strict_json(result) + "\n")

@@ -78,7 +78,7 @@ def test_holdout_scores_a_copy_of_the_training_set_as_the_training_set(tiny_data
     trained = [c for c in r["curve"] if c["iteration"] > 0]
     assert r["early_stop"]["iteration"] == min(trained, key=lambda c: c["held_out_denoiser_loss"])["iteration"]
     assert r["curve"][-1]["held_out_denoiser_loss"] < r["curve"][0]["held_out_denoiser_loss"]  # eps_theta learns
-    assert (tmp_path / "results" / "holdout" / "HalfCheetah-v4_copies_seed0.md").exists()
+    assert (tmp_path / "results" / "holdout" / "HalfCheetah-v4_copies_smile_seed0.md").exists()
 
 
 def test_holdout_split_keeps_every_level_on_both_sides():
