@@ -1,12 +1,13 @@
 """Does SMILE overfit its demonstrations? Its losses on held-out trajectories over training, beside its return.
 
     python -m reproduction.holdout --env Reacher-v4 --num-samples 4e6        # any smile.py flag goes through
-    python -m reproduction.holdout --env Humanoid-v4 --num-samples 4e6 --holdout-every 5
+    python -m reproduction.holdout --env Reacher-v4 --num-samples 1e7 --no-filter   # SMILE w/o filtering
 
 Holds out every --holdout-every-th trajectory of each noise level (or checkpoint; default every 5th: a fifth of the
 data, every level kept in both parts), trains SMILE with smile.py's flags on the rest in this process (smile.train,
 the same loop), and at every evaluation measures on both parts, with draws of t and eps fixed for the whole run:
-  denoiser loss   Eq. 8 (the run's --denoiser-loss) on the trajectories' own actions
+  denoiser loss   Eq. 8 (the run's --denoiser-loss) on the trajectories' own actions: held out, every training row,
+                  and the training rows of the trajectories still in D (what eps_theta is trained on)
   policy error    ||pi_phi(s) - a||^2 / |A| against the actions of the noise-0 (best) trajectories: how close the
                   policy comes to the expert on states it was, and was not, trained on
 and the policy's return (the run's evaluation). A held-out loss that turns up while the training loss goes down is
