@@ -168,12 +168,38 @@ def report(result: dict, md: Path, png: Path):
     plt.close(fig)
 
 
+def early_stop_verdict(paths: list) -> dict:
+    """Over seeds: "stopping at the lowest held-out loss beats running to the end", by the claims rule on the
+    normalised returns at the stop and at the end (stats.welch_interval, difference_verdict)."""
+    from reproduction import stats
+
+    runs = [rundir.read_json(Path(p)) for p in paths]
+    env = {r["command"].split("--env ")[1].split()[0] for r in runs}
+    if len(env) != 1:
+        raise SystemExit(f"the probes are of several tasks: {sorted(env)}")
+    env = env.pop()
+    ref = stats.expert_reference(env)  # the scale's 1: the probes train on the shipped expert's data sets
+    stop = stats.normalised([r["early_stop"]["return_mean"] for r in runs], env, ref)
+    end = stats.normalised([r["early_stop"]["last_return_mean"] for r in runs], env, ref)
+    d, lo, hi = stats.welch_interval(stop, end)
+    return {"env": env, "seeds": [r["seed"] for r in runs], "stop": stop.round(3).tolist(), "end": end.round(3).tolist(),
+            "d": d, "ci": (lo, hi), "verdict": stats.difference_verdict(lo, hi, len(runs)),
+            "commands": [r["command"] for r in runs], "commits": [r["git_commit"] for r in runs]}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any other flag goes to smile.py's parser.")
     ap.add_argument("--holdout-every", type=int, default=5, help="hold out every k-th trajectory of each level (k >= 2)")
     ap.add_argument("--name", help="file name under results/holdout/ (default: <env>_<data set>_<variant>_seed<k>)")
     ap.add_argument("--root", type=Path, default=ROOT, help="write results/ and figures/ under this folder")
+    ap.add_argument("--verdict", nargs="+", type=Path, metavar="JSON", help="only decide, over these probes' seeds, "
+                    "whether stopping at the lowest held-out loss beats the end (the claims rule), then exit")
     a, rest = ap.parse_known_args(argv)
+    if a.verdict:
+        v = early_stop_verdict(a.verdict)
+        print(f"{v['env']}, seeds {v['seeds']}: normalised return at the stop {v['stop']} vs at the end {v['end']}; "
+              f"d = {v['d']:+.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]: stopping early {v['verdict']}")
+        return v
     if a.holdout_every < 2:
         ap.error("--holdout-every must be at least 2")
     args = smile.parse_args(rest)

@@ -1,6 +1,8 @@
 """The filter probe (reproduction/filter_probe.py): it replays smile.py's filter passes exactly, and its measures of
 where a trajectory lies mean what they say."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -103,3 +105,19 @@ def test_fig5_replay_gives_the_curves_of_the_runs_own_model(tiny_dataset, tmp_pa
     assert r["models"][0]["curves"] != r["models"][1]["curves"]  # the 5-iteration model is another one (after 20 the filter may freeze eps_theta)
     assert {n: w for n, (_, w) in r["models"][0]["argmax"].items()} == {
         "pi0|pi3": 3, "pi3|pi0": 0, "pi0|pi5": 5, "pi5|pi0": 0, "pi0|pi7": 7, "pi7|pi0": 0}
+
+
+def test_early_stop_verdict_over_seeds(tmp_path):
+    """holdout --verdict: the claims rule on the normalised returns at the lowest held-out loss against the end."""
+    from reproduction import holdout, stats
+
+    paths = []
+    for seed, (stop, end) in enumerate([(-7.0, -20.0), (-7.5, -22.0), (-6.8, -19.0)]):
+        paths.append(tmp_path / f"s{seed}.json")
+        paths[-1].write_text(json.dumps({"command": "python -m reproduction.holdout --env Reacher-v4", "seed": seed,
+                                         "git_commit": "x", "early_stop": {"return_mean": stop, "last_return_mean": end}}))
+    v = holdout.early_stop_verdict(paths)
+    assert v["verdict"] == "holds" and v["d"] > 0 and v["seeds"] == [0, 1, 2]
+    ref = stats.expert_reference("Reacher-v4")
+    assert v["stop"][0] == pytest.approx(float(stats.normalised([-7.0], "Reacher-v4", ref)[0]), abs=1e-3)
+    assert holdout.early_stop_verdict(paths[:2])["verdict"].startswith("inconclusive (2 seeds")
