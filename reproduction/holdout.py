@@ -182,9 +182,13 @@ def early_stop_verdict(paths: list) -> dict:
     stop = stats.normalised([r["early_stop"]["return_mean"] for r in runs], env, ref)
     end = stats.normalised([r["early_stop"]["last_return_mean"] for r in runs], env, ref)
     d, lo, hi = stats.welch_interval(stop, end)
-    return {"env": env, "seeds": [r["seed"] for r in runs], "stop": stop.round(3).tolist(), "end": end.round(3).tolist(),
-            "d": d, "ci": (lo, hi), "verdict": stats.difference_verdict(lo, hi, len(runs)),
-            "commands": [r["command"] for r in runs], "commits": [r["git_commit"] for r in runs]}
+    return {"env": env, "seeds": [r["seed"] for r in runs], "stop_iterations": [r["early_stop"].get("iteration")
+                                                                                for r in runs],
+            "stop": stop.round(3).tolist(), "end": end.round(3).tolist(), "d": d, "ci": (lo, hi),
+            "p": stats.permutation_p(stop, end), "verdict": stats.difference_verdict(lo, hi, len(runs)),
+            "probes": [rundir.repo_path(p) for p in paths], "commands": [r["command"] for r in runs],
+            "commits": [r["git_commit"] for r in runs], "dataset_sha256": sorted({r.get("dataset_sha256") for r in runs
+                                                                                 if r.get("dataset_sha256")})}
 
 
 def main(argv=None):
@@ -193,12 +197,19 @@ def main(argv=None):
     ap.add_argument("--name", help="file name under results/holdout/ (default: <env>_<data set>_<variant>_seed<k>)")
     ap.add_argument("--root", type=Path, default=ROOT, help="write results/ and figures/ under this folder")
     ap.add_argument("--verdict", nargs="+", type=Path, metavar="JSON", help="only decide, over these probes' seeds, "
-                    "whether stopping at the lowest held-out loss beats the end (the claims rule), then exit")
+                    "whether stopping at the lowest held-out loss beats the end (the claims rule); writes "
+                    "results/holdout/<env>_early_stop_verdict.json, then exits")
     a, rest = ap.parse_known_args(argv)
     if a.verdict:
         v = early_stop_verdict(a.verdict)
+        v = {"command": " ".join(["python -m reproduction.holdout --verdict", *v["probes"]]),
+             "git_commit": rundir.git_commit(), **v}
+        out = a.root / "results" / "holdout" / f"{v['env']}_early_stop_verdict.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rundir.write_text(out, rundir.strict_json(v) + "\n")
         print(f"{v['env']}, seeds {v['seeds']}: normalised return at the stop {v['stop']} vs at the end {v['end']}; "
-              f"d = {v['d']:+.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]: stopping early {v['verdict']}")
+              f"d = {v['d']:+.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]: stopping early {v['verdict']}; wrote "
+              f"{rundir.repo_path(out)}")
         return v
     if a.holdout_every < 2:
         ap.error("--holdout-every must be at least 2")

@@ -121,3 +121,7 @@ def test_early_stop_verdict_over_seeds(tmp_path):
     ref = stats.expert_reference("Reacher-v4")
     assert v["stop"][0] == pytest.approx(float(stats.normalised([-7.0], "Reacher-v4", ref)[0]), abs=1e-3)
     assert holdout.early_stop_verdict(paths[:2])["verdict"].startswith("inconclusive (2 seeds")
+    written = holdout.main(["--verdict", *map(str, paths), "--root", str(tmp_path)])
+    on_disk = json.loads((tmp_path / "results" / "holdout" / "Reacher-v4_early_stop_verdict.json").read_text())
+    assert on_disk["verdict"] == written["verdict"] == "holds" and on_disk["command"].startswith(
+        "python -m reproduction.holdout --verdict") and on_disk["p"] == pytest.approx(0.1)  # 3 vs 3: the floor
