@@ -45,12 +45,14 @@ def recorded_argv(argv) -> list:
 
 
 def repo_path(path) -> str:
-    """A path as it is recorded: relative to the repository where it lies inside it."""
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(ROOT))
-    except ValueError:
-        return str(path)
+    """A path as it is recorded: relative to the repository where it lies inside it, also when it lies there behind
+    a link (data/ linked to another disk) or is reached through one."""
+    for p in (Path(os.path.abspath(path)), Path(path).resolve()):
+        try:
+            return str(p.relative_to(ROOT))
+        except ValueError:
+            pass
+    return str(path)
 
 
 def git_commit() -> str:

@@ -418,3 +418,20 @@ def test_collect_demos_checks_out_before_the_rollouts(tmp_path):
     res = run_cli("--env", "HalfCheetah-v4", "--out", str(blocker / "sub" / "noise.npz"), script="collect_demos.py")
     assert res.returncode != 0 and "cannot write" in res.stderr and "Traceback" not in res.stderr
     assert time.time() - t0 < 30
+
+
+def test_paths_are_recorded_repo_relative_also_behind_a_link(tmp_path, monkeypatch):
+    """A data/ folder linked to another disk (or a worktree's data/ linked to the main checkout's) is still recorded
+    as data/..., never as this machine's absolute path; a path outside the repository stays as given."""
+    from plumbing import rundir
+
+    repo, disk = tmp_path / "repo", tmp_path / "disk"
+    (disk / "Hopper-v4").mkdir(parents=True)
+    (disk / "Hopper-v4" / "noise.npz").write_bytes(b"x")
+    repo.mkdir()
+    (repo / "data").symlink_to(disk)
+    monkeypatch.setattr(rundir, "ROOT", repo)
+    assert rundir.repo_path(repo / "data" / "Hopper-v4" / "noise.npz") == "data/Hopper-v4/noise.npz"
+    assert rundir.recorded_argv(["--dataset", str(repo / "data" / "Hopper-v4" / "noise.npz")]) == [
+        "--dataset", "data/Hopper-v4/noise.npz"]
+    assert rundir.repo_path(disk / "Hopper-v4" / "noise.npz") == str(disk / "Hopper-v4" / "noise.npz")
