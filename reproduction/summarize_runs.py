@@ -1,8 +1,15 @@
 """One finished run reduced to the small JSON that is committed under results/<profile>/runs/ (the launcher
 calls `summarize` as each run lands): its summary, config (command, seed, git commit, data set SHA-256),
 the learning curve, and, where the data set has noise labels, the noise levels of the trajectories kept
-after each filter pass."""
+after each filter pass.
 
+    python -m reproduction.summarize_runs --backfill-sha results/main3/runs   # aggregates made before the SHA was recorded
+
+Aggregates made before runs recorded their data set's SHA-256 get it from the file that holds exactly the data set's
+labels they recorded (traj_returns, traj_noise, traj_checkpoint: the returns of every trajectory, to the last digit)
+and say so ("dataset_sha256_by"); the data sets are remade from the shipped experts by collect_demos.py, byte for byte."""
+
+import argparse
 import csv
 import json
 from collections import Counter, defaultdict
@@ -60,3 +67,65 @@ def summarize(run: Path) -> dict:
         if kept is not None:
             out["kept_final_by_noise_level"] = dict(Counter(f"{noise[k]:g}" for k in kept))
     return out
+
+
+LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")
+
+
+def labels_of(data: dict) -> dict:
+    """The per-trajectory labels of a data set as an aggregate records them (see summarize)."""
+    out = {"traj_returns": data["traj_returns"].tolist(),
+           "traj_noise": [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]}
+    if "traj_checkpoint" in data:
+        out["traj_checkpoint"] = data["traj_checkpoint"].tolist()
+    return out
+
+
+def backfill_sha(folder: Path) -> dict:
+    """Give every aggregate under `folder` without a dataset_sha256 the SHA-256 of its data set file as it is now,
+    when that file's labels are the ones the aggregate recorded. Returns {"filled": n, "missing": {data set: n},
+    "differ": {data set: n}}: a missing file is to be made first (the launcher's --list names its command), a file
+    whose labels differ is another data set and is never given."""
+    from plumbing.demos import file_sha256
+    from plumbing.rundir import write_text
+
+    cache, out = {}, {"filled": 0, "missing": Counter(), "differ": Counter()}
+    for f in sorted(Path(folder).rglob("*.json")):
+        agg = json.loads(f.read_text())
+        if agg.get("dataset_sha256") or "command" not in agg:
+            continue
+        words = agg["command"].split()
+        if "--dataset" not in words:
+            continue
+        name = words[words.index("--dataset") + 1]
+        path = ROOT / name
+        if not path.exists():
+            out["missing"][name] += 1
+            continue
+        if name not in cache:
+            cache[name] = (labels_of(read_demonstrations(path)), file_sha256(path))
+        labels, sha = cache[name]
+        if any(agg.get(k) != labels.get(k) for k in LABELS if k in agg or k in labels):
+            out["differ"][name] += 1
+            continue
+        agg["dataset_sha256"] = sha
+        agg["dataset_sha256_by"] = "labels: the file's per-trajectory returns and labels equal the ones recorded here"
+        write_text(f, json.dumps(agg, separators=(",", ":")) + "\n")
+        out["filled"] += 1
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--backfill-sha", type=Path, nargs="+", required=True, metavar="FOLDER",
+                    help="aggregates under these folders (results/<profile>/runs) that record no dataset_sha256")
+    a = ap.parse_args(argv)
+    for folder in a.backfill_sha:
+        r = backfill_sha(folder)
+        print(f"{folder}: {r['filled']} given their data set's SHA-256"
+              + "".join(f"; {n} on {d}, which is missing (make it first)" for d, n in r["missing"].items())
+              + "".join(f"; {n} on {d}, whose labels differ (left as they are)" for d, n in r["differ"].items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -361,3 +361,27 @@ def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tmp_path, monke
     assert not (mine / f"{dirty}.json").exists() and not (mine / f"{other}.json").exists()
     assert ex.adopt("main5") == 0  # once
     assert ex.adopt("main3") == 0  # a profile without `adopt`
+
+
+def test_backfill_sha_gives_the_sha_only_where_the_data_sets_labels_match(tiny_dataset, tmp_path, monkeypatch):
+    """summarize_runs --backfill-sha: an aggregate without dataset_sha256 gets the SHA-256 of its data set file when
+    the file's per-trajectory labels are the recorded ones; one whose labels differ, or whose file is missing, is
+    left as it is and reported."""
+    from plumbing.demos import file_sha256, read_demonstrations
+    from reproduction import summarize_runs as sr
+
+    monkeypatch.setattr(sr, "ROOT", tiny_dataset.parent)
+    labels = sr.labels_of(read_demonstrations(tiny_dataset))
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    same = {"command": f"python smile.py --dataset {tiny_dataset.name} --seed 0", **labels}
+    other = {**same, "traj_returns": [x + 1e-9 for x in labels["traj_returns"]]}
+    gone = {**same, "command": "python smile.py --dataset missing.npz"}
+    for name, agg in [("same", same), ("other", other), ("gone", gone)]:
+        (folder / f"{name}.json").write_text(json.dumps(agg))
+    r = sr.backfill_sha(folder)
+    assert r["filled"] == 1 and r["differ"] == {tiny_dataset.name: 1} and r["missing"] == {"missing.npz": 1}
+    got = {n: json.loads((folder / f"{n}.json").read_text()) for n in ("same", "other", "gone")}
+    assert got["same"]["dataset_sha256"] == file_sha256(tiny_dataset) and "dataset_sha256_by" in got["same"]
+    assert "dataset_sha256" not in got["other"] and "dataset_sha256" not in got["gone"]
+    assert sr.backfill_sha(folder)["filled"] == 0  # a second pass changes nothing
