@@ -472,14 +472,20 @@ def adopt(profile: str) -> int:
     run: the same name (group, task, method, seed), the same command but its --out, made on a clean tree from
     start to end, from the shipped expert. Each keeps its own command, commit and curve, and gains "adopted_from".
     A run of this profile that already has a folder or an aggregate is left alone. Returns how many were adopted.
+    The data set must be the same too: its file must be here, with exactly the per-trajectory returns and labels
+    the aggregate recorded. main3's aggregates record no SHA-256, and the data sets remade on later machines from
+    the same expert and code differ from main3's in their returns (results/REPORT.md), so on such a machine
+    nothing more is adopted; the 98 runs adopted before this check are main3's draw of the data.
     NOTE: the same method and flags, not always the same bits: main3's runs were made over several commits, and
     one redone here (Hopper, w/o filtering, seed 0, first made on a dirty tree) ended at 3286 against 3297."""
+    from plumbing.demos import read_demonstrations
     from plumbing.rundir import recorded_argv, write_text
+    from reproduction.summarize_runs import labels_of, same_labels
 
     source = PROFILES[profile].adopt
     if source is None:
         return 0
-    n = 0
+    n, labels = 0, {}
     for r in plan(profile):
         mine, theirs = results_dir(profile) / "runs" / f"{r.name}.json", results_dir(source) / "runs" / f"{r.name}.json"
         if mine.exists() or not theirs.exists() or run_state(r.out) != "unfinished" or (r.out / "config.json").exists():
@@ -489,6 +495,12 @@ def adopt(profile: str) -> int:
         if (any(c.endswith("-dirty") for c in commits) or replaced_expert(r.env, agg.get("expert_return"))
                 or command_words(agg["command"]) != command_words(" ".join(["python"] + recorded_argv(r.argv[1:])))):
             continue
+        if not Path(r.dataset).exists():
+            continue  # cannot tell whether it is the same data set
+        if r.dataset not in labels:
+            labels[r.dataset] = labels_of(read_demonstrations(r.dataset))
+        if not same_labels(agg, labels[r.dataset]):
+            continue  # another draw of the data set
         agg["adopted_from"] = f"results/{source}/runs/{r.name}.json"
         mine.parent.mkdir(parents=True, exist_ok=True)
         write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")

@@ -81,6 +81,11 @@ def labels_of(data: dict) -> dict:
     return out
 
 
+def same_labels(agg: dict, labels: dict) -> bool:
+    """The aggregate was made on a data set with exactly these per-trajectory labels (labels_of)."""
+    return all(agg.get(k) == labels.get(k) for k in LABELS if k in agg or k in labels)
+
+
 def backfill_sha(folder: Path) -> dict:
     """Give every aggregate under `folder` without a dataset_sha256 the SHA-256 of its data set file as it is now,
     when that file's labels are the ones the aggregate recorded. Returns {"filled": n, "missing": {data set: n},
@@ -105,7 +110,7 @@ def backfill_sha(folder: Path) -> dict:
         if name not in cache:
             cache[name] = (labels_of(read_demonstrations(path)), file_sha256(path))
         labels, sha = cache[name]
-        if any(agg.get(k) != labels.get(k) for k in LABELS if k in agg or k in labels):
+        if not same_labels(agg, labels):
             out["differ"][name] += 1
             continue
         agg["dataset_sha256"] = sha

@@ -331,34 +331,45 @@ def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_da
     assert f"in use by process {os.getpid()}" in status[r.name] and not (r.out / "config.json").exists()
 
 
-def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tmp_path, monkeypatch):
+def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tiny_dataset, tmp_path, monkeypatch):
     """main5 counts a main3 aggregate as its own run when it is the same run: same name, same command but --out,
-    a clean tree at start and end. A dirty one, one with other flags (main3's GAIL at 3e5 env steps, main5's at
-    1e6), or one main5 already has, is not adopted; an adopted aggregate says where it came from."""
+    a clean tree at start and end, and the same data set (the file here has the per-trajectory labels the
+    aggregate recorded). A dirty one, one with other flags (main3's GAIL at 3e5 env steps, main5's at 1e6), one
+    made on another draw of the data set, one whose data set is not here, or one main5 already has, is not
+    adopted; an adopted aggregate says where it came from."""
+    from plumbing.demos import read_demonstrations
+    from plumbing.rundir import recorded_argv
+    from reproduction.summarize_runs import labels_of
+
     monkeypatch.setattr(ex, "ROOT", tmp_path)  # run folders and data sets under tmp_path, away from live runs
     monkeypatch.setattr(ex, "results_dir", lambda profile: tmp_path / "results" / profile)
     monkeypatch.setattr(ex, "replaced_expert", lambda env, made_from: False)
     plan5 = {r.name: r for r in ex.plan("main5")}
     plan3 = {r.name: r for r in ex.plan("main3")}
-    from plumbing.rundir import recorded_argv
+    (tmp_path / "data" / "Hopper-v4").mkdir(parents=True)
+    shutil.copy(tiny_dataset, tmp_path / "data" / "Hopper-v4" / "noise.npz")  # Walker2d's is not here
+    labels = labels_of(read_demonstrations(tiny_dataset))
 
-    def write3(name, commit="abc", summary_commit="abc"):
+    def write3(name, commit="abc", summary_commit="abc", labels=labels):
         r = plan3[name]
         agg = {"command": " ".join(["python"] + recorded_argv(r.argv[1:])), "git_commit": commit,
-               "summary": {"git_commit": summary_commit, "status": "finished"}, "expert_return": 1.0}
+               "summary": {"git_commit": summary_commit, "status": "finished"}, "expert_return": 1.0, **labels}
         f = tmp_path / "results" / "main3" / "runs" / f"{name}.json"
         f.parent.mkdir(parents=True, exist_ok=True)
         f.write_text(json.dumps(agg))
 
     clean, dirty, other = "main/Hopper-v4/smile_seed0", "main/Hopper-v4/bc_seed1", "main/Hopper-v4/gail_seed0"
+    redrawn, no_data = "main/Hopper-v4/ileed_seed0", "main/Walker2d-v4/smile_seed0"
     assert clean in plan5 and other in plan5 and plan5[clean].out != plan3[clean].out
     write3(clean)
     write3(dirty, summary_commit="abc-dirty")
     write3(other)
+    write3(redrawn, labels={**labels, "traj_returns": [x + 1.0 for x in labels["traj_returns"]]})
+    write3(no_data)
     assert ex.adopt("main5") == 1
     mine = tmp_path / "results" / "main5" / "runs"
     assert json.loads((mine / f"{clean}.json").read_text())["adopted_from"].endswith(f"main3/runs/{clean}.json")
-    assert not (mine / f"{dirty}.json").exists() and not (mine / f"{other}.json").exists()
+    assert not any((mine / f"{n}.json").exists() for n in (dirty, other, redrawn, no_data))
     assert ex.adopt("main5") == 0  # once
     assert ex.adopt("main3") == 0  # a profile without `adopt`
 
