@@ -7,7 +7,8 @@ after each filter pass.
 
 Aggregates made before runs recorded their data set's SHA-256 get it from the file that holds exactly the data set's
 labels they recorded (traj_returns, traj_noise, traj_checkpoint: the returns of every trajectory, to the last digit)
-and say so ("dataset_sha256_by"); the data sets are remade from the shipped experts by collect_demos.py, byte for byte."""
+and say so ("dataset_sha256_by"). collect_demos.py remakes a data set byte for byte on machines of one kind, not on
+another kind of CPU (results/REPORT.md): there the labels differ and no SHA-256 is given."""
 
 import argparse
 import csv
