@@ -37,10 +37,7 @@ def summarize(run: Path) -> dict:
     source = config["dataset"]  # recorded relative to the repository, or minari:<id>
     data = read_demonstrations(source if str(source).startswith("minari:") else ROOT / source)
     out["expert_return"] = float(data["expert_return"]) if "expert_return" in data else None
-    out["traj_returns"] = data["traj_returns"].tolist()  # the data set's labels (Fig. 3, Tab. 1)
-    out["traj_noise"] = [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]  # NaN: unlabelled
-    if "traj_checkpoint" in data:
-        out["traj_checkpoint"] = data["traj_checkpoint"].tolist()
+    out.update(labels_of(data))  # the data set's labels (Fig. 3, Tab. 1)
     if (run / "filter.csv").exists():  # every pass: predicted step t(tau) of each scored trajectory
         passes = defaultdict(dict)
         with open(run / "filter.csv") as f:
@@ -76,7 +73,7 @@ LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")
 def labels_of(data: dict) -> dict:
     """The per-trajectory labels of a data set as an aggregate records them (see summarize)."""
     out = {"traj_returns": data["traj_returns"].tolist(),
-           "traj_noise": [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]}
+           "traj_noise": [None if not np.isfinite(x) else float(x) for x in data["traj_noise"]]}  # None: unlabelled
     if "traj_checkpoint" in data:
         out["traj_checkpoint"] = data["traj_checkpoint"].tolist()
     return out
