@@ -157,8 +157,8 @@ PROFILES = {
     # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup (mixtures of
     # real SAC policies, no added noise) at 2e7 on Hopper, HalfCheetah and Walker2d, GAIL and RIL-Co at their
     # default 1e6 env steps; Fig. 7 (5% and 14% expert data, SMILE at 2e7 against RIL-Co at 1e6, for "beats and is
-    # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. Seeds 0-2 of runs main3 made with the same
-    # command on a clean tree are adopted from results/main3/ (adopt()); `--estimate` gives the rest's core-hours
+    # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. Every run is main5's own, on one
+    # draw of each data set with its SHA-256 (main3's were on another draw, see adopt()); `--estimate` gives the core-hours
     "main5": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
@@ -166,14 +166,15 @@ PROFILES = {
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], fraction_seeds=[0, 1, 2],
         long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
-        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
+        fraction_online_budget=[], data_flags=[], data_dir=None),
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
-    # the defaults' runs are main3's (adopted). Stage 2 (the other three tasks) only for an arm that passes stage 1
+    # the defaults' runs are main5's seeds 0-2 (adopted once they land). Stage 2 (the other three tasks) only for an
+    # arm that passes stage 1
     "shortfall": Profile(
         tasks=["Humanoid-v4", "Ant-v4", "Reacher-v4"], seeds=[0, 1, 2], offline=["smile", *SHORTFALL_ARMS], online=[],
         online_tasks=[], online_seeds=[], reverse_tasks=[], ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[],
         fraction_methods=[], long_runs=[], fig5_task="Humanoid-v4", smile_budget=[], baseline_budget=[], online_budget=[],
-        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
+        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main5"),
     # CUSTOM: your own demonstrations, `--source ENV=minari:<id>` (or a D4RL .hdf5 / an .npz), one per task:
     # SMILE, SMILE w/o filtering and BC, 3 seeds, at the default budget
     "custom": Profile(
@@ -468,14 +469,14 @@ def command_words(command: str) -> list:
 
 
 def adopt(profile: str) -> int:
-    """Copy into results/<profile>/runs/ the aggregates of PROFILES[profile].adopt (main5: main3) that are the same
-    run: the same name (group, task, method, seed), the same command but its --out, made on a clean tree from
+    """Copy into results/<profile>/runs/ the aggregates of PROFILES[profile].adopt (shortfall: main5) that are the
+    same run: the same name (group, task, method, seed), the same command but its --out, made on a clean tree from
     start to end, from the shipped expert. Each keeps its own command, commit and curve, and gains "adopted_from".
     A run of this profile that already has a folder or an aggregate is left alone. Returns how many were adopted.
     The data set must be the same too: its file must be here, with exactly the per-trajectory returns and labels
-    the aggregate recorded. main3's aggregates record no SHA-256, and the data sets remade on later machines from
-    the same expert and code differ from main3's in their returns (results/REPORT.md), so on such a machine
-    nothing more is adopted; the 98 runs adopted before this check are main3's draw of the data.
+    the aggregate recorded. Data sets remade on another kind of machine from the same expert and code have other
+    returns (results/REPORT.md). main5 first adopted 98 of main3's runs without this check; they were on main3's
+    draw, and were dropped (2026-12-18) so that every main5 run has one data set, with its SHA-256.
     NOTE: the same method and flags, not always the same bits: main3's runs were made over several commits, and
     one redone here (Hopper, w/o filtering, seed 0, first made on a dirty tree) ended at 3286 against 3297."""
     from plumbing.demos import read_demonstrations
@@ -685,9 +686,10 @@ def budget_of(run: Run) -> float:
 
 def estimate(profile: str, measured: str = "main3", only: str | None = None) -> dict:
     """Core-hours of the profile's unfinished runs, from the wall time per sample of the runs measured in
-    results/<measured>/runs/ (main3: full budgets, this machine, one core per run, two runs at a time): same method and task, else the method's mean over
-    tasks, else SMILE's (a SMILE variant) or BC's (a baseline). An upper bound where a run stops early (COIL,
-    naive SPL's median rule)."""
+    results/<measured>/runs/ (main3: full budgets, this machine, one core per run, two runs at a time): the median
+    over the same method and task, else over the method on every task, else SMILE's (a SMILE variant) or BC's (a
+    baseline). The median, because a few of main3's runs shared the cores with a third process and took three
+    times as long. An upper bound where a run stops early (COIL, naive SPL's median rule)."""
     rate, by_method = {}, {}
     for f in (results_dir(measured) / "runs").glob("*/*/*.json"):
         try:
@@ -705,7 +707,7 @@ def estimate(profile: str, measured: str = "main3", only: str | None = None) -> 
         base = r.method if r.method in by_method else (
             "naive_spl" if r.method.startswith("naive_spl") else "smile" if r.method.startswith("smile") else "bc")
         x = rate.get((base, r.env)) or by_method.get(base) or [float("nan")]
-        h = float(np.mean(x)) * budget_of(r) / 3600
+        h = float(np.median(x)) * budget_of(r) / 3600
         hours += h
         per_method[r.method] = per_method.get(r.method, 0.0) + h
     return {"core_hours": hours, "per_method": per_method, "measured_on": f"results/{measured}/runs"}

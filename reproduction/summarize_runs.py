@@ -4,6 +4,7 @@ the learning curve, and, where the data set has noise labels, the noise levels o
 after each filter pass.
 
     python -m reproduction.summarize_runs --backfill-sha results/main3/runs   # aggregates made before the SHA was recorded
+    python -m reproduction.summarize_runs --compare-draws results/main3/runs/main   # how far their data set is from today's
 
 Aggregates made before runs recorded their data set's SHA-256 get it from the file that holds exactly the data set's
 labels they recorded (traj_returns, traj_noise, traj_checkpoint: the returns of every trajectory, to the last digit)
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from plumbing.demos import read_demonstrations
-from plumbing.rundir import recorded_argv
+from plumbing.rundir import recorded_argv, repo_path
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 
@@ -118,12 +119,56 @@ def backfill_sha(folder: Path) -> dict:
     return out
 
 
+def compare_draws(folder: Path) -> str:
+    """How far the data sets the aggregates under `folder` were trained on are from the files here: for each data
+    set (its first aggregate; all of one profile's runs of a task share one), per noise level, the mean recorded
+    return, the mean return here, and how many trajectories moved by more than 1% of the expert's return. A
+    markdown table headed by the command, the commit and each file's SHA-256."""
+    from plumbing.demos import file_sha256
+    from plumbing.rundir import git_commit
+
+    seen, rows, shas = set(), [], []
+    for f in sorted(Path(folder).rglob("*.json")):
+        agg = json.loads(f.read_text())
+        words = agg.get("command", "").split()
+        if "--dataset" not in words or "traj_returns" not in agg:
+            continue
+        name = words[words.index("--dataset") + 1]
+        if name in seen or not (ROOT / name).exists():
+            continue
+        seen.add(name)
+        here = labels_of(read_demonstrations(ROOT / name))
+        old, new = np.array(agg["traj_returns"]), np.array(here["traj_returns"])
+        if old.shape != new.shape or agg.get("traj_noise") != here["traj_noise"]:
+            rows.append(f"| {name} | all | {len(old)} | - | - | - | another layout ({len(new)} trajectories here) |")
+            continue
+        scale = abs(agg.get("expert_return") or np.abs(old).max())
+        noise = np.array([np.nan if x is None else x for x in here["traj_noise"]])
+        for level in [None] + sorted(set(noise[np.isfinite(noise)].tolist())):
+            pick = np.ones(len(old), bool) if level is None else noise == level
+            moved = int((np.abs(old[pick] - new[pick]) > 0.01 * scale).sum())
+            rows.append(f"| {name} | {'all' if level is None else f'{level:g}'} | {pick.sum()} | "
+                        f"{old[pick].mean():.1f} | {new[pick].mean():.1f} | {new[pick].mean() - old[pick].mean():+.1f} | "
+                        f"{moved} of {pick.sum()} |")
+        shas.append(f"{name}: {file_sha256(ROOT / name)}")
+    head = [f"Made by `python -m reproduction.summarize_runs --compare-draws {repo_path(folder)}` at commit "
+            f"{git_commit()}. Data sets here (SHA-256): " + "; ".join(shas) + ".", "",
+            "| data set | noise std | trajectories | mean return recorded | mean return here | here - recorded | "
+            "moved by > 1% of the expert |", "|---|---|---|---|---|---|---|"]
+    return "\n".join(head + rows) + "\n"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--backfill-sha", type=Path, nargs="+", required=True, metavar="FOLDER",
-                    help="aggregates under these folders (results/<profile>/runs) that record no dataset_sha256")
+    job = ap.add_mutually_exclusive_group(required=True)
+    job.add_argument("--backfill-sha", type=Path, nargs="+", metavar="FOLDER",
+                     help="aggregates under these folders (results/<profile>/runs) that record no dataset_sha256")
+    job.add_argument("--compare-draws", type=Path, metavar="FOLDER",
+                     help="print how far the data sets of these aggregates are from the files here, per noise level")
     a = ap.parse_args(argv)
-    for folder in a.backfill_sha:
+    if a.compare_draws:
+        print(compare_draws(a.compare_draws), end="")
+    for folder in a.backfill_sha or []:
         r = backfill_sha(folder)
         print(f"{folder}: {r['filled']} given their data set's SHA-256"
               + "".join(f"; {n} on {d}, which is missing (make it first)" for d, n in r["missing"].items())

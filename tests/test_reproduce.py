@@ -8,6 +8,7 @@ import sys
 import time
 
 import nbformat
+import numpy as np
 import pytest
 from nbclient import NotebookClient
 
@@ -78,7 +79,7 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco") for s in (0, 1, 2)}
     assert {ex.budget_of(r) for r in fraction if r.method == "smile"} == {2e7}
     assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5)
-    shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main3
+    shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main5
     arms = {r.method: r.argv[r.argv.index("--out") + 2:] for r in shortfall}
     assert arms == {"smile": [], **ex.SHORTFALL_ARMS} and {r.env for r in shortfall} == {"Humanoid-v4", "Ant-v4", "Reacher-v4"}
 
@@ -331,12 +332,12 @@ def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_da
     assert f"in use by process {os.getpid()}" in status[r.name] and not (r.out / "config.json").exists()
 
 
-def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tiny_dataset, tmp_path, monkeypatch):
-    """main5 counts a main3 aggregate as its own run when it is the same run: same name, same command but --out,
-    a clean tree at start and end, and the same data set (the file here has the per-trajectory labels the
-    aggregate recorded). A dirty one, one with other flags (main3's GAIL at 3e5 env steps, main5's at 1e6), one
-    made on another draw of the data set, one whose data set is not here, or one main5 already has, is not
-    adopted; an adopted aggregate says where it came from."""
+def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_only(tiny_dataset, tmp_path, monkeypatch):
+    """shortfall counts a main5 aggregate as its own run (SMILE with the defaults) when it is the same run: same
+    name, same command but --out, a clean tree at start and end, and the same data set (the file here has the
+    per-trajectory labels the aggregate recorded). A dirty one, one with other flags, one made on another draw of
+    the data set, one whose data set is not here, or one shortfall already has, is not adopted; an adopted
+    aggregate says where it came from. main5 adopts nothing: all its runs are its own."""
     from plumbing.demos import read_demonstrations
     from plumbing.rundir import recorded_argv
     from reproduction.summarize_runs import labels_of
@@ -345,33 +346,34 @@ def test_main5_adopts_main3s_clean_runs_of_the_same_command_only(tiny_dataset, t
     monkeypatch.setattr(ex, "results_dir", lambda profile: tmp_path / "results" / profile)
     monkeypatch.setattr(ex, "replaced_expert", lambda env, made_from: False)
     plan5 = {r.name: r for r in ex.plan("main5")}
-    plan3 = {r.name: r for r in ex.plan("main3")}
-    (tmp_path / "data" / "Hopper-v4").mkdir(parents=True)
-    shutil.copy(tiny_dataset, tmp_path / "data" / "Hopper-v4" / "noise.npz")  # Walker2d's is not here
+    plan_s = {r.name: r for r in ex.plan("shortfall")}
+    for env in ("Reacher-v4", "Humanoid-v4"):  # Ant's is not here
+        (tmp_path / "data" / env).mkdir(parents=True)
+        shutil.copy(tiny_dataset, tmp_path / "data" / env / "noise.npz")
     labels = labels_of(read_demonstrations(tiny_dataset))
 
-    def write3(name, commit="abc", summary_commit="abc", labels=labels):
-        r = plan3[name]
-        agg = {"command": " ".join(["python"] + recorded_argv(r.argv[1:])), "git_commit": commit,
+    def write5(name, commit="abc", summary_commit="abc", labels=labels, extra=""):
+        r = plan5[name]
+        agg = {"command": " ".join(["python"] + recorded_argv(r.argv[1:])) + extra, "git_commit": commit,
                "summary": {"git_commit": summary_commit, "status": "finished"}, "expert_return": 1.0, **labels}
-        f = tmp_path / "results" / "main3" / "runs" / f"{name}.json"
+        f = tmp_path / "results" / "main5" / "runs" / f"{name}.json"
         f.parent.mkdir(parents=True, exist_ok=True)
         f.write_text(json.dumps(agg))
 
-    clean, dirty, other = "main/Hopper-v4/smile_seed0", "main/Hopper-v4/bc_seed1", "main/Hopper-v4/gail_seed0"
-    redrawn, no_data = "main/Hopper-v4/ileed_seed0", "main/Walker2d-v4/smile_seed0"
-    assert clean in plan5 and other in plan5 and plan5[clean].out != plan3[clean].out
-    write3(clean)
-    write3(dirty, summary_commit="abc-dirty")
-    write3(other)
-    write3(redrawn, labels={**labels, "traj_returns": [x + 1.0 for x in labels["traj_returns"]]})
-    write3(no_data)
-    assert ex.adopt("main5") == 1
-    mine = tmp_path / "results" / "main5" / "runs"
-    assert json.loads((mine / f"{clean}.json").read_text())["adopted_from"].endswith(f"main3/runs/{clean}.json")
+    clean, dirty, other = "main/Reacher-v4/smile_seed0", "main/Reacher-v4/smile_seed1", "main/Reacher-v4/smile_seed2"
+    redrawn, no_data = "main/Humanoid-v4/smile_seed0", "main/Ant-v4/smile_seed0"
+    assert clean in plan_s and plan_s[clean].out != plan5[clean].out
+    write5(clean)
+    write5(dirty, summary_commit="abc-dirty")
+    write5(other, extra=" --hidden 256")
+    write5(redrawn, labels={**labels, "traj_returns": [x + 1.0 for x in labels["traj_returns"]]})
+    write5(no_data)
+    assert ex.adopt("shortfall") == 1
+    mine = tmp_path / "results" / "shortfall" / "runs"
+    assert json.loads((mine / f"{clean}.json").read_text())["adopted_from"].endswith(f"main5/runs/{clean}.json")
     assert not any((mine / f"{n}.json").exists() for n in (dirty, other, redrawn, no_data))
-    assert ex.adopt("main5") == 0  # once
-    assert ex.adopt("main3") == 0  # a profile without `adopt`
+    assert ex.adopt("shortfall") == 0  # once
+    assert ex.adopt("main5") == 0  # a profile without `adopt`
 
 
 def test_backfill_sha_gives_the_sha_only_where_the_data_sets_labels_match(tiny_dataset, tmp_path, monkeypatch):
@@ -396,3 +398,30 @@ def test_backfill_sha_gives_the_sha_only_where_the_data_sets_labels_match(tiny_d
     assert got["same"]["dataset_sha256"] == file_sha256(tiny_dataset) and "dataset_sha256_by" in got["same"]
     assert "dataset_sha256" not in got["other"] and "dataset_sha256" not in got["gone"]
     assert sr.backfill_sha(folder)["filled"] == 0  # a second pass changes nothing
+
+
+def test_compare_draws_reports_per_noise_level_how_far_the_recorded_data_set_is_from_the_file_here(tiny_dataset,
+                                                                                                   tmp_path, monkeypatch):
+    """summarize_runs --compare-draws: one row per data set and noise level with the recorded and the present mean
+    return, and how many trajectories moved by more than 1% of the expert's return; one aggregate per data set."""
+    from plumbing.demos import file_sha256
+    from reproduction import summarize_runs as sr
+
+    data = dict(np.load(tiny_dataset))
+    data["traj_noise"], data["traj_returns"] = np.array([0.0, 0.0, 0.5, 0.5]), np.array([100.0, 200.0, 300.0, 400.0])
+    np.savez(tmp_path / "labelled.npz", **data)
+    monkeypatch.setattr(sr, "ROOT", tmp_path)
+    labels = sr.labels_of(sr.read_demonstrations(tmp_path / "labelled.npz"))
+    # then, the noise-0 trajectories returned 50 and 5 more (5 is under 1% of the expert's 1000), the others the same
+    old = {"command": "python smile.py --dataset labelled.npz", "expert_return": 1000.0, **labels,
+           "traj_returns": [150.0, 205.0, 300.0, 400.0]}
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    for seed in (0, 1):  # a second run on the same data set adds no row
+        (folder / f"smile_seed{seed}.json").write_text(json.dumps(old))
+    table = sr.compare_draws(folder)
+    assert file_sha256(tmp_path / "labelled.npz") in table
+    rows = [r.split(" | ")[1:] for r in table.splitlines() if r.startswith("| labelled.npz ")]
+    assert rows == [["all", "4", "263.8", "250.0", "-13.8", "1 of 4 |"],
+                    ["0", "2", "177.5", "150.0", "-27.5", "1 of 2 |"],
+                    ["0.5", "2", "350.0", "350.0", "+0.0", "0 of 2 |"]]
