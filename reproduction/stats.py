@@ -276,6 +276,14 @@ def reaches_expert(runs: list, env: str) -> dict:
             "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
 
 
+def falls_short(runs: list, env: str) -> dict:
+    """Claim "naive SPL fails" (Tab. 2) as the paper states it: the method falls short of the expert. The mirror of
+    reaches_expert: holds when the 95% t interval of the mean normalised score lies below 1 - TOLERANCE, does not
+    hold when it lies above."""
+    c = reaches_expert(runs, env)
+    return {**c, "verdict": {"holds": "does not hold", "does not hold": "holds"}.get(c["verdict"], c["verdict"])}
+
+
 def second_half_spread(agg: dict, env: str, expert: float) -> float:
     """Fig. 7's stability of one run: the standard deviation of its normalised mean evaluation returns over the
     second half of the run (the evaluations run_score averages)."""

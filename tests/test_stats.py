@@ -50,6 +50,11 @@ def test_reaches_expert_on_known_runs():
     assert res["ci"][0] < 0.5 < res["ci"][1]
     assert stats.reaches_expert(spread, "X")["verdict"] == "inconclusive"
     assert stats.reaches_expert(at_expert[:2], "X")["verdict"].startswith("inconclusive (2 seeds")
+    # "naive SPL fails" (Tab. 2) is the mirror: falling short of the expert holds at half of it, not at it
+    assert stats.falls_short(half, "X")["verdict"] == "holds" and stats.falls_short(half, "X")["ci"] == res["ci"]
+    assert stats.falls_short(at_expert, "X")["verdict"] == "does not hold"
+    assert stats.falls_short(spread, "X")["verdict"] == "inconclusive"
+    assert stats.falls_short(half[:2], "X")["verdict"].startswith("inconclusive (2 seeds")
 
 
 def test_beats_compares_the_difference_against_the_margin():
@@ -213,3 +218,17 @@ def test_steadier_compares_the_spread_over_the_second_half():
     assert stats.second_half_spread(swings[0], "X", 1000.0) == pytest.approx(np.std([1.1, 0.5, 1.1]))  # from 625k on
     short = [fake_run([0, 400, 500, 1100], samples_per_eval=100_000, variant="rilco") for _ in range(3)]  # 3e5 env steps
     assert stats.steadier(calm, short, "X")["verdict"] == "not comparable"
+
+
+def test_readme_claims_table_is_the_notebooks_headline_table():
+    """The README's headline claims table is the one the notebook writes from claims.md's rows
+    (results/<profile>/headline.md, the profile the README links), line for line."""
+    import re
+
+    readme = (stats.ROOT / "README.md").read_text()
+    linked = re.findall(r"\(results/(\w+)/headline\.md\)", readme)
+    assert linked, "the README links no results/<profile>/headline.md"
+    table = (stats.ROOT / "results" / linked[0] / "headline.md").read_text().strip().splitlines()
+    assert len(table) > 2 and table[0].startswith("| claim | budget |")
+    at = readme.splitlines().index(table[0])
+    assert readme.splitlines()[at:at + len(table)] == table
