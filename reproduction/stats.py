@@ -24,6 +24,10 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
     seeds              fewer than MIN_SEEDS per method: inconclusive whatever the numbers
     Fig. 5's argmaxes  per seed, argmax_t' of the conditioned Q curve; Prop. 3.3 (= k) and 3.4 (= 0) hold when the t
                        interval of the mean over seeds lies within one step of the wanted t' (argmax_within)
+    Fig. 3, Table 1    from each SMILE run's filter log, one number per seed, its t interval against a threshold:
+                       the filter drops noisier demonstrations than it keeps (noise_separation, against 0.5); the
+                       predicted steps t(tau) grow with the demonstration's return (their rank correlation at the
+                       Table 1 passes, against 0); they shrink as the policy improves (steps_shrink, against 0)
 
 Why Welch t and not rliable's percentile bootstrap: the former rule (the bootstrap interval of P(A > B) against
 0.5, no margin) called two identical methods different about 20% of the time at 3 seeds (11% "holds", 9% "does
@@ -282,6 +286,70 @@ def falls_short(runs: list, env: str) -> dict:
     hold when it lies above."""
     c = reaches_expert(runs, env)
     return {**c, "verdict": {"holds": "does not hold", "does not hold": "holds"}.get(c["verdict"], c["verdict"])}
+
+
+# === Fig. 3 and Table 1: what the filter does, from each run's filter log =============================
+TABLE1_LEVELS = (0.4, 0.7, 0.9, 1.0)  # Table 1's rows: the policy at 41%, 72%, 91%, 103% of SMILE's final return
+
+
+def noise_separation(agg: dict) -> float:
+    """Fig. 3 for one run: the probability that a demonstration the filter had dropped by the end of the run is
+    noisier than one it kept (ties count half: the area under the ROC curve of the noise std, dropped against
+    kept). 1: every dropped demonstration is noisier than every kept one; 0.5: the filter ignores the noise.
+    NaN when nothing was dropped or the data set has no noise labels."""
+    noise = np.array([np.nan if x is None else x for x in agg.get("traj_noise", [])], float)
+    passes = [p for p in agg.get("filter_passes", []) if p["applied"]]
+    if not passes or not np.isfinite(noise).all():
+        return float("nan")
+    kept = np.zeros(len(noise), bool)
+    kept[[i for i, k in zip(passes[-1]["traj_index"], passes[-1]["kept"]) if k]] = True
+    if kept.all() or not kept.any():
+        return float("nan")
+    drop, keep = noise[~kept][:, None], noise[kept][None, :]
+    return float((drop > keep).mean() + 0.5 * (drop == keep).mean())
+
+
+def table1_passes(agg: dict, env: str) -> list:
+    """Table 1's rows for one run: the first filter pass at whose evaluation the policy's normalised return
+    reaches each of TABLE1_LEVELS (distinct passes, in order; a level never reached has no row)."""
+    expert = reference_of([agg], env)
+    at = {int(p["iteration"]): float(normalised(p["return_mean"], env, expert)) for p in agg["progress"]}
+    passes = [p for p in agg.get("filter_passes", []) if p["predicted_t"] and p["predicted_t"][0] is not None]
+    rows = [next((p for p in passes if at.get(int(p["iteration"]), -np.inf) >= f), None) for f in TABLE1_LEVELS]
+    return list({id(p): p for p in rows if p is not None}.values())
+
+
+def steps_rank_correlation(agg: dict, env: str) -> float:
+    """Table 1, "the predicted steps grow with the demonstration's return", for one run: Spearman's rank
+    correlation of t(tau) with the return over the demonstrations still in D, averaged over the Table 1 passes
+    (a pass where every t(tau) is equal has none). NaN without such a pass."""
+    from scipy import stats as sps
+
+    ret = np.array(agg["traj_returns"], float)
+    rhos = [sps.spearmanr(p["predicted_t"], ret[p["traj_index"]]).statistic for p in table1_passes(agg, env)
+            if len(set(p["predicted_t"])) > 1]
+    return float(np.mean(rhos)) if rhos else float("nan")
+
+
+def steps_shrink(agg: dict, env: str) -> float:
+    """Table 1, "the predicted steps shrink as the policy improves", for one run: the mean t(tau) at the first
+    Table 1 pass minus at the last, over the demonstrations in D at both (positive: they shrink). NaN with fewer
+    than two Table 1 passes."""
+    rows = table1_passes(agg, env)
+    if len(rows) < 2:
+        return float("nan")
+    first, last = (dict(zip(p["traj_index"], p["predicted_t"])) for p in (rows[0], rows[-1]))
+    both = [i for i in first if i in last]
+    return float(np.mean([first[i] for i in both]) - np.mean([last[i] for i in both]))
+
+
+def per_seed_claim(values, threshold: float) -> dict:
+    """A claim decided on one number per seed (NaN seeds left out): its t interval against the threshold."""
+    x = np.array([v for v in values if np.isfinite(v)], float)
+    if not len(x):
+        return {"n": 0, "mean": float("nan"), "ci": (float("nan"),) * 2, "verdict": verdict(0, 0, threshold, 0)}
+    mean, lo, hi = t_interval(x)
+    return {"n": len(x), "mean": mean, "ci": (lo, hi), "verdict": verdict(lo, hi, threshold, len(x))}
 
 
 def second_half_spread(agg: dict, env: str, expert: float) -> float:

@@ -232,3 +232,47 @@ def test_readme_claims_table_is_the_notebooks_headline_table():
     assert len(table) > 2 and table[0].startswith("| claim | budget |")
     at = readme.splitlines().index(table[0])
     assert readme.splitlines()[at:at + len(table)] == table
+
+
+def filter_log_run(predicted, kept, returns_at_passes, noise=(0, 0, 0.5, 0.5, 1, 1)):
+    """A SMILE aggregate on 6 demonstrations (returns 1000 to 50, noise std 0 to 1) with a filter pass at every
+    evaluation after the first: predicted[k] and kept[k] over the demonstrations still in D at pass k."""
+    left, passes = list(range(6)), []
+    for k, (t, keep) in enumerate(zip(predicted, kept)):
+        passes.append({"iteration": 2500 * (k + 1), "traj_index": list(left), "predicted_t": t, "kept": keep,
+                       "applied": 1})
+        left = [i for i, x in zip(left, keep) if x]
+    run = fake_run([0.0] + list(returns_at_passes))
+    for k, p in enumerate(run["progress"]):
+        p["iteration"] = 2500 * k
+    return {**run, "traj_returns": [1000, 950, 600, 550, 100, 50], "traj_noise": list(noise), "filter_passes": passes}
+
+
+def test_fig3_and_table1_claims_from_the_filter_log():
+    # the policy at 45%, 75% and 100% of the expert at the three passes: Table 1's rows are all three passes
+    good = filter_log_run(predicted=[[6, 5, 4, 3, 2, 1], [6, 5, 4, 3, 2, 1], [3, 3, 1, 1]],
+                          kept=[[1] * 6, [1, 1, 1, 1, 0, 0], [1, 1, 0, 0]], returns_at_passes=[450, 750, 1000])
+    assert [p["iteration"] for p in stats.table1_passes(good, "X")] == [2500, 5000, 7500]
+    assert stats.noise_separation(good) == 1.0  # every dropped demo (std 0.5, 1) is noisier than the kept (std 0)
+    tied = 2 / np.sqrt(5)  # Spearman of 3, 3, 1, 1 against four falling returns
+    assert stats.steps_rank_correlation(good, "X") == pytest.approx((1 + 1 + tied) / 3)  # t(tau) ranks by return
+    assert stats.steps_shrink(good, "X") == pytest.approx(4.5 - 2.0)  # over demos 0-3: 6, 5, 4, 3 then 3, 3, 1, 1
+    # the filter of Reacher's kind: it drops the cleanest and keeps the noisiest, and t(tau) ranks them backwards
+    bad = filter_log_run(predicted=[[1, 2, 3, 4, 5, 6], [1, 2, 3, 4, 5, 6], [1, 1, 3, 3]],
+                         kept=[[1] * 6, [0, 0, 1, 1, 1, 1], [0, 0, 1, 1]], returns_at_passes=[450, 750, 1000])
+    assert stats.noise_separation(bad) == 0.0
+    assert stats.steps_rank_correlation(bad, "X") == pytest.approx(-(1 + 1 + tied) / 3)
+    half = filter_log_run(predicted=[[1, 1, 1, 1, 1, 1]], kept=[[1, 0, 1, 0, 1, 0]], returns_at_passes=[450])
+    assert stats.noise_separation(half) == 0.5  # one of each level dropped: the noise plays no part
+    assert np.isnan(stats.steps_rank_correlation(half, "X"))  # every t(tau) equal: no ranking
+    assert np.isnan(stats.steps_shrink(half, "X"))  # one Table 1 pass: nothing to compare
+    assert np.isnan(stats.noise_separation({**good, "traj_noise": [None] * 6}))  # no noise labels
+    slow = filter_log_run(predicted=[[6, 5, 4, 3, 2, 1]], kept=[[1] * 6], returns_at_passes=[300])
+    assert stats.table1_passes(slow, "X") == []  # the policy never reached 40%: no Table 1 row
+    # over seeds: the t interval against the threshold, seeds without a value left out
+    assert stats.per_seed_claim([1.0, 1.0, 1.0, float("nan")], 0.5) == {"n": 3, "mean": 1.0, "ci": (1.0, 1.0),
+                                                                       "verdict": "holds"}
+    assert stats.per_seed_claim([0.0, 0.1, 0.05], 0.5)["verdict"] == "does not hold"
+    assert stats.per_seed_claim([0.2, 0.9, 0.6], 0.5)["verdict"] == "inconclusive"
+    assert stats.per_seed_claim([1.0, 1.0], 0.5)["verdict"].startswith("inconclusive (2 seeds")
+    assert stats.per_seed_claim([float("nan")], 0.5)["n"] == 0
