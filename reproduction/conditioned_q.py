@@ -1,10 +1,15 @@
 """App. Fig. 5: the conditioned Q-function (Eq. 13) of a trained eps_theta, against Prop. 3.3 and 3.4.
 
     python -m reproduction.conditioned_q --env Hopper-v4 --seed 3 --at 15625 156250   # results/fig5/
+    python -m reproduction.conditioned_q --env Hopper-v4 --seed 3 --at 15625 --final-from runs/main5/main/Hopper-v4/smile/seed3
 
 The launcher calls conditioned_q_curves on a finished run. The command line replays a SMILE run (any smile.py flag;
 the same numbers as the command line, see reproduction/replay.py) and takes the curves of its EMA eps_theta at
-each iteration of --at: 15625 and 156250 are the models of 2e6 and 2e7 samples, from one replay."""
+each iteration of --at: 15625 and 156250 are the models of 2e6 and 2e7 samples, from one replay. With --final-from,
+the last model is the finished run's own model.pt (the replay's numbers are the run's, tested), so the replay stops
+at the earlier --at iterations: a tenth of the time for the 2e6 model.
+
+NOTE: the run must be the same command (every smile.py flag but --out, on a data set of the same SHA-256)."""
 
 import argparse
 import sys
@@ -70,22 +75,54 @@ def replay_curves(args, at: list) -> dict:
     return out
 
 
+SAME_RUN_IGNORES = {"out", "force", "device", "threads", "tensorboard", "dataset"}  # the data set: by its SHA-256
+
+
+def same_run(run_args, args) -> list:
+    """The smile.py flags on which a run's recorded arguments differ from these (its data set by SHA-256)."""
+    from dataclasses import fields
+
+    from plumbing.demos import source_sha256
+
+    names = [f.name for f in fields(smile.Args) if f.name not in SAME_RUN_IGNORES]
+    return [n for n in names if getattr(run_args, n) != getattr(args, n)] + (
+        ["dataset"] if source_sha256(run_args.dataset) != source_sha256(args.dataset) else [])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any other flag goes to smile.py's parser.")
     ap.add_argument("--at", type=int, nargs="+", default=[15625, 156250], help="iterations whose eps_theta to take "
                     "(default: 2e6 and 2e7 samples at the batch of 128)")
     ap.add_argument("--root", type=Path, default=ROOT, help="write results/fig5/ under this folder")
+    ap.add_argument("--final-from", type=Path, default=None, metavar="RUN",
+                    help="a finished smile.py run of the same command: its model.pt is the last model, and the replay "
+                         "stops at the --at iterations before the run's end")
     a, rest = ap.parse_known_args(argv)
     if min(a.at) < 1:
         ap.error("--at takes positive iterations")
     args = smile.parse_args(rest)
     commit = rundir.git_commit()  # the code that runs, taken before the long part
-    by_iteration = replay_curves(args, sorted(set(a.at)))
+    final, at, source = None, sorted(set(a.at)), {}
+    if a.final_from is not None:
+        try:
+            run_args = smile.load_run(a.final_from)[0]
+        except (OSError, ValueError) as e:
+            ap.error(f"--final-from {a.final_from}: {e}")
+        if differ := same_run(run_args, args):
+            ap.error(f"--final-from {a.final_from} is another run: its {', '.join(differ)} differ from this command's")
+        end = int(rundir.read_json(a.final_from / "summary.json")["iterations"])
+        final = (end, conditioned_q_curves(a.final_from)["curves"])
+        at = [it for it in at if it < end]
+    by_iteration = replay_curves(args, at) if at else {}
+    source = {it: "replay" for it in by_iteration}
+    if final is not None:
+        by_iteration[final[0]], source[final[0]] = final[1], f"the run's model.pt ({rundir.repo_path(a.final_from)})"
     result = {"command": " ".join(["python -m reproduction.conditioned_q"] + rundir.recorded_argv(rest)
-                                  + ["--at", *map(str, sorted(set(a.at)))]),
+                                  + ["--at", *map(str, sorted(set(a.at)))]
+                                  + (["--final-from", rundir.repo_path(a.final_from)] if final else [])),
               "env": args.env, "seed": args.seed, "T": args.T, "git_commit": commit,
               "dataset": rundir.repo_path(args.dataset), "models": [
-                  {"iteration": it, "samples": it * args.batch_size, "curves": c,
+                  {"iteration": it, "samples": it * args.batch_size, "from": source[it], "curves": c,
                    "argmax": {n: list(v) for n, v in argmaxes(c).items()}} for it, c in sorted(by_iteration.items())]}
     from plumbing.demos import source_sha256
 

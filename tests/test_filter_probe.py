@@ -105,6 +105,12 @@ def test_fig5_replay_gives_the_curves_of_the_runs_own_model(tiny_dataset, tmp_pa
     assert r["models"][0]["curves"] != r["models"][1]["curves"]  # the 5-iteration model is another one (after 20 the filter may freeze eps_theta)
     assert {n: w for n, (_, w) in r["models"][0]["argmax"].items()} == {
         "pi0|pi3": 3, "pi3|pi0": 0, "pi0|pi5": 5, "pi5|pi0": 0, "pi0|pi7": 7, "pi7|pi0": 0}
+    # --final-from: the last model from the finished run, the replay only to the earlier --at: the same curves
+    short = conditioned_q.main([*flags, "--at", "5", "40", "--final-from", str(tmp_path / "run"), "--root", str(tmp_path)])
+    assert [m["curves"] for m in short["models"]] == [m["curves"] for m in r["models"]]
+    assert [m["from"] for m in short["models"]][0] == "replay" and "model.pt" in short["models"][1]["from"]
+    with pytest.raises(SystemExit):  # another command than the run's: refused
+        conditioned_q.main([*flags, "--seed", "1", "--at", "5", "--final-from", str(tmp_path / "run"), "--root", str(tmp_path)])
 
 
 def test_early_stop_verdict_over_seeds(tmp_path):
