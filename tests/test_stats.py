@@ -228,7 +228,8 @@ def test_readme_claims_table_is_the_notebooks_headline_table():
     readme = (stats.ROOT / "README.md").read_text()
     linked = re.findall(r"\(results/(\w+)/headline\.md\)", readme)
     assert linked, "the README links no results/<profile>/headline.md"
-    table = (stats.ROOT / "results" / linked[0] / "headline.md").read_text().strip().splitlines()
+    text = (stats.ROOT / "results" / linked[0] / "headline.md").read_text()
+    table = [line for line in text.splitlines() if line.startswith("|")]
     assert len(table) > 2 and table[0].startswith("| claim | budget |")
     at = readme.splitlines().index(table[0])
     assert readme.splitlines()[at:at + len(table)] == table
