@@ -250,9 +250,9 @@ def filter_log_run(predicted, kept, returns_at_passes, noise=(0, 0, 0.5, 0.5, 1,
 
 
 def test_fig3_and_table1_claims_from_the_filter_log():
-    # the policy at 45%, 75% and 100% of the expert at the three passes: Table 1's rows are all three passes
+    # the policy at 40%, 75% and 100% of the expert at the three passes: Table 1's rows are all three passes
     good = filter_log_run(predicted=[[6, 5, 4, 3, 2, 1], [6, 5, 4, 3, 2, 1], [3, 3, 1, 1]],
-                          kept=[[1] * 6, [1, 1, 1, 1, 0, 0], [1, 1, 0, 0]], returns_at_passes=[450, 750, 1000])
+                          kept=[[1] * 6, [1, 1, 1, 1, 0, 0], [1, 1, 0, 0]], returns_at_passes=[400, 750, 1000])
     assert [p["iteration"] for p in stats.table1_passes(good, "X")] == [2500, 5000, 7500]
     assert stats.noise_separation(good) == 1.0  # every dropped demo (std 0.5, 1) is noisier than the kept (std 0)
     tied = 2 / np.sqrt(5)  # Spearman of 3, 3, 1, 1 against four falling returns
@@ -266,6 +266,9 @@ def test_fig3_and_table1_claims_from_the_filter_log():
     half = filter_log_run(predicted=[[1, 1, 1, 1, 1, 1]], kept=[[1, 0, 1, 0, 1, 0]], returns_at_passes=[450])
     assert stats.noise_separation(half) == 0.5  # one of each level dropped: the noise plays no part
     assert np.isnan(stats.steps_rank_correlation(half, "X"))  # every t(tau) equal: no ranking
+    flat_then_ranked = filter_log_run(predicted=[[2] * 6, [6, 5, 4, 3, 2, 1]], kept=[[1] * 6] * 2,
+                                      returns_at_passes=[450, 750])
+    assert stats.steps_rank_correlation(flat_then_ranked, "X") == pytest.approx(1.0)  # the flat pass has no say
     assert np.isnan(stats.steps_shrink(half, "X"))  # one Table 1 pass: nothing to compare
     assert np.isnan(stats.noise_separation({**good, "traj_noise": [None] * 6}))  # no noise labels
     slow = filter_log_run(predicted=[[6, 5, 4, 3, 2, 1]], kept=[[1] * 6], returns_at_passes=[300])
