@@ -111,6 +111,12 @@ def test_fig5_replay_gives_the_curves_of_the_runs_own_model(tiny_dataset, tmp_pa
     assert [m["from"] for m in short["models"]][0] == "replay" and "model.pt" in short["models"][1]["from"]
     with pytest.raises(SystemExit):  # another command than the run's: refused
         conditioned_q.main([*flags, "--seed", "1", "--at", "5", "--final-from", str(tmp_path / "run"), "--root", str(tmp_path)])
+    other = dict(np.load(tiny_dataset))
+    other["actions"] = other["actions"] * 0.5
+    np.savez(tmp_path / "other.npz", **other)
+    with pytest.raises(SystemExit):  # the same flags on another data set: refused
+        conditioned_q.main(["--dataset", str(tmp_path / "other.npz"), *TINY, "--at", "5", "--final-from",
+                            str(tmp_path / "run"), "--root", str(tmp_path)])
 
 
 def test_early_stop_verdict_over_seeds(tmp_path):
