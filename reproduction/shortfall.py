@@ -10,7 +10,14 @@ tasks where SMILE reaches the expert), per task:
                    return: large where some episodes end early (a fall) and others run the whole time limit
   the filter       the share of each noise level's trajectories the filter keeps at every pass, and when the
                    expert's own trajectories (noise 0) are first dropped and when they are all gone
-Nothing here is trained; the held-out loss and the ablation need new runs (docs/reproducing.md)."""
+  stopping by the filter's own signal
+                   for each rule of STOP_RULES (no returns, no labels: only what the filter logs), the first pass
+                   where it fires, and whether stopping there beats running to the end: the normalised return of
+                   the evaluation at that iteration against the final one, by the claims rule (Welch interval of
+                   the difference, margin 0.02). A rule could serve a user only if it helps where SMILE overfits
+                   (Reacher) and costs nothing elsewhere.
+Nothing here is trained; the held-out loss and the ablation need new runs (docs/reproducing.md). `--runs` reads
+another profile's main/ aggregates (main5's, to check the stop rules on seeds and data they were not chosen on)."""
 
 import argparse
 import json
@@ -44,6 +51,45 @@ def noise0_filter(agg: dict) -> dict:
             "kept_at_end": passes[-1]["kept"] if passes else None}
 
 
+# Each rule sees one filter pass at a time (its predicted steps t(tau) and which trajectories it keeps) and the
+# passes before it; it fires once. Chosen as the natural readings of "the filter has settled" before looking at
+# any return: nothing left to drop, nothing dropped for a while, the kept data one step above the policy, half
+# of D gone.
+STOP_RULES = {
+    "a pass drops nothing": lambda passes: passes[-1]["kept"].count(0) == 0,
+    "three passes in a row drop nothing": lambda passes: len(passes) >= 3 and all(p["kept"].count(0) == 0
+                                                                                  for p in passes[-3:]),
+    "the kept trajectories' median t(tau) is at most 2": lambda passes: any(passes[-1]["kept"]) and np.median(
+        [t for t, k in zip(passes[-1]["predicted_t"], passes[-1]["kept"]) if k]) <= 2,
+    "half the trajectories are gone": lambda passes: sum(passes[-1]["kept"]) <= len(passes[0]["kept"]) / 2,
+}
+
+
+def filter_stop(agg: dict, rule) -> dict:
+    """The first filter pass at which `rule` fires, and the evaluation's return there and at the end of the run.
+    A rule that never fires stops at the end."""
+    curve = {int(p["iteration"]): p["return_mean"] for p in agg["progress"]}
+    passes = agg.get("filter_passes") or []
+    at = next((int(p["iteration"]) for i, p in enumerate(passes) if rule(passes[:i + 1])), None)
+    end = int(agg["progress"][-1]["iteration"])
+    return {"iteration": at, "return_at_stop": curve[end if at is None else at], "return_at_end": curve[end]}
+
+
+def stop_verdicts(runs: list, env: str) -> dict:
+    """Per rule: "stopping where it fires beats running to the end" over the seeds, by the claims rule."""
+    expert = stats.reference_of(runs, env)
+    out = {}
+    for name, rule in STOP_RULES.items():
+        s = [filter_stop(r, rule) for r in runs]
+        stop = stats.normalised([x["return_at_stop"] for x in s], env, expert)
+        end = stats.normalised([x["return_at_end"] for x in s], env, expert)
+        d, lo, hi = stats.welch_interval(stop, end)
+        out[name] = {"iterations": [x["iteration"] for x in s], "stop": stop.round(3).tolist(),
+                     "end": end.round(3).tolist(), "d": d, "ci": (lo, hi),
+                     "verdict": stats.difference_verdict(lo, hi, len(runs))}
+    return out
+
+
 def diagnose(root=ROOT / "results" / "main3" / "runs" / "main") -> dict:
     out = {}
     for env in TASKS:
@@ -62,7 +108,8 @@ def diagnose(root=ROOT / "results" / "main3" / "runs" / "main") -> dict:
                        "slope_last_quarter_per_1e6": {"mean": mean, "ci": (lo, hi), "per_seed": slopes},
                        "still_rising": "yes" if lo > 0 else "no (falling)" if hi < 0 else "flat or unclear",
                        "episode_std_over_expert": float(np.mean(spread) / abs(expert)),
-                       **({"noise0_filter": [noise0_filter(r) for r in runs]} if m == "smile" else {}),
+                       **({"noise0_filter": [noise0_filter(r) for r in runs],
+                           "filter_stops": stop_verdicts(runs, env)} if m == "smile" else {}),
                        "commits": sorted({r["git_commit"][:10] for r in runs})}
         out[env] = task
     return out
@@ -100,21 +147,38 @@ def markdown(d: dict) -> str:
             norm = stats.normalised(v["score"], env, v["expert"])
             lines.append(f"| {env} | {m} | {v['score']:.0f} ({norm:.3f}) | {s['mean']:+.1f} [{s['ci'][0]:+.1f}, "
                          f"{s['ci'][1]:+.1f}] | {v['still_rising']} | {v['episode_std_over_expert']:.2f} | {n0} |")
+    lines += ["", "Stopping SMILE where the filter's own signal says it has settled, against running to the end "
+              "(normalised return of the evaluation at the stop and at the end; d = stop - end, Welch 95%, "
+              "margin 0.02):", "", "| rule | " + " | ".join(d) + " |", "|---|" + "---|" * len(d)]
+    for name in STOP_RULES:
+        cells = []
+        for env, task in d.items():
+            x = task.get("smile", {}).get("filter_stops", {}).get(name)
+            its = ", ".join("end" if i is None else f"{i / 1000:g}k" for i in x["iterations"]) if x else ""
+            cells.append(f"{x['verdict']} ({x['d']:+.3f} [{x['ci'][0]:+.2f}, {x['ci'][1]:+.2f}]; at {its})"
+                         if x else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=str(ROOT / "results" / "shortfall"))
+    ap.add_argument("--runs", default="results/main3/runs/main", help="a profile's main/ aggregates")
+    ap.add_argument("--out", help="default: results/shortfall/ for main3's runs, results/shortfall/<profile>/ else")
     a = ap.parse_args()
-    root = ROOT / "results" / "main3" / "runs" / "main"
+    root = ROOT / a.runs
+    if not root.is_dir():
+        raise SystemExit(f"error: --runs {a.runs}: no such folder")
+    profile = Path(a.runs).parts[1]
+    suffix = "" if profile == "main3" else profile
     d = diagnose(root)
-    out = Path(a.out)
+    seeds = sorted({v["seeds"] for task in d.values() for v in task.values()})
+    out = Path(a.out) if a.out else ROOT / "results" / "shortfall" / suffix
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"command": "python -m reproduction.shortfall", "git_commit": rundir.git_commit(),
-            "source": "results/main3/runs/main (2e7 samples, 3 seeds)"}
+    meta = {"command": "python -m reproduction.shortfall" + (f" --runs {a.runs}" if suffix else ""),
+            "git_commit": rundir.git_commit(), "source": f"{a.runs} (2e7 samples, {'-'.join(map(str, seeds))} seeds)"}
     (out / "diagnosis.json").write_text(json.dumps({**meta, "tasks": d}, indent=1) + "\n")
     (out / "diagnosis.md").write_text(f"Made by `{meta['command']}` at commit {meta['git_commit'][:10]} from "
                                       f"{meta['source']}.\n\n{markdown(d)}\n")
-    figure(root, ROOT / "figures" / "shortfall" / "filter_by_noise_level.png")
+    figure(root, ROOT / "figures" / "shortfall" / suffix / "filter_by_noise_level.png")
     print(markdown(d))

@@ -280,3 +280,34 @@ def test_fig3_and_table1_claims_from_the_filter_log():
     assert stats.per_seed_claim([0.2, 0.9, 0.6], 0.5)["verdict"] == "inconclusive"
     assert stats.per_seed_claim([1.0, 1.0], 0.5)["verdict"].startswith("inconclusive (2 seeds")
     assert stats.per_seed_claim([float("nan")], 0.5)["n"] == 0
+
+
+def test_filter_stop_rules_fire_at_the_first_pass_that_meets_them():
+    """reproduction.shortfall: each stop rule reads only the filter's log, fires once, at the first pass that meets
+    it, and is judged by the claims rule on the returns at the stop and at the end."""
+    from reproduction import shortfall
+
+    def run(drift):
+        passes = [([5, 5, 4, 4, 3, 1], [1, 1, 1, 1, 1, 0]),  # one dropped: no rule fires; median kept t(tau) 4
+                  ([4, 4, 3, 3, 2], [1] * 5),                 # nothing dropped
+                  ([3, 3, 2, 1, 1], [1, 1, 1, 0, 0]),         # 3 of the first 6 left: half gone
+                  ([2, 2, 2], [1] * 3), ([2, 2, 2], [1] * 3), ([2, 2, 2], [1] * 3)]  # median 2; 3 passes drop none
+        returns = [0, 500, 900, 800, 700, 600, 500, 400, 300]
+        return {**fake_run([r + drift for r in returns]),
+                "progress": [{"iteration": 2500 * k, "samples": 320000 * k, "return_mean": r + drift}
+                             for k, r in enumerate(returns)],
+                "filter_passes": [{"iteration": 2500 * (i + 1), "predicted_t": t, "kept": k}
+                                  for i, (t, k) in enumerate(passes)]}
+    fires = {name: shortfall.filter_stop(run(0), rule) for name, rule in shortfall.STOP_RULES.items()}
+    assert {name: x["iteration"] for name, x in fires.items()} == {
+        "a pass drops nothing": 5000, "three passes in a row drop nothing": 15000,
+        "the kept trajectories' median t(tau) is at most 2": 10000, "half the trajectories are gone": 7500}
+    assert fires["a pass drops nothing"]["return_at_stop"] == 900 and fires["a pass drops nothing"]["return_at_end"] == 300
+    unfiltered = {**run(0), "filter_passes": []}  # w/o filtering, or a rule that never fires: the run's end
+    assert shortfall.filter_stop(unfiltered, shortfall.STOP_RULES["a pass drops nothing"]) == {
+        "iteration": None, "return_at_stop": 300, "return_at_end": 300}
+    v = shortfall.stop_verdicts([run(0), run(10), run(-15)], "X")
+    assert v["a pass drops nothing"]["verdict"] == "holds" and v["a pass drops nothing"]["d"] == pytest.approx(0.6)
+    assert v["three passes in a row drop nothing"]["iterations"] == [15000] * 3
+    assert v["three passes in a row drop nothing"]["d"] == pytest.approx(0.2)  # 500 against 300 of the expert's 1000
+    assert shortfall.stop_verdicts([run(0), run(10)], "X")["a pass drops nothing"]["verdict"].startswith("inconclusive")
