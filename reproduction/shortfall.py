@@ -122,6 +122,9 @@ def figure(root, path):
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4), sharey=True)
     for ax, env in zip(axes, ["Reacher-v4", "Humanoid-v4", "Ant-v4"]):
+        if not (root / env / "smile_seed0.json").exists():  # another profile's runs, not landed yet
+            ax.set_visible(False)
+            continue
         r = json.loads((root / env / "smile_seed0.json").read_text())
         passes = r["filter_by_noise_level"]
         levels = sorted({k for p in passes for k in p["kept"]} | {"0"}, key=float)
@@ -130,7 +133,8 @@ def figure(root, path):
                     label=f"noise {lv}", lw=2.5 if lv == "0" else 1, color="k" if lv == "0" else None)
         ax.set(title=f"{env}, SMILE seed 0", xlabel="samples")
     axes[0].set_ylabel("share of each noise level kept")
-    axes[-1].legend(fontsize=6, ncol=2)
+    for ax in [ax for ax in axes if ax.get_visible()][-1:]:
+        ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
