@@ -52,9 +52,9 @@ def noise0_filter(agg: dict) -> dict:
 
 
 # Each rule sees one filter pass at a time (its predicted steps t(tau) and which trajectories it keeps) and the
-# passes before it; it fires once. Chosen as the natural readings of "the filter has settled" before looking at
-# any return: nothing left to drop, nothing dropped for a while, the kept data one step above the policy, half
-# of D gone.
+# passes before it; it fires once. The plain readings of "the filter has settled": nothing dropped, nothing
+# dropped for a while, the kept data one step above the policy, half of D gone. main3's curves had been seen
+# when they were written down, so main3 is where they were found and main5's runs are their test.
 STOP_RULES = {
     "a pass drops nothing": lambda passes: passes[-1]["kept"].count(0) == 0,
     "three passes in a row drop nothing": lambda passes: len(passes) >= 3 and all(p["kept"].count(0) == 0
