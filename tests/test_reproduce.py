@@ -376,6 +376,20 @@ def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_onl
     assert ex.adopt("main5") == 0  # a profile without `adopt`
 
 
+def test_every_committed_adopted_aggregate_comes_from_its_profiles_source():
+    """An aggregate under results/<profile>/runs/ that says "adopted_from" was adopted from that profile's `adopt`
+    source (shortfall: main5) and records its data set's SHA-256. shortfall first adopted main3's runs, on another
+    draw of the data sets and without their SHA-256; such leftovers would keep main5's runs from being adopted."""
+    for profile, p in ex.PROFILES.items():
+        for f in sorted((ex.ROOT / "results" / profile / "runs").rglob("*.json")):
+            text = f.read_text()
+            if '"adopted_from"' not in text:
+                continue
+            agg = json.loads(text)
+            assert p.adopt and agg["adopted_from"].startswith(f"results/{p.adopt}/runs/"), f
+            assert len(agg.get("dataset_sha256", "")) == 64, f
+
+
 def test_backfill_sha_gives_the_sha_only_where_the_data_sets_labels_match(tiny_dataset, tmp_path, monkeypatch):
     """summarize_runs --backfill-sha: an aggregate without dataset_sha256 gets the SHA-256 of its data set file when
     the file's per-trajectory labels are the recorded ones; one whose labels differ, or whose file is missing, is
