@@ -17,7 +17,13 @@ tasks where SMILE reaches the expert), per task:
                    the difference, margin 0.02). A rule could serve a user only if it helps where SMILE overfits
                    (Reacher) and costs nothing elsewhere.
 Nothing here is trained; the held-out loss and the ablation need new runs (docs/reproducing.md). `--runs` reads
-another profile's main/ aggregates (main5's, to check the stop rules on seeds and data they were not chosen on)."""
+another profile's main/ aggregates (main5's, to check the stop rules on seeds and data they were not chosen on).
+
+    python -m reproduction.shortfall --arms     # results/shortfall/arms.{json,md}, figures/shortfall/arms.png
+
+judges the ablation (profile `shortfall`: SMILE with one choice changed per arm, 3 seeds at 2e7 samples) from
+results/shortfall/runs/main/ by the rule fixed before its runs (ARM_RULE below), as far as the landed runs decide
+it: an arm is "waiting" until its runs can no longer change the outcome."""
 
 import argparse
 import json
@@ -88,6 +94,105 @@ def stop_verdicts(runs: list, env: str) -> dict:
                      "end": end.round(3).tolist(), "d": d, "ci": (lo, hi),
                      "verdict": stats.difference_verdict(lo, hi, len(runs))}
     return out
+
+
+# The ablation's rule, fixed before its runs (docs/reproducing.md). Per arm, "arm beats SMILE with the defaults"
+# by the claims rule (stats.beats) on each task. Stage 1, the three tasks where SMILE falls short: the arm passes
+# when it holds on at least two and does not hold on none. Stage 2, only for an arm that passes: the same arm on
+# the three tasks where SMILE reaches the expert must be level or better on each ("level" or "holds"). An arm that
+# passes both becomes a default, unless the paper states the value it changes: then it stays a flag and the
+# finding is reported.
+ARM_RULE = {"stage 1": ["Humanoid-v4", "Ant-v4", "Reacher-v4"], "stage 2": ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]}
+PAPER_STATES = {"smile_batch256_full": "the batch of 128 (App.)", "smile_passes5": "10 denoiser passes (App., Alg. 1)"}
+
+
+def stage_outcome(verdicts: dict, stage: str) -> str:
+    """"passes", "fails" or "waiting" for one stage from {task: verdict, or None while its runs have not landed}.
+    "fails" as soon as the landed verdicts rule a pass out, "passes" as soon as they make it certain."""
+    tasks = ARM_RULE[stage]
+    v = [verdicts.get(e) for e in tasks]
+    decided = [x for x in v if x is not None and not x.startswith("inconclusive (")]  # fewer than 3 seeds: not yet
+    if stage == "stage 1":
+        holds, against, open_ = decided.count("holds"), decided.count("does not hold"), len(tasks) - len(decided)
+        if against or holds + open_ < 2:
+            return "fails"
+        return "passes" if holds >= 2 and not open_ else "waiting"
+    if any(x not in ("holds", "level") for x in decided):
+        return "fails"
+    return "passes" if len(decided) == len(tasks) else "waiting"
+
+
+def judge_arms(root=ROOT / "results" / "shortfall" / "runs" / "main", arms=None) -> dict:
+    """Per arm: its verdict against SMILE with the defaults on every task with runs of both, each stage's outcome,
+    and the decision."""
+    from reproduction.experiments import SHORTFALL_ARMS
+
+    load = lambda env, m: [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]  # noqa: E731
+    out = {}
+    for arm in arms or SHORTFALL_ARMS:
+        tasks = {}
+        for env in ARM_RULE["stage 1"] + ARM_RULE["stage 2"]:
+            a, b = load(env, arm), load(env, "smile")
+            if a and b:
+                tasks[env] = stats.beats(a, b, env)  # "n": the seeds of each
+        verdicts = {e: t["verdict"] for e, t in tasks.items()}
+        s1 = stage_outcome(verdicts, "stage 1")
+        s2 = stage_outcome(verdicts, "stage 2") if s1 == "passes" else "not run" if s1 == "fails" else "waiting"
+        if s1 == "fails" or s2 == "fails":
+            decision = "stays a flag"
+        elif s2 == "passes":
+            decision = (f"stays a flag: the paper states {PAPER_STATES[arm]} (finding reported)" if arm in PAPER_STATES
+                        else "becomes a default")
+        elif s1 == "passes":
+            decision = f"stage 2 needed: {arm} on {', '.join(ARM_RULE['stage 2'])}, seeds 0-2"
+        else:
+            decision = "waiting for runs"
+        out[arm] = {"tasks": tasks, "stage 1": s1, "stage 2": s2, "decision": decision}
+    return out
+
+
+def arms_markdown(judged: dict) -> str:
+    from reproduction.experiments import SHORTFALL_ARMS
+
+    envs = [e for e in ARM_RULE["stage 1"] + ARM_RULE["stage 2"] if any(e in j["tasks"] for j in judged.values())]
+    if not envs:
+        return "No run of an arm has landed yet (python -m reproduction.experiments --profile shortfall)."
+    lines = ["| arm | flags | " + " | ".join(envs) + " | stage 1 | stage 2 | decision |",
+             "|---|---|" + "---|" * len(envs) + "---|---|---|"]
+    for arm, j in judged.items():
+        cells = []
+        for e in envs:
+            t = j["tasks"].get(e)
+            cells.append(f"{t['verdict']}: d = {t['d']:+.3f} [{t['ci'][0]:+.2f}, {t['ci'][1]:+.2f}] ({t['mean_a']:.3f} "
+                         f"vs {t['mean_b']:.3f}; {t['n'][0]} / {t['n'][1]} seeds)" if t else "no runs yet")
+        lines.append(f"| {arm} | `{' '.join(SHORTFALL_ARMS.get(arm, []))}` | " + " | ".join(cells)
+                     + f" | {j['stage 1']} | {j['stage 2']} | {j['decision']} |")
+    return "\n".join(lines)
+
+
+def arms_figure(root, judged: dict, path):
+    """Each arm's mean evaluation return over its seeds against SMILE with the defaults, per task."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = [e for e in ARM_RULE["stage 1"] + ARM_RULE["stage 2"] if (root / e).is_dir()]
+    fig, axes = plt.subplots(1, max(len(envs), 1), figsize=(4.4 * max(len(envs), 1), 3.4), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        for m in ["smile", *judged]:
+            runs = [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]
+            if not runs:
+                continue
+            n = min(len(r["progress"]) for r in runs)
+            x = [p["samples"] for p in runs[0]["progress"][:n]]
+            y = np.mean([[p["return_mean"] for p in r["progress"][:n]] for r in runs], axis=0)
+            ax.plot(x, y, label=f"{m} ({len(runs)} seeds)", lw=2.5 if m == "smile" else 1, color="k" if m == "smile" else None)
+        ax.set(title=env, xlabel="samples")
+    axes[0][0].set_ylabel("evaluation return (mean over seeds)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
 
 
 def diagnose(root=ROOT / "results" / "main3" / "runs" / "main") -> dict:
@@ -169,7 +274,26 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", default="results/main3/runs/main", help="a profile's main/ aggregates")
     ap.add_argument("--out", help="default: results/shortfall/ for main3's runs, results/shortfall/<profile>/ else")
+    ap.add_argument("--arms", action="store_true", help="judge the ablation's arms from results/shortfall/runs/main/")
     a = ap.parse_args()
+    if a.arms:
+        root, out = ROOT / "results" / "shortfall" / "runs" / "main", Path(a.out) if a.out else ROOT / "results" / "shortfall"
+        if not root.is_dir():
+            raise SystemExit("error: no runs in results/shortfall/runs/main/ yet "
+                             "(python -m reproduction.experiments --profile shortfall)")
+        judged = judge_arms(root)
+        meta = {"command": "python -m reproduction.shortfall --arms", "git_commit": rundir.git_commit(),
+                "source": "results/shortfall/runs/main", "rule": "docs/reproducing.md; reproduction/shortfall.py ARM_RULE"}
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "arms.json").write_text(json.dumps({**meta, "arms": judged}, indent=1) + "\n")
+        (out / "arms.md").write_text(f"Made by `{meta['command']}` at commit {meta['git_commit'][:10]} from {meta['source']} "
+                                     f"(2e7 samples). Each cell: arm beats SMILE with the defaults, by the claims rule "
+                                     f"(d of the normalised second-half scores, Welch 95%, margin {stats.MARGIN}); the "
+                                     f"stages and the decision by the rule fixed before the runs (docs/reproducing.md)."
+                                     f"\n\n{arms_markdown(judged)}\n")
+        arms_figure(root, judged, ROOT / "figures" / "shortfall" / "arms.png")
+        print(arms_markdown(judged))
+        raise SystemExit(0)
     root = ROOT / a.runs
     if not root.is_dir():
         raise SystemExit(f"error: --runs {a.runs}: no such folder")

@@ -1,5 +1,7 @@
 """reproduction/stats.py: the scores, intervals and verdicts behind claims.md, on runs whose answer is known."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -311,3 +313,48 @@ def test_filter_stop_rules_fire_at_the_first_pass_that_meets_them():
     assert v["three passes in a row drop nothing"]["iterations"] == [15000] * 3
     assert v["three passes in a row drop nothing"]["d"] == pytest.approx(0.2)  # 500 against 300 of the expert's 1000
     assert shortfall.stop_verdicts([run(0), run(10)], "X")["a pass drops nothing"]["verdict"].startswith("inconclusive")
+
+
+def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_runs_decide_it(tmp_path):
+    """reproduction.shortfall --arms: stage 1 passes with "holds" on two of Humanoid, Ant, Reacher and "does not
+    hold" on none; stage 2 needs "level" or "holds" on each of the other three; an arm is "waiting" while runs to
+    come could change the outcome, and a value the paper states stays a flag even when the arm passes both."""
+    from reproduction import shortfall
+
+    s1 = lambda h, a, r: shortfall.stage_outcome({"Humanoid-v4": h, "Ant-v4": a, "Reacher-v4": r}, "stage 1")  # noqa: E731
+    assert s1("holds", "holds", "inconclusive") == "passes"
+    assert s1("holds", "holds", "does not hold") == "fails"  # one task against it is enough
+    assert s1("holds", "level", "inconclusive") == "fails"  # one "holds" at most
+    assert s1("does not hold", None, None) == "fails"  # decided before the other tasks land
+    assert s1("holds", "holds", None) == "waiting"  # Reacher could still say "does not hold"
+    assert s1("holds", "inconclusive (2 seeds < 3)", None) == "waiting"  # two seeds decide nothing yet
+    s2 = lambda *v: shortfall.stage_outcome(dict(zip(shortfall.ARM_RULE["stage 2"], v)), "stage 2")  # noqa: E731
+    assert s2("level", "holds", "level") == "passes"
+    assert s2("level", "inconclusive", None) == "fails"  # inconclusive is not "level or better"
+    assert s2("level", None, "holds") == "waiting"
+
+    def land(env, method, scores):
+        (tmp_path / env).mkdir(exist_ok=True)
+        for k, x in enumerate(scores):  # second-half score x of the 1000 expert
+            (tmp_path / env / f"{method}_seed{k}.json").write_text(json.dumps(fake_run([0, x, x])))
+    base = [500, 501, 499]
+    for env in shortfall.ARM_RULE["stage 1"]:
+        land(env, "smile", base)
+        land(env, "smile_tanh", [x + (100 if env != "Reacher-v4" else 0) for x in base])  # holds twice, level once
+        land(env, "smile_passes5", [x + 100 for x in base])
+        land(env, "smile_batch256_full", [x + (100 if env != "Ant-v4" else -100) for x in base])  # Ant against it
+    j = shortfall.judge_arms(tmp_path, arms=["smile_tanh", "smile_passes5", "smile_batch256_full", "smile_hidden256"])
+    assert j["smile_tanh"]["tasks"]["Humanoid-v4"]["d"] == pytest.approx(0.1)
+    assert [j[a]["stage 1"] for a in j] == ["passes", "passes", "fails", "waiting"]
+    assert j["smile_tanh"]["decision"].startswith("stage 2 needed")
+    assert j["smile_batch256_full"]["decision"] == "stays a flag" and j["smile_batch256_full"]["stage 2"] == "not run"
+    assert j["smile_hidden256"]["decision"] == "waiting for runs"
+    for env in shortfall.ARM_RULE["stage 2"]:
+        land(env, "smile", base)
+        for arm in ("smile_tanh", "smile_passes5"):
+            land(env, arm, base)  # level on the other three tasks
+    j = shortfall.judge_arms(tmp_path, arms=["smile_tanh", "smile_passes5"])
+    assert j["smile_tanh"]["stage 2"] == "passes" and j["smile_tanh"]["decision"] == "becomes a default"
+    assert j["smile_passes5"]["decision"].startswith("stays a flag: the paper states 10 denoiser passes")
+    table = shortfall.arms_markdown(j)
+    assert "holds: d = +0.100" in table and "level: d = +0.000" in table
