@@ -86,6 +86,8 @@ class Profile:
     reduced: dict = field(default_factory=dict)  # method or group prefix -> budget flags of its offline runs
     adopt: str | None = None  # a profile whose aggregates of the same runs count as this one's (see adopt())
     sources: dict = field(default_factory=dict)  # env -> your own data set (minari:<id>, .hdf5, .npz) for the main group
+    stage2_tasks: list = field(default_factory=list)  # shortfall: where an arm that passed stage 1 (and SMILE) also
+    # runs, `seeds` each; which arms passed, shortfall.judge_arms reads from the landed aggregates
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -174,7 +176,8 @@ PROFILES = {
         tasks=["Humanoid-v4", "Ant-v4", "Reacher-v4"], seeds=[0, 1, 2], offline=["smile", *SHORTFALL_ARMS], online=[],
         online_tasks=[], online_seeds=[], reverse_tasks=[], ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[],
         fraction_methods=[], long_runs=[], fig5_task="Humanoid-v4", smile_budget=[], baseline_budget=[], online_budget=[],
-        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main5"),
+        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main5",
+        stage2_tasks=["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]),
     # CUSTOM: your own demonstrations, `--source ENV=minari:<id>` (or a D4RL .hdf5 / an .npz), one per task:
     # SMILE, SMILE w/o filtering and BC, 3 seeds, at the default budget
     "custom": Profile(
@@ -292,6 +295,11 @@ def plan(profile: str) -> list[Run]:
                  for env, setup in p.ablation_tasks for m in p.ablation_methods]
     runs += [make_run(profile, "ablation_long", env, m, 0, dataset_path(profile, env, setup))
              for env, setup, m in p.ablation_long]
+    if p.stage2_tasks:  # the shortfall ablation's stage 2: only for the arms that passed stage 1 (docs/reproducing.md)
+        from reproduction.shortfall import judge_arms
+        passed = [arm for arm, j in judge_arms(results_dir(profile) / "runs" / "main").items() if j["stage 1"] == "passes"]
+        runs += [make_run(profile, "main", env, m, seed, dataset_path(profile, env))
+                 for seed in p.seeds for env in p.stage2_tasks for m in (["smile", *passed] if passed else [])]
     return runs
 
 

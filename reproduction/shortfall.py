@@ -33,6 +33,7 @@ from pathlib import Path
 
 from plumbing import ROOT, rundir
 from reproduction import stats
+from reproduction.experiments import PROFILES, SHORTFALL_ARMS
 
 TASKS = ["Ant-v4", "Humanoid-v4", "Reacher-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]
 METHODS = ["smile", "smile_no_filter", "bc", "ileed"]
@@ -102,7 +103,8 @@ def stop_verdicts(runs: list, env: str) -> dict:
 # the three tasks where SMILE reaches the expert must be level or better on each ("level" or "holds"). An arm that
 # passes both becomes a default, unless the paper states the value it changes: then it stays a flag and the
 # finding is reported.
-ARM_RULE = {"stage 1": ["Humanoid-v4", "Ant-v4", "Reacher-v4"], "stage 2": ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]}
+# The launcher adds the stage-2 runs to profile shortfall's plan once an arm has passed (experiments.plan).
+ARM_RULE = {"stage 1": PROFILES["shortfall"].tasks, "stage 2": PROFILES["shortfall"].stage2_tasks}
 PAPER_STATES = {"smile_batch256_full": "the batch of 128 (App.)", "smile_passes5": "10 denoiser passes (App., Alg. 1)"}
 
 
@@ -125,8 +127,6 @@ def stage_outcome(verdicts: dict, stage: str) -> str:
 def judge_arms(root=ROOT / "results" / "shortfall" / "runs" / "main", arms=None) -> dict:
     """Per arm: its verdict against SMILE with the defaults on every task with runs of both, each stage's outcome,
     and the decision."""
-    from reproduction.experiments import SHORTFALL_ARMS
-
     load = lambda env, m: [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]  # noqa: E731
     out = {}
     for arm in arms or SHORTFALL_ARMS:
@@ -144,7 +144,8 @@ def judge_arms(root=ROOT / "results" / "shortfall" / "runs" / "main", arms=None)
             decision = (f"stays a flag: the paper states {PAPER_STATES[arm]} (finding reported)" if arm in PAPER_STATES
                         else "becomes a default")
         elif s1 == "passes":
-            decision = f"stage 2 needed: {arm} on {', '.join(ARM_RULE['stage 2'])}, seeds 0-2"
+            decision = (f"stage 2: {arm} on {', '.join(ARM_RULE['stage 2'])}, seeds 0-2 "
+                        f"(python -m reproduction.experiments --profile shortfall)")
         else:
             decision = "waiting for runs"
         out[arm] = {"tasks": tasks, "stage 1": s1, "stage 2": s2, "decision": decision}
@@ -152,8 +153,6 @@ def judge_arms(root=ROOT / "results" / "shortfall" / "runs" / "main", arms=None)
 
 
 def arms_markdown(judged: dict) -> str:
-    from reproduction.experiments import SHORTFALL_ARMS
-
     envs = [e for e in ARM_RULE["stage 1"] + ARM_RULE["stage 2"] if any(e in j["tasks"] for j in judged.values())]
     if not envs:
         return "No run of an arm has landed yet (python -m reproduction.experiments --profile shortfall)."

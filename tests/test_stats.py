@@ -315,7 +315,7 @@ def test_filter_stop_rules_fire_at_the_first_pass_that_meets_them():
     assert shortfall.stop_verdicts([run(0), run(10)], "X")["a pass drops nothing"]["verdict"].startswith("inconclusive")
 
 
-def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_runs_decide_it(tmp_path):
+def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_runs_decide_it(tmp_path, monkeypatch):
     """reproduction.shortfall --arms: stage 1 passes with "holds" on two of Humanoid, Ant, Reacher and "does not
     hold" on none; stage 2 needs "level" or "holds" on each of the other three; an arm is "waiting" while runs to
     come could change the outcome, and a value the paper states stays a flag even when the arm passes both."""
@@ -333,27 +333,38 @@ def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_r
     assert s2("level", "inconclusive", None) == "fails"  # inconclusive is not "level or better"
     assert s2("level", None, "holds") == "waiting"
 
+    from reproduction import experiments as ex
+
+    root = tmp_path / "runs" / "main"
+    monkeypatch.setattr(ex, "results_dir", lambda profile: tmp_path)
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+
     def land(env, method, scores):
-        (tmp_path / env).mkdir(exist_ok=True)
+        (root / env).mkdir(parents=True, exist_ok=True)
         for k, x in enumerate(scores):  # second-half score x of the 1000 expert
-            (tmp_path / env / f"{method}_seed{k}.json").write_text(json.dumps(fake_run([0, x, x])))
+            (root / env / f"{method}_seed{k}.json").write_text(json.dumps(fake_run([0, x, x])))
+
+    stage2 = lambda: {(r.env, r.method) for r in ex.plan("shortfall") if r.env in shortfall.ARM_RULE["stage 2"]}  # noqa: E731
+    assert stage2() == set()  # no arm has passed stage 1: the plan has the three tasks only
     base = [500, 501, 499]
     for env in shortfall.ARM_RULE["stage 1"]:
         land(env, "smile", base)
         land(env, "smile_tanh", [x + (100 if env != "Reacher-v4" else 0) for x in base])  # holds twice, level once
         land(env, "smile_passes5", [x + 100 for x in base])
         land(env, "smile_batch256_full", [x + (100 if env != "Ant-v4" else -100) for x in base])  # Ant against it
-    j = shortfall.judge_arms(tmp_path, arms=["smile_tanh", "smile_passes5", "smile_batch256_full", "smile_hidden256"])
+    j = shortfall.judge_arms(root, arms=["smile_tanh", "smile_passes5", "smile_batch256_full", "smile_hidden256"])
     assert j["smile_tanh"]["tasks"]["Humanoid-v4"]["d"] == pytest.approx(0.1)
     assert [j[a]["stage 1"] for a in j] == ["passes", "passes", "fails", "waiting"]
-    assert j["smile_tanh"]["decision"].startswith("stage 2 needed")
+    assert j["smile_tanh"]["decision"].startswith("stage 2: smile_tanh on Hopper-v4")
     assert j["smile_batch256_full"]["decision"] == "stays a flag" and j["smile_batch256_full"]["stage 2"] == "not run"
     assert j["smile_hidden256"]["decision"] == "waiting for runs"
+    # the launcher now plans stage 2 for the two arms that passed, and SMILE with the defaults beside them
+    assert stage2() == {(e, m) for e in shortfall.ARM_RULE["stage 2"] for m in ("smile", "smile_tanh", "smile_passes5")}
     for env in shortfall.ARM_RULE["stage 2"]:
         land(env, "smile", base)
         for arm in ("smile_tanh", "smile_passes5"):
             land(env, arm, base)  # level on the other three tasks
-    j = shortfall.judge_arms(tmp_path, arms=["smile_tanh", "smile_passes5"])
+    j = shortfall.judge_arms(root, arms=["smile_tanh", "smile_passes5"])
     assert j["smile_tanh"]["stage 2"] == "passes" and j["smile_tanh"]["decision"] == "becomes a default"
     assert j["smile_passes5"]["decision"].startswith("stays a flag: the paper states 10 denoiser passes")
     table = shortfall.arms_markdown(j)
