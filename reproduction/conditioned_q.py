@@ -2,6 +2,7 @@
 
     python -m reproduction.conditioned_q --env Hopper-v4 --seed 3 --at 15625 156250   # results/fig5/
     python -m reproduction.conditioned_q --env Hopper-v4 --seed 3 --at 15625 --final-from runs/main5/main/Hopper-v4/smile/seed3
+    python -m reproduction.conditioned_q --by-noise-level runs/main5/main/Hopper-v4/smile/seed3     # pi^0 per noise level
 
 The launcher calls conditioned_q_curves on a finished run. The command line replays a SMILE run (any smile.py flag;
 the same numbers as the command line, see reproduction/replay.py) and takes the curves of its EMA eps_theta at
@@ -15,6 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import smile
@@ -44,15 +46,37 @@ def argmaxes(c: dict) -> dict:
             for n, q in c.items()}
 
 
-def conditioned_q_curves(run_dir: Path, steps=STEPS, seed: int = 0) -> dict:
-    """App. Fig. 5 from a finished run's model.pt, on the run's data set."""
+def conditioned_q_curves(run_dir: Path, steps=STEPS, seed: int = 0, noise_level: float | None = None) -> dict:
+    """App. Fig. 5 from a finished run's model.pt, on the run's data set (`noise_level`: pi^0 is only the
+    demonstrations of that noise level, in a data set with noise labels)."""
     args, den, _ = smile.load_run(run_dir)
     data = read_demonstrations(args.dataset)  # an .npz, minari:<id> or a D4RL .hdf5
     obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
+    if noise_level is not None:
+        rows = torch.as_tensor(np.repeat(data["traj_noise"], data["traj_lengths"]) == noise_level)
+        obs, act_0 = obs[rows], act_0[rows]
     _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
     return {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
             "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": rundir.git_commit(), "seed": seed,
             "curves": curves(den, obs, act_0, sigmas, steps, seed)}
+
+
+def by_noise_level(run_dir: Path) -> dict:
+    """Fig. 5's argmaxes of a finished run's model.pt with pi^0 one noise level's demonstrations at a time, and how
+    many of each level's trajectories the filter kept at its last pass (filter.csv): where Prop. 3.3 fails on the
+    whole data set, does it hold on the part the filter kept, the part eps_theta was last trained on?"""
+    import csv
+
+    args = smile.load_run(run_dir)[0]
+    data = read_demonstrations(args.dataset)
+    noise = np.asarray(data["traj_noise"], float)
+    rows = list(csv.DictReader(open(Path(run_dir) / "filter.csv")))
+    last = max((int(r["iteration"]) for r in rows), default=None)
+    kept = [noise[int(r["traj_index"])] for r in rows if int(r["iteration"]) == last and r["kept"] == "1"]
+    return {f"{lv:g}": {"trajectories": int((noise == lv).sum()), "kept_at_end": int(sum(k == lv for k in kept)),
+                        "argmax": {n: list(v) for n, v in argmaxes(
+                            conditioned_q_curves(run_dir, noise_level=lv)["curves"]).items()}}
+            for lv in sorted(set(noise.tolist()))}
 
 
 def replay_curves(args, at: list) -> dict:
@@ -97,7 +121,30 @@ def main(argv=None):
     ap.add_argument("--final-from", type=Path, default=None, metavar="RUN",
                     help="a finished smile.py run of the same command: its model.pt is the last model, and the replay "
                          "stops at the --at iterations before the run's end")
+    ap.add_argument("--by-noise-level", type=Path, default=None, metavar="RUN",
+                    help="only the argmaxes of a finished run's model.pt, one noise level of its data set at a time "
+                         "(results/fig5/<env>_seed<k>_by_noise_level.json)")
     a, rest = ap.parse_known_args(argv)
+    if a.by_noise_level is not None:
+        try:
+            run_args = smile.load_run(a.by_noise_level)[0]
+            levels = by_noise_level(a.by_noise_level)
+        except (OSError, ValueError, KeyError) as e:
+            ap.error(f"--by-noise-level {a.by_noise_level}: {e}")
+        from plumbing.demos import source_sha256
+
+        result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {rundir.repo_path(a.by_noise_level)}",
+                  "env": run_args.env, "seed": run_args.seed, "git_commit": rundir.git_commit(),
+                  "dataset": rundir.repo_path(run_args.dataset), "dataset_sha256": source_sha256(run_args.dataset),
+                  "levels": levels}
+        out = a.root / "results" / "fig5" / f"{run_args.env}_seed{run_args.seed}_by_noise_level.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rundir.write_text(out, rundir.strict_json(result) + "\n")
+        for lv, x in levels.items():
+            print(f"noise {lv}: kept {x['kept_at_end']} of {x['trajectories']}; " + ", ".join(
+                f"{n} argmax {k} (want {w})" for n, (k, w) in x["argmax"].items() if n.startswith("pi0|")), file=sys.stderr)
+        print(f"wrote {rundir.repo_path(out)}", file=sys.stderr)
+        return result
     if min(a.at) < 1:
         ap.error("--at takes positive iterations")
     args = smile.parse_args(rest)

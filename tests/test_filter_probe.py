@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import TINY, run_cli
 from reproduction import filter_probe
@@ -117,6 +118,37 @@ def test_fig5_replay_gives_the_curves_of_the_runs_own_model(tiny_dataset, tmp_pa
     with pytest.raises(SystemExit):  # the same flags on another data set: refused
         conditioned_q.main(["--dataset", str(tmp_path / "other.npz"), *TINY, "--at", "5", "--final-from",
                             str(tmp_path / "run"), "--root", str(tmp_path)])
+
+
+def test_fig5_by_noise_level_restricts_pi0_to_each_levels_demonstrations(tiny_dataset, tmp_path):
+    """conditioned_q --by-noise-level: per noise level, the argmaxes of the curves on that level's rows only, and
+    how many of its trajectories the filter kept at its last pass (the run's filter.csv)."""
+    import csv
+
+    import smile
+    from reproduction import conditioned_q
+
+    d = dict(np.load(tiny_dataset))
+    d["traj_noise"] = np.array([0.0, 0.0, 0.5, 0.5])
+    np.savez(tmp_path / "noisy.npz", **d)
+    run_cli("--dataset", str(tmp_path / "noisy.npz"), *TINY, "--out", str(tmp_path / "run"))
+    r = conditioned_q.main(["--by-noise-level", str(tmp_path / "run"), "--root", str(tmp_path)])
+    levels = r["levels"]
+    assert {lv: x["trajectories"] for lv, x in levels.items()} == {"0": 2, "0.5": 2}
+    rows = list(csv.DictReader(open(tmp_path / "run" / "filter.csv")))
+    last = max(int(x["iteration"]) for x in rows)
+    kept = {lv: sum(x["kept"] == "1" and d["traj_noise"][int(x["traj_index"])] == float(lv) for x in rows
+                    if int(x["iteration"]) == last) for lv in levels}
+    assert {lv: x["kept_at_end"] for lv, x in levels.items()} == kept
+    args, den, _ = smile.load_run(tmp_path / "run")
+    _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
+    noisy = slice(50, 100)  # the rows of trajectories 2 and 3
+    direct = conditioned_q.curves(den, torch.as_tensor(d["observations"][noisy]), torch.as_tensor(d["actions"][noisy]),
+                                  sigmas)
+    assert levels["0.5"]["argmax"] == {n: list(v) for n, v in conditioned_q.argmaxes(direct).items()}
+    whole = conditioned_q.conditioned_q_curves(tmp_path / "run")["curves"]
+    assert conditioned_q.conditioned_q_curves(tmp_path / "run", noise_level=0.5)["curves"] != whole
+    assert json.loads((tmp_path / "results" / "fig5" / "HalfCheetah-v4_seed0_by_noise_level.json").read_text())["levels"] == levels
 
 
 def test_early_stop_verdict_over_seeds(tmp_path):
