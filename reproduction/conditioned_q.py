@@ -123,7 +123,7 @@ def main(argv=None):
                          "stops at the --at iterations before the run's end")
     ap.add_argument("--by-noise-level", type=Path, default=None, metavar="RUN",
                     help="only the argmaxes of a finished run's model.pt, one noise level of its data set at a time "
-                         "(results/fig5/<env>_seed<k>_by_noise_level.json)")
+                         "(results/fig5/by_noise_level/<env>_seed<k>.json)")
     a, rest = ap.parse_known_args(argv)
     if a.by_noise_level is not None:
         try:
@@ -137,7 +137,7 @@ def main(argv=None):
                   "env": run_args.env, "seed": run_args.seed, "git_commit": rundir.git_commit(),
                   "dataset": rundir.repo_path(run_args.dataset), "dataset_sha256": source_sha256(run_args.dataset),
                   "levels": levels}
-        out = a.root / "results" / "fig5" / f"{run_args.env}_seed{run_args.seed}_by_noise_level.json"
+        out = a.root / "results" / "fig5" / "by_noise_level" / f"{run_args.env}_seed{run_args.seed}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         rundir.write_text(out, rundir.strict_json(result) + "\n")
         for lv, x in levels.items():

@@ -148,7 +148,7 @@ def test_fig5_by_noise_level_restricts_pi0_to_each_levels_demonstrations(tiny_da
     assert levels["0.5"]["argmax"] == {n: list(v) for n, v in conditioned_q.argmaxes(direct).items()}
     whole = conditioned_q.conditioned_q_curves(tmp_path / "run")["curves"]
     assert conditioned_q.conditioned_q_curves(tmp_path / "run", noise_level=0.5)["curves"] != whole
-    assert json.loads((tmp_path / "results" / "fig5" / "HalfCheetah-v4_seed0_by_noise_level.json").read_text())["levels"] == levels
+    assert json.loads((tmp_path / "results" / "fig5" / "by_noise_level" / "HalfCheetah-v4_seed0.json").read_text())["levels"] == levels
 
 
 def test_early_stop_verdict_over_seeds(tmp_path):
