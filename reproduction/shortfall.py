@@ -162,8 +162,9 @@ def arms_markdown(judged: dict) -> str:
         cells = []
         for e in envs:
             t = j["tasks"].get(e)
-            cells.append(f"{t['verdict']}: d = {t['d']:+.3f} [{t['ci'][0]:+.2f}, {t['ci'][1]:+.2f}] ({t['mean_a']:.3f} "
-                         f"vs {t['mean_b']:.3f}; {t['n'][0]} / {t['n'][1]} seeds)" if t else "no runs yet")
+            ci = f"[{t['ci'][0]:+.2f}, {t['ci'][1]:+.2f}]" if t and np.isfinite(t["ci"]).all() else "no interval"
+            cells.append(f"{t['verdict']}: d = {t['d']:+.3f} {ci} ({t['mean_a']:.3f} vs {t['mean_b']:.3f}; "
+                         f"{t['n'][0]} / {t['n'][1]} seeds)" if t else "no runs yet")
         lines.append(f"| {arm} | `{' '.join(SHORTFALL_ARMS.get(arm, []))}` | " + " | ".join(cells)
                      + f" | {j['stage 1']} | {j['stage 2']} | {j['decision']} |")
     return "\n".join(lines)
