@@ -70,7 +70,8 @@ def by_noise_level(run_dir: Path) -> dict:
     args = smile.load_run(run_dir)[0]
     data = read_demonstrations(args.dataset)
     noise = np.asarray(data["traj_noise"], float)
-    rows = list(csv.DictReader(open(Path(run_dir) / "filter.csv")))
+    with open(Path(run_dir) / "filter.csv") as f:
+        rows = list(csv.DictReader(f))
     last = max((int(r["iteration"]) for r in rows), default=None)
     kept = [noise[int(r["traj_index"])] for r in rows if int(r["iteration"]) == last and r["kept"] == "1"]
     return {f"{lv:g}": {"trajectories": int((noise == lv).sum()), "kept_at_end": int(sum(k == lv for k in kept)),
@@ -135,6 +136,7 @@ def main(argv=None):
 
         result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {rundir.repo_path(a.by_noise_level)}",
                   "env": run_args.env, "seed": run_args.seed, "git_commit": rundir.git_commit(),
+                  "run_git_commit": rundir.read_json(a.by_noise_level / "summary.json").get("git_commit"),
                   "dataset": rundir.repo_path(run_args.dataset), "dataset_sha256": source_sha256(run_args.dataset),
                   "levels": levels}
         out = a.root / "results" / "fig5" / "by_noise_level" / f"{run_args.env}_seed{run_args.seed}.json"
