@@ -39,6 +39,11 @@ TASKS = ["Ant-v4", "Humanoid-v4", "Reacher-v4", "Hopper-v4", "Walker2d-v4", "Hal
 METHODS = ["smile", "smile_no_filter", "bc", "ileed"]
 
 
+def load_runs(root: Path, env: str, method: str) -> list:
+    """The aggregates of one method's seeds on one task under a profile's main/ folder."""
+    return [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{method}_seed*.json"))]
+
+
 def last_quarter_slope(agg: dict) -> float:
     """Least-squares slope of the evaluations in the last quarter of the run, in return per 1e6 samples."""
     end = agg["progress"][-1]["samples"]
@@ -127,12 +132,11 @@ def stage_outcome(verdicts: dict, stage: str) -> str:
 def judge_arms(root=ROOT / "results" / "shortfall" / "runs" / "main", arms=None) -> dict:
     """Per arm: its verdict against SMILE with the defaults on every task with runs of both, each stage's outcome,
     and the decision."""
-    load = lambda env, m: [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]  # noqa: E731
     out = {}
     for arm in arms or SHORTFALL_ARMS:
         tasks = {}
         for env in ARM_RULE["stage 1"] + ARM_RULE["stage 2"]:
-            a, b = load(env, arm), load(env, "smile")
+            a, b = load_runs(root, env, arm), load_runs(root, env, "smile")
             if a and b:
                 tasks[env] = stats.beats(a, b, env)  # "n": the seeds of each
         verdicts = {e: t["verdict"] for e, t in tasks.items()}
@@ -180,7 +184,7 @@ def arms_figure(root, judged: dict, path):
     fig, axes = plt.subplots(1, max(len(envs), 1), figsize=(4.4 * max(len(envs), 1), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs):
         for m in ["smile", *judged]:
-            runs = [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]
+            runs = load_runs(root, env, m)
             if not runs:
                 continue
             n = min(len(r["progress"]) for r in runs)
@@ -200,7 +204,7 @@ def diagnose(root=ROOT / "results" / "main3" / "runs" / "main") -> dict:
     for env in TASKS:
         task = {}
         for m in METHODS:
-            runs = [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{m}_seed*.json"))]
+            runs = load_runs(root, env, m)
             if not runs:
                 continue
             expert = stats.reference_of(runs, env)
