@@ -201,6 +201,22 @@ def test_the_scale_is_the_experts_30_episode_reference_when_the_data_came_from_i
     assert stats.reference_of(other, "Ant-v4") == 3500.0
 
 
+def test_the_committed_references_come_from_a_clean_commit_and_the_shipped_experts():
+    """results/expert_returns.json and random_returns.json are the 1 and 0 of every score: each entry records its
+    command, a commit without uncommitted changes, and (experts) the SHA-256 of the expert file shipped now."""
+    import json
+
+    from plumbing import demos
+
+    experts, randoms = (json.loads((stats.ROOT / "results" / f).read_text()) for f in ("expert_returns.json", "random_returns.json"))
+    for cache in (experts, randoms):
+        for env, ref in cache.items():
+            assert ref["command"].startswith("python -m reproduction.stats") and env in ref["command"]
+            assert len(ref["git_commit"]) == 40, (env, ref["git_commit"])  # a '-dirty' suffix makes it longer
+    for env, ref in experts.items():
+        assert ref["episodes"] >= 30 and ref["expert_sha256"] == demos.file_sha256(stats.ROOT / ref["expert"]), env
+
+
 def test_fig5_argmax_claims_within_one_step():
     assert stats.argmax_within([5, 5, 5, 5, 5], 4, 6)["verdict"] == "holds"  # every seed at k: a point interval
     assert stats.argmax_within([4, 5, 6, 5, 5], 4, 6)["verdict"] == "holds"
