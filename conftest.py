@@ -7,6 +7,9 @@ import sys
 import time
 from pathlib import Path
 
+# gymnasium adds a "once" filter for its DeprecationWarnings when first imported. Imported here, before any test,
+# that filter sits behind the ones pytest.ini sets for each test (which ignore them), so no test prints -v4's.
+import gymnasium  # noqa: F401
 import numpy as np
 import pytest
 
