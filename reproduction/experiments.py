@@ -159,8 +159,9 @@ PROFILES = {
     # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup (mixtures of
     # real SAC policies, no added noise) at 2e7 on Hopper, HalfCheetah and Walker2d, GAIL and RIL-Co at their
     # default 1e6 env steps; Fig. 7 (5% and 14% expert data, SMILE at 2e7 against RIL-Co at 1e6, for "beats and is
-    # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. Every run is main5's own, on one
-    # draw of each data set with its SHA-256 (main3's were on another draw, see adopt()); `--estimate` gives the core-hours
+    # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
+    # draw of its data set, with its SHA-256: main3's clean runs at the same commands are adopted where main5 made none
+    # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours
     "main5": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl_median", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
@@ -168,7 +169,7 @@ PROFILES = {
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], fraction_seeds=[0, 1, 2],
         long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
-        fraction_online_budget=[], data_flags=[], data_dir=None),
+        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
     # the defaults' runs are main5's seeds 0-2 (adopted once they land). Stage 2 (the other three tasks) only for an
     # arm that passes stage 1
@@ -476,6 +477,41 @@ def command_words(command: str) -> list:
     return [w for x in words for w in (["-m", "baselines"] if x == "baselines.py" else [x])]
 
 
+def as_recorded(path) -> str:
+    """A data set's path as a run's config records it: relative to the repository."""
+    try:
+        return str(Path(path).relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def draws(profile: str) -> dict:
+    """{data set as the commands name it: the SHA-256s its aggregates under results/<profile>/runs/ record}. Runs
+    of one profile that read one data set must all have read the same draw of it: collect_demos.py remakes a data
+    set byte for byte on machines of one kind of CPU, and as another draw on another kind (results/REPORT.md)."""
+    seen = {}
+    for f in (results_dir(profile) / "runs").rglob("*.json"):
+        try:
+            agg = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(agg, dict) and agg.get("dataset") and agg.get("dataset_sha256"):
+            seen.setdefault(agg["dataset"], set()).add(agg["dataset_sha256"])
+    return seen
+
+
+def other_draw(profile: str, run: Run, known: dict | None = None) -> str | None:
+    """The SHA-256 this profile's runs of run.dataset were made on, when the file here is another draw of it (made
+    on another kind of CPU): the run then waits for a machine that makes the profile's draw. None when the file
+    here is that draw, is missing, is the user's own (--source), or no run of the profile has read it yet."""
+    if external(run.dataset) or not Path(run.dataset).exists():
+        return None
+    recorded = (draws(profile) if known is None else known).get(as_recorded(run.dataset), set())
+    if not recorded or sha256_of(run.dataset) in recorded:
+        return None
+    return sorted(recorded)[0]
+
+
 def adopt(profile: str) -> int:
     """Copy into results/<profile>/runs/ the aggregates of PROFILES[profile].adopt (shortfall: main5) that are the
     same run: the same name (group, task, method, seed), the same command but its --out, made on a clean tree from
@@ -483,8 +519,12 @@ def adopt(profile: str) -> int:
     A run of this profile that already has a folder or an aggregate is left alone. Returns how many were adopted.
     The data set must be the same too: its file must be here, with exactly the per-trajectory returns and labels
     the aggregate recorded. Data sets remade on another kind of machine from the same expert and code have other
-    returns (results/REPORT.md). main5 first adopted 98 of main3's runs without this check; they were on main3's
-    draw, and were dropped (2026-12-18) so that every main5 run has one data set, with its SHA-256.
+    returns (results/REPORT.md), and a run is adopted only where the profile's own runs of that data set (if any)
+    were made on this draw too (other_draw), so that one profile's runs of a task never mix draws. An aggregate
+    made before runs recorded their data set's SHA-256 (main3's) gets the file's, "dataset_sha256_by" labels.
+    main5 adopts main3's clean runs at the same command (SMILE, w/o filtering, BC, ILEED and COIL at 2e7 on the
+    tasks where main5 had made no run on another draw): today's code remakes them to the last digit on main3's draw
+    (Reacher, SMILE, seed 0: every evaluation to 1.6e6 samples, 2026-12-20).
     NOTE: the same method and flags, not always the same bits: main3's runs were made over several commits, and
     one redone here (Hopper, w/o filtering, seed 0, first made on a dirty tree) ended at 3286 against 3297."""
     from plumbing.demos import read_demonstrations
@@ -494,7 +534,7 @@ def adopt(profile: str) -> int:
     source = PROFILES[profile].adopt
     if source is None:
         return 0
-    n, labels = 0, {}
+    n, labels, known = 0, {}, draws(profile)
     for r in plan(profile):
         mine, theirs = results_dir(profile) / "runs" / f"{r.name}.json", results_dir(source) / "runs" / f"{r.name}.json"
         if mine.exists() or not theirs.exists() or run_state(r.out) != "unfinished" or (r.out / "config.json").exists():
@@ -508,8 +548,15 @@ def adopt(profile: str) -> int:
             continue  # cannot tell whether it is the same data set
         if r.dataset not in labels:
             labels[r.dataset] = labels_of(read_demonstrations(r.dataset))
-        if not same_labels(agg, labels[r.dataset]):
-            continue  # another draw of the data set
+        if not same_labels(agg, labels[r.dataset]) or other_draw(profile, r, known):
+            continue  # another draw of the data set, or not the one this profile's runs of it were made on
+        sha = sha256_of(r.dataset)
+        if agg.get("dataset_sha256", sha) != sha:
+            continue
+        if "dataset_sha256" not in agg:
+            agg["dataset_sha256"] = sha
+            agg["dataset_sha256_by"] = "labels: the file's per-trajectory returns and labels equal the ones recorded here"
+        known.setdefault(as_recorded(r.dataset), set()).add(sha)
         agg["adopted_from"] = f"results/{source}/runs/{r.name}.json"
         mine.parent.mkdir(parents=True, exist_ok=True)
         write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")
@@ -536,8 +583,18 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     status = {name: f"already running elsewhere (process {pid})" for name, pid in holders.items() if pid}
     todo = [r for r in todo if r.name not in status]  # another process writes its folder: never run it twice
     make_datasets(profile, todo)
-    print(f"{profile}: {len(runs) - len(todo) - len(status)} of {len(runs)} runs finished, {len(status)} running "
-          f"elsewhere, {len(todo)} to go", flush=True)
+    known, waiting = draws(profile), {}
+    for r in todo:  # this machine remakes the data set as another draw than the profile's runs of it read
+        if sha := other_draw(profile, r, known):
+            waiting[r.name] = (f"waits: {Path(r.dataset).relative_to(ROOT)} here is another draw than the one "
+                               f"{profile}'s runs of it read ({sha[:12]}...; a machine of another kind of CPU makes it)")
+    todo = [r for r in todo if r.name not in waiting]
+    print(f"{profile}: {len(runs) - len(todo) - len(status) - len(waiting)} of {len(runs)} runs finished, "
+          f"{len(status)} running elsewhere, {len(waiting)} waiting for another machine's draw, {len(todo)} to go",
+          flush=True)
+    for name, line in waiting.items():
+        print(f"{name}: {line}", flush=True)
+    status.update(waiting)
     for name, line in status.items():
         print(f"{name}: {line}", flush=True)
     if not todo:
@@ -761,6 +818,7 @@ def main(argv=None):
     if a.list:
         from plumbing.rundir import lock_holder, recorded_argv
 
+        known = draws(a.profile)
         for r in plan(a.profile):
             if a.only and a.only not in r.name:
                 continue
@@ -771,6 +829,8 @@ def main(argv=None):
                 state = "other args"  # its folder ran other arguments than the plan's now: launching redoes it
             elif state != "finished" and aggregated(a.profile, r):
                 state = "aggregated"
+            elif state != "finished" and other_draw(a.profile, r, known):
+                state = "other draw"  # this machine makes another draw of its data set: it runs on another kind
             if state != "finished" and lock_holder(r.out):
                 state = "running"  # a live process holds its folder
             cmd = recorded_argv(r.argv[1:])  # as the runs record it

@@ -337,7 +337,7 @@ def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_onl
     name, same command but --out, a clean tree at start and end, and the same data set (the file here has the
     per-trajectory labels the aggregate recorded). A dirty one, one with other flags, one made on another draw of
     the data set, one whose data set is not here, or one shortfall already has, is not adopted; an adopted
-    aggregate says where it came from. main5 adopts nothing: all its runs are its own."""
+    aggregate says where it came from. main5 adopts from main3 (no main3 aggregate is here)."""
     from plumbing.demos import read_demonstrations
     from plumbing.rundir import recorded_argv
     from reproduction.summarize_runs import labels_of
@@ -373,7 +373,51 @@ def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_onl
     assert json.loads((mine / f"{clean}.json").read_text())["adopted_from"].endswith(f"main5/runs/{clean}.json")
     assert not any((mine / f"{n}.json").exists() for n in (dirty, other, redrawn, no_data))
     assert ex.adopt("shortfall") == 0  # once
-    assert ex.adopt("main5") == 0  # a profile without `adopt`
+    assert ex.adopt("main5") == 0  # nothing of main3's here
+
+
+def test_a_profiles_runs_of_a_data_set_never_mix_two_draws_of_it(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """Where a profile's aggregates of a data set record one SHA-256 and the file here is another draw (remade on
+    another kind of CPU), its runs of that data set wait (the launcher starts none, --list says "other draw") and
+    nothing of that data set is adopted; on the recorded draw they run and are adopted, and an adopted aggregate
+    that recorded no SHA-256 (main3's) gets the file's. A task no run has read yet takes whatever draw is here."""
+    from plumbing.demos import file_sha256, read_demonstrations
+    from plumbing.rundir import recorded_argv
+    from reproduction.summarize_runs import labels_of
+
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+    monkeypatch.setattr(ex, "results_dir", lambda profile: tmp_path / "results" / profile)
+    monkeypatch.setattr(ex, "replaced_expert", lambda env, made_from: False)
+    for env in ("Reacher-v4", "Ant-v4"):
+        (tmp_path / "data" / env).mkdir(parents=True)
+        shutil.copy(tiny_dataset, tmp_path / "data" / env / "noise.npz")
+    here, labels = file_sha256(tiny_dataset), labels_of(read_demonstrations(tiny_dataset))
+    plan5 = {r.name: r for r in ex.plan("main5")}
+
+    def write(profile, name, **extra):
+        r = plan5[name]
+        agg = {"command": " ".join(["python"] + recorded_argv(r.argv[1:])), "git_commit": "abc",
+               "dataset": f"data/{r.env}/noise.npz", "summary": {"git_commit": "abc", "status": "finished"},
+               "expert_return": 1.0, **labels, **extra}
+        f = tmp_path / "results" / profile / "runs" / f"{name}.json"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps(agg))
+
+    write("main5", "main/Ant-v4/smile_seed0", dataset_sha256="0" * 64)  # main5's Ant runs: another machine's draw
+    write("main3", "main/Ant-v4/bc_seed0")  # main3's, on the draw here: not adopted, main5's Ant is on the other
+    write("main3", "main/Reacher-v4/bc_seed0")  # no main5 run of Reacher yet: adopted, with the SHA-256 here
+    assert ex.adopt("main5") == 1
+    got = json.loads((tmp_path / "results" / "main5" / "runs" / "main/Reacher-v4/bc_seed0.json").read_text())
+    assert got["dataset_sha256"] == here and got["adopted_from"] == "results/main3/runs/main/Reacher-v4/bc_seed0.json"
+    assert not (tmp_path / "results" / "main5" / "runs" / "main/Ant-v4/bc_seed0.json").exists()
+    ant, reacher = plan5["main/Ant-v4/smile_seed1"], plan5["main/Reacher-v4/smile_seed0"]
+    assert ex.other_draw("main5", ant) == "0" * 64 and ex.other_draw("main5", reacher) is None
+    status = ex.run_profile("main5", runs=[ant])
+    assert status[ant.name].startswith("waits: data/Ant-v4/noise.npz here is another draw") and not ant.out.exists()
+    monkeypatch.setattr(ex, "plan", lambda profile: [ant])
+    capsys.readouterr()
+    ex.main(["--profile", "main5", "--list"])
+    assert capsys.readouterr().out.split()[:3] == ["other", "draw", ant.name]
 
 
 def test_every_committed_adopted_aggregate_comes_from_its_profiles_source():
