@@ -298,7 +298,10 @@ def plan(profile: str) -> list[Run]:
              for env, setup, m in p.ablation_long]
     if p.stage2_tasks:  # the shortfall ablation's stage 2: only for the arms that passed stage 1 (docs/reproducing.md)
         from reproduction.shortfall import judge_arms
-        passed = [arm for arm, j in judge_arms(results_dir(profile) / "runs" / "main").items() if j["stage 1"] == "passes"]
+        judged = judge_arms(results_dir(profile) / "runs" / "main")
+        failed = {arm for arm, j in judged.items() if j["stage 1"] == "fails"}
+        runs = [r for r in runs if r.method not in failed or aggregated(profile, r)]  # a failed arm makes no more runs
+        passed = [arm for arm, j in judged.items() if j["stage 1"] == "passes"]
         runs += [make_run(profile, "main", env, m, seed, dataset_path(profile, env))
                  for seed in p.seeds for env in p.stage2_tasks for m in (["smile", *passed] if passed else [])]
     return runs

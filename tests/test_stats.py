@@ -363,6 +363,12 @@ def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_r
     stage2 = lambda: {(r.env, r.method) for r in ex.plan("shortfall") if r.env in shortfall.ARM_RULE["stage 2"]}  # noqa: E731
     assert stage2() == set()  # no arm has passed stage 1: the plan has the three tasks only
     base = [500, 501, 499]
+    land("Reacher-v4", "smile", base)
+    land("Reacher-v4", "smile_hidden256", [x - 100 for x in base])  # fails on Reacher, before Ant and Humanoid land
+    hidden = {r.env for r in ex.plan("shortfall") if r.method == "smile_hidden256"}
+    assert hidden == {"Reacher-v4"}  # its landed runs stay in the plan, the runs it would still need are dropped
+    (root / "Reacher-v4" / "smile_hidden256_seed2.json").unlink()
+    assert {r.env for r in ex.plan("shortfall") if r.method == "smile_hidden256"} == set(shortfall.ARM_RULE["stage 1"])
     for env in shortfall.ARM_RULE["stage 1"]:
         land(env, "smile", base)
         land(env, "smile_tanh", [x + (100 if env != "Reacher-v4" else 0) for x in base])  # holds twice, level once
