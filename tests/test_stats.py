@@ -334,7 +334,8 @@ def test_filter_stop_rules_fire_at_the_first_pass_that_meets_them():
 def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_runs_decide_it(tmp_path, monkeypatch):
     """reproduction.shortfall --arms: stage 1 passes with "holds" on two of Humanoid, Ant, Reacher and "does not
     hold" on none; stage 2 needs "level" or "holds" on each of the other three; an arm is "waiting" while runs to
-    come could change the outcome, and a value the paper states stays a flag even when the arm passes both."""
+    come could change the outcome, a failed arm makes no more runs, and a value the paper states stays a flag even
+    when the arm passes both."""
     from reproduction import shortfall
 
     s1 = lambda h, a, r: shortfall.stage_outcome({"Humanoid-v4": h, "Ant-v4": a, "Reacher-v4": r}, "stage 1")  # noqa: E731
