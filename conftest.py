@@ -104,9 +104,3 @@ def no_temporary_files(out):
     from plumbing import rundir
 
     return not [p for p in Path(out).iterdir() if p.name.startswith(rundir.TMP_PREFIX)]
-
-
-def pytest_collection_modifyitems(items):
-    """The notebook's smoke profile is the longest file (about 4 minutes): collected first, so that with
-    `-n 2 --dist loadfile` one worker starts it at once while the other takes the rest."""
-    items.sort(key=lambda item: item.nodeid.split("::")[0] != "tests/test_reproduce.py")

@@ -198,17 +198,19 @@ def t_interval(x, confidence: float = CONFIDENCE) -> tuple:
 
 
 def welch_interval(a, b, confidence: float = CONFIDENCE) -> tuple:
-    """(d, lo, hi): d = mean(a) - mean(b) with its Welch t interval (unequal variances, Satterthwaite's df; scipy)."""
+    """(d, lo, hi): d = mean(a) - mean(b) with its Welch t interval (unequal variances, Satterthwaite's df; scipy).
+    a and b may hold many comparisons, one per row, the seeds along the last axis; d, lo and hi are then arrays."""
     from scipy import stats as sps
 
     a, b = np.asarray(a, float), np.asarray(b, float)
-    d = float(a.mean() - b.mean())
-    if a.std() == 0 and b.std() == 0:
-        return d, d, d  # no spread at all: the point
-    with warnings.catch_warnings():  # seeds that agree to many digits: scipy warns, the interval is still right
+    d = a.mean(-1) - b.mean(-1)
+    flat = (a.std(-1) == 0) & (b.std(-1) == 0)  # no spread at all: the interval is the point
+    with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
+        # seeds that agree to many digits: scipy warns, the interval is still right; rows without spread: nan, unused
         warnings.filterwarnings("ignore", "Precision loss", RuntimeWarning)
-        ci = sps.ttest_ind(a, b, equal_var=False).confidence_interval(confidence)
-    return d, float(ci.low), float(ci.high)
+        ci = sps.ttest_ind(a, b, axis=-1, equal_var=False).confidence_interval(confidence)
+    lo, hi = np.where(flat, d, ci.low), np.where(flat, d, ci.high)
+    return (float(d), float(lo), float(hi)) if d.ndim == 0 else (d, lo, hi)
 
 
 def permutation_p(a, b) -> float:
@@ -434,11 +436,9 @@ def error_rates(n_seeds: int, sims: int = 4000, spread: float = 0.05, seed: int 
     distribution (std `spread` of the expert-random gap; the rule's worst case is a spread much wider than MARGIN).
     Returns the shares of false "holds" and false "does not hold"."""
     rng = np.random.default_rng(seed)
-    holds = against = 0
-    for _ in range(sims):
-        a, b = rng.normal(0.8, spread, n_seeds), rng.normal(0.8, spread, n_seeds)
-        v = difference_verdict(*welch_interval(a, b)[1:], n_seeds)
-        holds, against = holds + (v == "holds"), against + (v == "does not hold")
+    a, b = rng.normal(0.8, spread, (sims, 2, n_seeds)).transpose(1, 0, 2)  # the draws of sims pairs (a, b) in turn
+    verdicts = [difference_verdict(lo, hi, n_seeds) for lo, hi in zip(*welch_interval(a, b)[1:])]
+    holds, against = verdicts.count("holds"), verdicts.count("does not hold")
     return {"n_seeds": n_seeds, "sims": sims, "spread": spread,
             "false_holds": holds / sims, "false_does_not_hold": against / sims}
 

@@ -106,8 +106,8 @@ def test_online_run_resumes_after_sigkill(tiny_dataset, tmp_path, algo):
     """GAIL / RIL-Co: SIGKILL after a few evaluations, rerun the same command: it resumes from the state saved at
     the rollout after its last evaluation (TRPO, VecNormalize, discriminators, generator) and ends at the budget
     with every evaluation once."""
-    argv = ["--algo", algo, "--dataset", str(tiny_dataset), "--out", str(tmp_path / "o"), "--env-steps", "16384",
-            "--n-steps", "256", "--eval-every-samples", "1024", "--eval-episodes", "1", "--max-episode-steps", "5"]
+    argv = ["--algo", algo, "--dataset", str(tiny_dataset), "--out", str(tmp_path / "o"), "--env-steps", "8192",
+            "--n-steps", "256", "--eval-every-samples", "512", "--eval-episodes", "1", "--max-episode-steps", "5"]
     proc = start("baselines", *argv)
     wait_for(lambda: n_rows(tmp_path / "o") >= 4, timeout=300)
     proc.send_signal(signal.SIGKILL)
@@ -119,9 +119,9 @@ def test_online_run_resumes_after_sigkill(tiny_dataset, tmp_path, algo):
     redone = [float(x) for x in re.findall(r"samples ([0-9.e+]+) return", res.stdout)]
     assert redone and min(redone) > 0 and len(redone) < 17  # the rerun evaluated only what followed the resume
     samples = [int(r["samples"]) for r in read_progress(tmp_path / "o")]
-    assert samples == list(range(0, 16384 + 1, 1024))  # no evaluation lost or repeated
+    assert samples == list(range(0, 8192 + 1, 512))  # no evaluation lost or repeated
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
-    assert summary["status"] == "finished" and summary["samples"] == 16384
+    assert summary["status"] == "finished" and summary["samples"] == 8192
 
 
 def test_baselines_sigterm_is_clean(tiny_dataset, tmp_path):

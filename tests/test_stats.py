@@ -98,6 +98,12 @@ def test_welch_interval_and_t_interval_match_scipy():
     ci = sps.ttest_1samp(a, 0).confidence_interval(0.95)
     assert mean == pytest.approx(a.mean()) and (lo, hi) == pytest.approx((ci.low, ci.high))
     assert stats.welch_interval([1.0, 1.0, 1.0], [0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)  # no spread: the point
+    # many comparisons at once (error_rates' simulation): row k is the comparison of a[k] with b[k]
+    rows_a = np.array([[0.91, 0.95, 0.97], [1.0, 1.0, 1.0], [0.2, 0.5, 0.4]])
+    rows_b = np.array([[0.80, 0.88, 0.83], [0.5, 0.5, 0.5], [0.6, 0.3, 0.9]])
+    d, lo, hi = stats.welch_interval(rows_a, rows_b)
+    for k in range(3):
+        assert (d[k], lo[k], hi[k]) == stats.welch_interval(rows_a[k], rows_b[k])
 
 
 def test_permutation_p_is_exact():
