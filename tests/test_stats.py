@@ -167,6 +167,14 @@ def test_over_tasks_is_mixed_when_a_task_reverses():
     assert res["per_task"]["D"] == "does not hold" and res["verdict"] == "mixed"
 
 
+def test_over_tasks_takes_every_seed_of_each_task():
+    a = {"A": np.array([0.9, 0.9, 0.9, 0.9, 0.9]), "B": np.array([0.5, 0.5, 0.5])}  # B has fewer seeds, as Humanoid
+    b = {"A": np.array([0.8, 0.8, 0.8, 0.8, 0.2]), "B": np.array([0.4, 0.4, 0.4, 0.4])}
+    res = stats.beats_over_tasks(a, b, reps=200)
+    assert res["d"] == pytest.approx(((0.9 - 0.68) + (0.5 - 0.4)) / 2)  # A's fifth seed counts, not the first three
+    assert res["per_task"]["A"] == stats.difference_verdict(*stats.welch_interval(a["A"], b["A"])[1:], 5)
+
+
 def test_aggregate_intervals_bracket_the_iqm_and_mean():
     rng = np.random.default_rng(2)
     x = rng.normal(0.8, 0.1, (10, 3))
