@@ -171,7 +171,7 @@ def test_over_tasks_takes_every_seed_of_each_task():
     a = {"A": np.array([0.9, 0.9, 0.9, 0.9, 0.9]), "B": np.array([0.5, 0.5, 0.5])}  # B has fewer seeds, as Humanoid
     b = {"A": np.array([0.8, 0.8, 0.8, 0.8, 0.2]), "B": np.array([0.4, 0.4, 0.4, 0.4])}
     res = stats.beats_over_tasks(a, b, reps=200)
-    assert res["d"] == pytest.approx(((0.9 - 0.68) + (0.5 - 0.4)) / 2)  # A's fifth seed counts, not the first three
+    assert res["d"] == pytest.approx(((0.9 - 0.68) + (0.5 - 0.4)) / 2)  # b's fifth seed on A (0.2) counts
     assert res["per_task"]["A"] == stats.difference_verdict(*stats.welch_interval(a["A"], b["A"])[1:], 5)
 
 
