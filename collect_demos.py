@@ -277,6 +277,7 @@ def train_expert(args: Args) -> None:
     --backend sbx runs the same algorithm and defaults in JAX (sbx-rl); its actor is shipped in SB3 format."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import Logger
     from tqdm import tqdm
 
     torch.set_num_threads(1)  # one process per core beats one process with two threads here
@@ -318,6 +319,7 @@ def train_expert(args: Args) -> None:
     else:
         model = SAC("MlpPolicy", env, seed=args.seed, learning_starts=args.learning_starts, device="cpu", verbose=0)
         state["learning_starts"] = args.learning_starts
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's own would leave an empty tmp/SB3-<time> folder
     state.update(target_steps=args.steps, seed=state.get("seed", args.seed), backend=args.backend)
     t_start, wall_before = time.time(), state["wall_s"]
 

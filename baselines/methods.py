@@ -502,6 +502,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
     from sb3_contrib import TRPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecNormalize
 
     low, high = env.action_space.low, env.action_space.high
@@ -515,6 +516,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
     model = TRPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=128, gamma=0.99, gae_lambda=0.95,
                  cg_max_steps=25, cg_damping=0.1, n_critic_updates=20, learning_rate=1e-3, seed=args.seed,
                  device="cpu", target_kl=0.04 if args.env.startswith("HalfCheetah") else 0.01)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's own would leave an empty tmp/SB3-<time> folder
 
     def act_fn(obs):
         obs_norm = venv.normalize_obs(obs.cpu().numpy())

@@ -3,6 +3,7 @@
 import csv
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,8 @@ def demos(tmp_path_factory):
 
 
 @pytest.mark.parametrize("algo", baselines.ALGOS)
-def test_each_method_writes_smiles_outputs(algo, demos, tmp_path):
+def test_each_method_writes_smiles_outputs(algo, demos, tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's default logger makes its folder
     budget = (["--env-steps", "1024", "--n-steps", "256", "--eval-every-samples", "512"] if algo in ("gail", "rilco")
               else ["--num-samples", "12800", "--eval-every-samples", "6400", "--coil-pretrain", "10",
                     "--coil-updates-per-stage", "10"])
@@ -66,6 +68,7 @@ def test_each_method_writes_smiles_outputs(algo, demos, tmp_path):
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     assert header == rundir.PROGRESS
     assert np.isfinite(summary["final_return_mean"])
+    assert not list(tmp_path.glob("SB3-*"))  # TRPO logs nowhere: no empty folder per run in the user's tmp
 
 
 @pytest.mark.parametrize("clip", [False, True])

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +103,8 @@ def test_shipped_expert_matches_its_card(env_id):
     assert card["env_id"] == env_id and card["steps_trained"] > 0
 
 
-def test_train_expert_smoke_and_resume(tmp_path):
+def test_train_expert_smoke_and_resume(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's default logger makes its folder
     base = ["--env", "Reacher-v4", "--train-expert", "--n-checkpoints", "2", "--eval-episodes", "1",
             "--expert-dir", str(tmp_path)]
     collect_demos.main([*base, "--steps", "200"])
@@ -116,6 +118,7 @@ def test_train_expert_smoke_and_resume(tmp_path):
         assert pickle.load(f).observations.dtype == np.float32
     assert (tmp_path / "Reacher-v4" / "expert.pt").exists()
     assert len(list((tmp_path / "Reacher-v4" / "checkpoints").glob("actor_*.pt"))) >= 2
+    assert not list(tmp_path.glob("SB3-*"))  # SAC logs nowhere: no empty folder per run in the user's tmp
 
 
 def test_train_expert_learning_starts(tmp_path, monkeypatch):
