@@ -37,7 +37,6 @@ smile.py evaluates with seeds from 100_000 on, so demonstrations and evaluation 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -48,127 +47,68 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent
+import smile
+from smile import ENVS, HERE, arg
+
 NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0)  # the authors' list
-ENVS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4")
 DEMO_SEED_BASE = 10_000
 
 
 # ---------------------------------------------------------------------------------------------
-# Arguments
+# Arguments (smile.py's flag builder: one flag per field)
 # ---------------------------------------------------------------------------------------------
 @dataclass
 class Args:
-    env: str = "HalfCheetah-v4"
-    """gymnasium MuJoCo task id (-v4)"""
-    setup: str = "noise"
-    """'noise': Gaussian noise levels (Sec. 4.1); 'checkpoints': SAC checkpoints (Fig. 6)"""
-    expert_fraction: float | None = None
-    """share of noise-0 trajectories (Fig. 7 uses 0.05 and 0.14); None: 10 per level (9.1%)"""
-    n_per_level: int = 10
-    """trajectories per noise level or per checkpoint (Sec. 4.1: ten)"""
-    levels: tuple = NOISE_LEVELS
-    """noise std levels"""
-    max_steps: int = 1000
-    """maximum trajectory length (the authors' max_length)"""
-    seed: int = 0
-    """seed for the noise and the episodes' starts"""
-    out: str | None = None
-    """output .npz (default data/<env>/<setup>.npz)"""
-    force: bool = False
-    """overwrite an existing output"""
-    expert_dir: str = str(ROOT / "experts")
-    """where experts/<env>/ lives"""
-    train_expert: bool = False
-    """train the SB3 SAC expert from scratch (resumes if interrupted)"""
-    backend: str = "sb3"
-    """SAC implementation for --train-expert: 'sb3' (PyTorch) or 'sbx' (JAX, `pip install sbx-rl`, ~2x faster)"""
-    steps: int = 300_000
-    """SAC environment steps for --train-expert"""
-    learning_starts: int = 100
-    """SAC steps of uniform random actions before learning (SB3's default 100; rl-zoo uses 10000 on MuJoCo)"""
-    n_checkpoints: int = 10
-    """checkpoints saved along --train-expert, and drawn from for --setup checkpoints (evenly spread)"""
-    eval_episodes: int = 10
-    """episodes of evaluate_policy for the expert card"""
-    import_run: str | None = None
-    """folder of SB3 SAC zips (sac_<steps>_steps.zip) to convert into experts/<env>/ (actor only)"""
-    ship_checkpoint: int | None = None
-    """ship this checkpoint (its step count) of the --train-expert run in --expert-dir as the expert"""
-    import_sb3: str | None = None
-    """an SB3 SAC model file (.zip, SB3 1.x or 2.x; or a bare policy state dict) to ship as this env's expert"""
-    carry_over_from: str | None = None
-    """use this task version's expert for --env (same spaces), with its return measured on --env in the card"""
-    to_minari: str | None = None
-    """write the data set (--from-npz, default data/<env>/<setup>.npz) as this Minari data set id in the local store"""
-    from_npz: str | None = None
-    """the .npz that --to-minari writes"""
+    env: str = arg("HalfCheetah-v4", f"task id, one of {', '.join(ENVS)}, their -v5 versions (an expert carried over "
+                   "with --carry-over-from, or trained), or another MuJoCo id")
+    setup: str = arg("noise", "'noise': Gaussian noise levels (Sec. 4.1); 'checkpoints': SAC checkpoints (Fig. 6)",
+                     choices=("noise", "checkpoints"))
+    expert_fraction: float | None = arg(None, "share of noise-0 trajectories, in (0, 1) (Fig. 7 uses 0.05 and 0.14; "
+                                        "default: 10 per level, 9.1%)")
+    n_per_level: int = arg(10, "trajectories per noise level or per checkpoint (Sec. 4.1: ten)", ">=1")
+    levels: tuple = arg(NOISE_LEVELS, "noise std levels")
+    max_steps: int = arg(1000, "maximum trajectory length (the authors' max_length; capped by the task's limit)", ">=1")
+    seed: int = arg(0, "seed for the noise and the episodes' starts", "seed")
+    out: str | None = arg(None, "output .npz (default data/<env>/<setup>.npz)")
+    force: bool = arg(False, "overwrite an existing output")
+    expert_dir: str = arg(str(HERE / "experts"), "folder holding <env>/expert.pt")
+    train_expert: bool = arg(False, "train the SB3 SAC expert from scratch (resumes if interrupted)")
+    backend: str = arg("sb3", "SAC for --train-expert: 'sb3' (PyTorch) or 'sbx' (JAX, optional `pip install sbx-rl`, "
+                       "about 2x faster)", choices=("sb3", "sbx"))
+    steps: int = arg(300_000, "SAC environment steps for --train-expert", ">=1")
+    learning_starts: int = arg(100, "SAC steps of uniform random actions before learning (SB3's default 100; rl-zoo "
+                               "uses 10000 on MuJoCo)", ">=0")
+    n_checkpoints: int = arg(10, "checkpoints saved by --train-expert; --setup checkpoints draws this many, evenly "
+                             "spread over the training", ">=1")
+    eval_episodes: int = arg(10, "episodes of evaluate_policy for the expert card", ">=1")
+    import_run: str | None = arg(None, "folder of SB3 SAC zips (sac_<steps>_steps.zip) to ship as this env's expert "
+                                 "(actor only)")
+    ship_checkpoint: int | None = arg(None, "ship checkpoint STEP of the --train-expert run in --expert-dir as the "
+                                      "expert (later checkpoints move to checkpoints_after_expert/)")
+    import_sb3: str | None = arg(None, "one SB3 SAC model (.zip of SB3 1.x or 2.x, e.g. the authors' experts) to ship "
+                                 "as this env's expert; only its policy.pth is read (its pickled gym spaces never are)")
+    carry_over_from: str | None = arg(None, "use this task version's expert (e.g. HalfCheetah-v4) for --env (e.g. "
+                                      "HalfCheetah-v5) when the spaces match; its return on --env goes into the card")
+    to_minari: str | None = arg(None, "write the data set as a Minari data set (e.g. smile/hopper-noise-v0) in the "
+                                "local store (MINARI_DATASETS_PATH, else ~/.minari/datasets)")
+    from_npz: str | None = arg(None, "the .npz that --to-minari writes (default data/<env>/<setup>.npz)")
+
+    def __post_init__(self):
+        smile.check_ranges(self)
+        self.levels = tuple(self.levels)
+        if self.expert_fraction is not None and not 0.0 < self.expert_fraction < 1.0:
+            raise ValueError("--expert-fraction must lie strictly between 0 and 1")
 
 
 def parse_args(argv=None) -> Args:
-    d = Args()
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default=d.env, help=f"task id, one of {', '.join(ENVS)}, their -v5 versions (an expert carried over with --carry-over-from, or trained), or another MuJoCo id")
-    p.add_argument("--setup", default=d.setup, choices=["noise", "checkpoints"], help="data set kind")
-    p.add_argument("--expert-fraction", type=float, default=None, help="share of noise-0 trajectories, in (0, 1)")
-    p.add_argument("--n-per-level", type=int, default=d.n_per_level, help="trajectories per level/checkpoint")
-    p.add_argument("--levels", type=float, nargs="+", default=list(d.levels), help="noise std levels")
-    p.add_argument("--max-steps", type=int, default=d.max_steps, help="max trajectory length (capped by the task's limit)")
-    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
-    p.add_argument("--out", default=None, help="output .npz path")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    p.add_argument("--expert-dir", default=d.expert_dir, help="folder holding <env>/expert.pt")
-    p.add_argument("--train-expert", action="store_true", help="train the SAC expert (resumable)")
-    p.add_argument("--backend", default=d.backend, choices=["sb3", "sbx"],
-                   help="SAC for --train-expert: sb3 (PyTorch) or sbx (JAX; optional `pip install sbx-rl`)")
-    p.add_argument("--steps", type=int, default=d.steps, help="SAC steps for --train-expert")
-    p.add_argument("--learning-starts", type=int, default=d.learning_starts,
-                   help="random-action steps before SAC learns (SB3 default 100; rl-zoo's MuJoCo setting 10000)")
-    p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help="checkpoints saved by --train-expert; "
-                   "--setup checkpoints draws this many, evenly spread over the training")
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes for the expert card")
-    p.add_argument("--import-run", default=None, help="folder of SB3 SAC .zip checkpoints to ship as this env's expert")
-    p.add_argument("--ship-checkpoint", type=int, default=None, metavar="STEP",
-                   help="ship checkpoint STEP of the --train-expert run in --expert-dir as the expert (later "
-                        "checkpoints move to checkpoints_after_expert/)")
-    p.add_argument("--import-sb3", default=None, metavar="FILE",
-                   help="one SB3 SAC model (.zip of SB3 1.x or 2.x, e.g. the authors' experts) to ship as this env's "
-                        "expert; only its policy.pth is read (its pickled gym spaces are never unpickled)")
-    p.add_argument("--carry-over-from", default=None, metavar="ENV", help="use ENV's expert (e.g. HalfCheetah-v4) for "
-                   "--env (e.g. HalfCheetah-v5) when the spaces match; its return on --env is measured into the card")
-    p.add_argument("--to-minari", default=None, metavar="DATASET_ID",
-                   help="write the data set as a Minari data set (e.g. smile/hopper-noise-v0) in the local store "
-                        "(MINARI_DATASETS_PATH, else ~/.minari/datasets)")
-    p.add_argument("--from-npz", default=None, metavar="PATH", help="the .npz --to-minari writes (default "
-                   "data/<env>/<setup>.npz)")
-    a = p.parse_args(argv)
-    args = Args(**{k.replace("-", "_"): v for k, v in vars(a).items()})
-    args.levels = tuple(args.levels)
-    if args.expert_fraction is not None and not 0.0 < args.expert_fraction < 1.0:
-        p.error("--expert-fraction must lie strictly between 0 and 1")
-    if args.n_per_level < 1 or args.max_steps < 1 or args.steps < 1:
-        p.error("--n-per-level, --max-steps and --steps must be positive")
-    if args.learning_starts < 0:
-        p.error("--learning-starts must be >= 0")
-    return args
+    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0])
 
 
 # ---------------------------------------------------------------------------------------------
 # Environment and expert
 # ---------------------------------------------------------------------------------------------
 def make_env(env_id: str):
-    """gym.make with a clear error for an unknown id."""
-    import gymnasium as gym
-
-    from plumbing.evaluation import note_task_version, quiet_task_warnings
-
-    quiet_task_warnings()
-    note_task_version(env_id)
-    try:
-        return gym.make(env_id)
-    except gym.error.Error as e:
-        raise SystemExit(f"error: unknown environment {env_id!r} ({e}). Try one of: {', '.join(ENVS)}") from None
+    return smile.make_env(env_id)
 
 
 def expert_path(args: Args) -> Path:
@@ -196,10 +136,8 @@ def carry_over(args: Args) -> None:
             **library_versions(),
             "made_by": f"python collect_demos.py --env {args.env} --carry-over-from {args.carry_over_from}"}
     (out_dir / "card.json").write_text(json.dumps(card, indent=1) + "\n")
-    from plumbing.rundir import repo_path
-
     print(f"{args.env}: the {args.carry_over_from} expert returns {mean:.1f} +- {std:.1f} here ({src_mean:.1f} +- "
-          f"{src_std:.1f} on {args.carry_over_from}); wrote {repo_path(out_dir / 'card.json')}")
+          f"{src_std:.1f} on {args.carry_over_from}); wrote {smile.repo_path(out_dir / 'card.json')}")
 
 
 def load_actor(path: Path, env):
@@ -552,10 +490,9 @@ def rollout_batch(env_id, actors, noise_std, seeds, max_steps, rng):
     The actor is evaluated batched over all running episodes that share it."""
     import gymnasium as gym
 
-    from plumbing.evaluation import episode_limit  # the task's own limit (Reacher: 50), capped at max_steps
 
     n = len(seeds)
-    envs = [gym.make(env_id, max_episode_steps=episode_limit(env_id, max_steps)) for _ in range(n)]
+    envs = [gym.make(env_id, max_episode_steps=smile.episode_limit(env_id, max_steps)) for _ in range(n)]
     obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds)])
     for e, s in zip(envs, seeds):
         e.action_space.seed(int(s))
@@ -591,7 +528,7 @@ def collect(args: Args) -> Path:
     torch.set_num_threads(1)
     env = make_env(args.env)
     name = args.setup if args.expert_fraction is None else f"{args.setup}_expert{args.expert_fraction:g}"
-    out = Path(args.out) if args.out else ROOT / "data" / args.env / f"{name}.npz"
+    out = Path(args.out) if args.out else HERE / "data" / args.env / f"{name}.npz"
     if out.exists() and not args.force:
         raise SystemExit(f"error: {out} exists; pass --force to overwrite it or --out for another path")
     try:  # fail now, not after the rollouts
@@ -642,25 +579,15 @@ def collect(args: Args) -> Path:
     if ckpt_label is not None:
         data["traj_checkpoint"] = ckpt_label.astype(np.int64)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}.npz")  # one per process: two collectors never share it
-    try:
-        np.savez_compressed(tmp, **data)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)  # a failed write (a full disk) leaves no partial file
+    smile.atomic_write(out, lambda p: np.savez_compressed(p, **data))  # a failed write (a full disk) leaves no file
     groups = noise if ckpt_label is None else ckpt_label
-    from plumbing.rundir import repo_path
-
-    print(f"wrote {repo_path(out)}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
+    print(f"wrote {smile.repo_path(out)}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
     for g in np.unique(groups):
         m = groups == g
         label = f"noise {g:.2f}" if ckpt_label is None else f"checkpoint {int(g)}"
         print(f"  {label}: {m.sum()} trajectories, return {data['traj_returns'][m].mean():9.1f} "
               f"+- {data['traj_returns'][m].std():7.1f}")
     return out
-
-
-LABELS = ("traj_noise", "traj_checkpoint", "traj_returns")  # per trajectory; kept in a Minari data set's step infos
 
 
 def to_minari(args: Args) -> None:
@@ -671,11 +598,11 @@ def to_minari(args: Args) -> None:
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    from plumbing.rundir import repo_path
+    from plumbing.formats import LABELS  # per trajectory; kept in the step infos
 
-    src = Path(args.from_npz or ROOT / "data" / args.env / f"{args.setup}.npz")
+    src = Path(args.from_npz or HERE / "data" / args.env / f"{args.setup}.npz")
     if not src.exists():
-        raise SystemExit(f"error: no data set at {repo_path(src)} (make it first: python collect_demos.py --env {args.env})")
+        raise SystemExit(f"error: no data set at {smile.repo_path(src)} (make it first: python collect_demos.py --env {args.env})")
     with np.load(src) as f:
         data = {k: f[k] for k in f.files}
     ends = np.cumsum(data["traj_lengths"])
@@ -691,28 +618,13 @@ def to_minari(args: Args) -> None:
     try:
         minari.create_dataset_from_buffers(
             args.to_minari, buffers, env=env_id, algorithm_name="collect_demos.py",
-            description=f"{repo_path(src)} of the SMILE reference implementation: {len(buffers)} trajectories "
+            description=f"{smile.repo_path(src)} of the SMILE reference implementation: {len(buffers)} trajectories "
                         f"(labels in the step infos: {', '.join(k for k in LABELS if k in data)}); each episode's last "
                         f"observation is stored twice (the .npz keeps no state after the last step)")
     except ValueError as e:  # a malformed id, or one the store already holds
         raise SystemExit(f"error: --to-minari {args.to_minari}: {e}")
-    print(f"wrote Minari data set {args.to_minari} ({len(buffers)} episodes) from {repo_path(src)}; train on it with: "
+    print(f"wrote Minari data set {args.to_minari} ({len(buffers)} episodes) from {smile.repo_path(src)}; train on it with: "
           f"python smile.py --dataset minari:{args.to_minari}")
-
-
-def make_default_dataset(path, env_id: str) -> None:
-    """The command lines' default data set, data/<env>/noise.npz, made with the shipped expert when it is missing.
-    smile.py and the baselines call it before they seed anything: making the data draws random numbers, and a
-    first run must give the same numbers as every later one."""
-    path = Path(path).resolve()
-    if path.exists() or path != (ROOT / "data" / env_id / "noise.npz").resolve():
-        return
-    if not expert_path(parse_args(["--env", env_id])).exists():
-        return  # no shipped expert: load_dataset then says how to make a data set
-    from plumbing.rundir import repo_path
-
-    print(f"{repo_path(path)} is missing: making it with the shipped expert (python collect_demos.py --env {env_id})")
-    collect(parse_args(["--env", env_id]))
 
 
 def main(argv=None):

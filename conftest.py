@@ -101,6 +101,6 @@ def outcome(out):
 
 
 def no_temporary_files(out):
-    from plumbing import rundir
+    import smile
 
-    return not [p for p in Path(out).iterdir() if p.name.startswith(rundir.TMP_PREFIX)]
+    return not [p for p in Path(out).iterdir() if p.name.startswith(smile.TMP_PREFIX)]

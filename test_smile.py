@@ -29,7 +29,7 @@ def schedule(**kw):
 def filter_kw(**kw) -> dict:
     """self_motivated_filter's keywords from Args fields (defaults: the paper's)."""
     a = smile.Args(**kw)
-    return {"threshold": a.filter_threshold, "min_trajectories": a.min_trajectories, "zero_sigma": a.zero_sigma}
+    return {"threshold": a.filter_threshold, "min_trajectories": a.min_trajectories, "t0_candidate": a.t0_candidate}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -296,7 +296,7 @@ def test_defaults_are_the_papers():
     assert (a.T, a.beta_start, a.beta_end, a.batch_size, a.lr, a.denoiser_passes) == (10, 0.05, 0.6, 128, 1e-3, 10)
     assert (a.ema_decay, a.ema_every, a.ema_start, a.num_samples, a.iterations) == (0.995, 10, 1000, 2e7, 156_250)
     assert (a.filter_every, a.filter_threshold, a.min_trajectories, a.eval_every) == (2500, 1, 10, 2500)
-    assert a.filter and a.zero_sigma and a.freeze_denoiser and a.denoiser_loss == "l1" and not a.posterior_weight
+    assert a.filtering and a.t0_candidate and a.freeze_denoiser and a.denoiser_loss == "l1" and not a.posterior_weight
     assert not a.authors_betas and not a.naive_reverse and not a.naive_spl
 
 
@@ -451,7 +451,7 @@ def test_normalize_obs_standardises_what_both_networks_see():
 def test_ema_decay_0_every_iteration_is_the_live_networks(monkeypatch):
     """The no-EMA arm of the issue-12 ablation is --ema-decay 0 --ema-every 1: the EMA copies equal the live
     weights after every iteration."""
-    state, _ = run_train(monkeypatch, iterations=37, ema_every=1, ema_start=5, ema_decay=0.0, filter=False)
+    state, _ = run_train(monkeypatch, iterations=37, ema_every=1, ema_start=5, ema_decay=0.0, filtering=False)
     for ema, live in ((state.ema_policy, state.policy), (state.ema_denoiser, state.denoiser)):
         for a, b in zip(ema.parameters(), live.parameters()):
             assert torch.equal(a, b)
@@ -555,10 +555,10 @@ def test_predicted_steps_is_the_argmax_of_the_per_trajectory_mean():
     traj_id = torch.tensor([0, 0, 0, 1, 1, 2])
     # row 2 alone would say 1, but the mean of trajectory 0 is [-1.67, -0.67, -1.67]: argmax 1
     assert smile.predicted_steps(Q, traj_id, 3).tolist() == [1, 2, 1]
-    assert smile.predicted_steps(Q, traj_id, 3, zero_sigma=False).tolist() == [1, 2, 1]
+    assert smile.predicted_steps(Q, traj_id, 3, t0_candidate=False).tolist() == [1, 2, 1]
     Q0 = torch.tensor([[0., -1, -2], [0, -3, -4]])
     assert smile.predicted_steps(Q0, torch.tensor([0, 1]), 2).tolist() == [0, 0]
-    assert smile.predicted_steps(Q0, torch.tensor([0, 1]), 2, zero_sigma=False).tolist() == [1, 1]
+    assert smile.predicted_steps(Q0, torch.tensor([0, 1]), 2, t0_candidate=False).tolist() == [1, 1]
 
 
 @pytest.mark.parametrize("threshold,kept", [(1, [2, 3, 4]), (0, [1, 2, 3, 4]), (4, [4])])
@@ -572,7 +572,7 @@ def test_filter_keeps_exactly_the_trajectories_above_the_threshold(threshold, ke
     assert torch.nonzero(keep).flatten().tolist() == kept and not stop
 
 
-def test_filter_minimum_at_equality_and_zero_sigma():
+def test_filter_minimum_at_equality_and_t0_candidate():
     obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
     all_kept = torch.ones(5, dtype=torch.bool)
     run = lambda **kw: smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,  # noqa: E731
@@ -581,7 +581,7 @@ def test_filter_minimum_at_equality_and_zero_sigma():
     assert not stop and keep.tolist() == [False, False, True, True, True]
     _, keep, stop = run(min_trajectories=4)  # 3 would remain: D unchanged, filtering stops
     assert stop and keep.all()
-    t_tau, _, _ = run(min_trajectories=1, zero_sigma=False)  # without sigma_0 the t(tau) = 0 demo reads as 1
+    t_tau, _, _ = run(min_trajectories=1, t0_candidate=False)  # without sigma_0 the t(tau) = 0 demo reads as 1
     assert t_tau.tolist() == [1, 1, 2, 3, 9]
     # only the trajectories still in D are scored and can be kept
     part = torch.tensor([False, True, True, False, True])
@@ -653,7 +653,7 @@ def test_ema_follows_alg_1s_schedule(monkeypatch):
     ema_start, a blend with the decay from it on; recomputed here from the live weights."""
     live = []
     state, _ = run_train(monkeypatch, lambda st, o: live.append([p.detach().clone() for p in st.policy.parameters()]),
-                         iterations=45, ema_every=10, ema_start=20, ema_decay=0.8, filter=False)
+                         iterations=45, ema_every=10, ema_start=20, ema_decay=0.8, filtering=False)
     ema = None
     for i, w in enumerate(live):
         if i % 10 == 0:
@@ -686,7 +686,7 @@ def test_eps_theta_is_frozen_when_filtering_stops(monkeypatch, freeze):
             snap[st.iteration] = [p.detach().clone() for p in (*st.denoiser.parameters(), *st.ema_denoiser.parameters())]
     state, _ = run_train(monkeypatch, record, iterations=30, filter_every=10, min_trajectories=5, ema_start=0,
                          freeze_denoiser=freeze)
-    assert not state.filtering and state.train_denoiser == (not freeze)
+    assert not state.filter_active and state.train_denoiser == (not freeze)
     same = all(torch.equal(a, b) for a, b in zip(snap[10], snap[29]))
     assert same == freeze
 
@@ -702,7 +702,7 @@ def test_filtering_happens_every_filter_every_iterations_and_not_at_the_end(monk
     state, _ = run_train(monkeypatch, iterations=100, filter_every=25, min_trajectories=1)
     assert len(calls) == 3  # at 25, 50, 75; never at the last iteration
     assert sorted({row[0] for row in state.filter_log}) == [25, 50, 75]
-    _, _ = run_train(monkeypatch, iterations=100, filter_every=25, filter=False)
+    _, _ = run_train(monkeypatch, iterations=100, filter_every=25, filtering=False)
     assert len(calls) == 3  # --no-filter: no pass
 
 
@@ -725,20 +725,20 @@ def train_with(monkeypatch=None, seed_global=None, log=None, **kw):
 
     def evaluate(st, act_fn):
         assert st is state and act_fn is state.ema_policy
-        assert torch.equal(st.gen_eval.get_state(), torch.Generator().manual_seed(args.seed + 100_000).get_state())
+        assert torch.equal(st.gen_reverse.get_state(), torch.Generator().manual_seed(args.seed + 100_000).get_state())
         evaluated.append(st.iteration)
         return np.full(2, float(st.iteration))
 
     def save(st):
         assert st is state
         saved.append(st.iteration)
-    hooks = smile.Hooks(evaluate=evaluate, save=save, step=bar.step, log=log or (lambda line: None))
+    hooks = smile.Hooks(evaluate=evaluate, save=save, tick=bar.step, log=log or (lambda line: None))
     status = smile.train(args, state, obs, act, traj_id, hooks)
     return state, status, evaluated, saved, bar
 
 
 def test_train_evaluates_and_saves_at_0_every_eval_every_and_at_the_end():
-    state, status, evaluated, saved, bar = train_with(iterations=45, eval_every=20, filter=False)
+    state, status, evaluated, saved, bar = train_with(iterations=45, eval_every=20, filtering=False)
     assert status == "finished" and state.iteration == 45 and bar.n == 45
     assert evaluated == [0, 20, 40, 45] and saved == [0, 20, 40, 45]
     # the loop keeps what the evaluation hook returns: evals and one progress.csv row per evaluation
@@ -748,7 +748,7 @@ def test_train_evaluates_and_saves_at_0_every_eval_every_and_at_the_end():
     assert all(row[5] == 120 for row in state.progress)  # the samples of D
     walls = [float(row[8]) for row in state.progress]
     assert 0 <= walls[0] <= walls[-1] == pytest.approx(state.wall_s, abs=0.05) and state.wall_s < 600
-    state, _, evaluated, _, _ = train_with(iterations=40, eval_every=20, filter=False)
+    state, _, evaluated, _, _ = train_with(iterations=40, eval_every=20, filtering=False)
     assert evaluated == [0, 20, 40]  # the last iteration is not evaluated twice
 
 
@@ -761,23 +761,23 @@ def test_train_is_driven_by_its_own_generator_only():
 
 
 def test_train_logs_the_losses_every_100_iterations_and_counts_its_time(monkeypatch):
-    """Losses are kept at every 100th iteration and averaged into progress.csv's row at the next evaluation."""
+    """Losses are kept at every 100th iteration and averaged into progress.csv's row at the next smile."""
     monkeypatch.setattr(smile, "update_policy", lambda state, *a: torch.tensor(float(state.iteration + 1)))  # i-th: i
     t0 = time.perf_counter()
-    state, *_ = train_with(iterations=250, eval_every=200, filter=False)
+    state, *_ = train_with(iterations=250, eval_every=200, filtering=False)
     wall = time.perf_counter() - t0
     assert [row[0] for row in state.progress] == [0, 200, 250]
     assert state.progress[1][7] == f"{(100 + 200) / 2:.5f}"  # iterations 100 and 200 (the 100th and 200th calls)
     assert state.progress[2][7] == state.progress[1][7]  # none logged since: the last mean is kept
     assert state.losses == [] and 0 < state.train_s <= wall
-    assert train_with(iterations=99, filter=False)[0].progress[-1][7] == "nan"  # none before the 100th iteration
-    assert train_with(iterations=100, filter=False)[0].progress[-1][7] == f"{100:.5f}"  # at 100 exactly
+    assert train_with(iterations=99, filtering=False)[0].progress[-1][7] == "nan"  # none before the 100th iteration
+    assert train_with(iterations=100, filtering=False)[0].progress[-1][7] == f"{100:.5f}"  # at 100 exactly
 
 
 def test_wall_time_counts_every_segment_of_a_resumed_run():
     """A run resumed after 50 s of wall time goes on counting from 50 s (progress.csv's wall_s, summary's wall_s)."""
     obs, act, traj_id = tiny_problem()
-    args = smile.Args(batch_size=16, hidden=16, eval_every=10, iterations=20, filter=False)
+    args = smile.Args(batch_size=16, hidden=16, eval_every=10, iterations=20, filtering=False)
     state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
     state.wall_s, state.evals = 50.0, {0: np.zeros(1)}  # as loaded from a state saved after 50 s
     smile.train(args, state, obs, act, traj_id)
@@ -796,7 +796,7 @@ def test_train_counts_its_training_time_over_every_iteration(monkeypatch):
             return cls.t
         time = staticmethod(time.time)
     monkeypatch.setattr(smile, "time", Clock)
-    state, *_ = train_with(iterations=30, filter=False)
+    state, *_ = train_with(iterations=30, filtering=False)
     assert state.train_s == pytest.approx(30 * 0.5)
 
 
@@ -856,7 +856,7 @@ def test_train_stops_as_diverged_on_either_non_finite_loss(monkeypatch, which):
         return loss * float("nan") if state.iteration == 5 else loss
     monkeypatch.setattr(smile, f"update_{which}", nan_at_5)
     lines = []
-    state, status, *_ = train_with(iterations=20, filter=False, log=lines.append)
+    state, status, *_ = train_with(iterations=20, filtering=False, log=lines.append)
     assert status == "diverged" and state.iteration == 5
     assert len(lines) == 1 and lines[0].startswith("diverged at iteration 5")
 
@@ -898,7 +898,7 @@ def test_the_loop_passes_the_configuration_to_each_step(monkeypatch):
     for name in ("update_denoiser", "update_policy", "self_motivated_filter"):
         spy(name)
     kw = dict(denoiser_passes=3, denoiser_loss="l2", posterior_weight=True, policy_target="action", filter_threshold=2,
-              min_trajectories=1, zero_sigma=False, naive_reverse=True)
+              min_trajectories=1, t0_candidate=False, naive_reverse=True)
     acting = []
     obs, act, traj_id = tiny_problem()
     args = smile.Args(batch_size=16, hidden=16, eval_every=10, iterations=20, filter_every=10, **kw)
@@ -908,7 +908,7 @@ def test_the_loop_passes_the_configuration_to_each_step(monkeypatch):
     assert seen["self_motivated_filter"][7:] == (2, 1, False)
     reverse = seen["self_motivated_filter"][1]
     assert reverse is not state.ema_policy and all(f is reverse for f in acting) and len(acting) == 3
-    state.gen_eval.manual_seed(0)
+    state.gen_reverse.manual_seed(0)
     expected = smile.reverse_sample(state.ema_denoiser, obs[:5], state.betas, state.sigmas, torch.Generator().manual_seed(0))
     torch.testing.assert_close(reverse(obs[:5]), expected)
 
@@ -919,7 +919,7 @@ def test_acting_policy_is_the_ema_policy_or_naive_reverse():
     state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
     assert smile.acting_policy(state) is state.ema_policy
     act_fn = smile.acting_policy(state, naive_reverse=True)
-    state.gen_eval.manual_seed(3)
+    state.gen_reverse.manual_seed(3)
     got = act_fn(obs)
     expected = smile.reverse_sample(state.ema_denoiser, obs, state.betas, state.sigmas, torch.Generator().manual_seed(3))
     torch.testing.assert_close(got, expected)
@@ -958,7 +958,7 @@ def test_filter_log_records_each_pass_decision(monkeypatch):
     state, *_ = train_with(iterations=30, filter_every=10)
     assert state.filter_log == [[10, 0, 3, 1, 1], [10, 1, 0, 0, 1], [10, 2, 5, 1, 1], [10, 3, 1, 0, 1],
                                 [20, 0, 0, 1, 0], [20, 2, 0, 1, 0]]
-    assert not state.filtering
+    assert not state.filter_active
 
 
 def test_activation_flag_changes_only_the_block_activation():
@@ -974,3 +974,59 @@ def test_activation_flag_changes_only_the_block_activation():
     expected = tanh.linears[2](tanh.norms[2](torch.tanh(expected) + tanh.time_proj[2](tanh.time_mlp(tanh.t_sinusoid))[t]))
     torch.testing.assert_close(tanh(obs, act, t), expected)
     assert not torch.allclose(gelu(obs, act, t), tanh(obs, act, t))
+
+
+# ---------------------------------------------------------------------------------------------
+# Which copy of each network every step reads (a swapped copy fails here)
+# ---------------------------------------------------------------------------------------------
+def two_copies_apart():
+    """A TrainState whose EMA copies differ from the live networks (trained 60 iterations with the EMA frozen at its
+    first copy), on tiny_problem."""
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(batch_size=16, hidden=16, eval_every=10**6, iterations=60, ema_start=0, ema_decay=0.999999,
+                      filtering=False)
+    torch.manual_seed(0)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    smile.train(args, state, obs, act, traj_id)
+    for live, ema in ((state.policy, state.ema_policy), (state.denoiser, state.ema_denoiser)):
+        assert any(not torch.equal(p, q) for p, q in zip(live.parameters(), ema.parameters()))
+    return args, state, obs, act, traj_id
+
+
+def test_the_policys_target_reads_the_live_denoiser():
+    """Eq. 10's hat a_0 comes from the live eps_theta (the one Eq. 8 trains), not its EMA copy."""
+    args, state, obs, act, _ = two_copies_apart()
+    o, a = obs[:16], act[:16]
+    gen_state = state.gen.get_state()
+    t, eps = smile.draw_t_eps(16, ACT_DIM, args.T, torch.Generator().set_state(gen_state), "cpu")
+    want = {name: float(smile.policy_loss(state.policy, den, o, a, t, eps, state.betas, state.sigmas))
+            for name, den in (("live", state.denoiser), ("ema", state.ema_denoiser))}
+    assert want["live"] != pytest.approx(want["ema"], rel=1e-6)
+    got = float(smile.update_policy(state, o, a))
+    assert got == pytest.approx(want["live"], rel=1e-6)
+
+
+def test_the_filter_reads_the_ema_denoiser_and_the_ema_policy(monkeypatch):
+    """Alg. 2 scores D with the EMA eps_theta and the acting (EMA) pi_phi: t(tau) as self_motivated_filter computes it
+    with those, and not with the live networks."""
+    args, state, obs, act, traj_id = two_copies_apart()
+    seen = []
+    real = smile.self_motivated_filter
+    monkeypatch.setattr(smile, "self_motivated_filter", lambda den, pol, *a, **kw: seen.append((den, pol)) or real(den, pol, *a, **kw))
+    smile.self_motivated_step(state, smile.acting_policy(state), obs, act, traj_id, args)
+    assert len(seen) == 1 and seen[0][0] is state.ema_denoiser and seen[0][1] is state.ema_policy
+    with torch.no_grad():  # and the copies matter: the live ones would give other Q values
+        q = lambda den, pol: smile.conditioned_q(den, obs, act, pol(obs), state.sigmas)  # noqa: E731
+        assert not torch.allclose(q(state.ema_denoiser, state.ema_policy), q(state.denoiser, state.policy))
+
+
+def test_evaluation_and_naive_reverse_act_with_the_ema_copies():
+    """The evaluated policy is the EMA pi_phi; naive reverse denoises with the EMA eps_theta."""
+    args, state, obs, *_ = two_copies_apart()
+    assert smile.acting_policy(state) is state.ema_policy
+    reverse = smile.acting_policy(state, naive_reverse=True)
+    state.gen_reverse.manual_seed(5)
+    got = reverse(obs[:8])
+    for den, same in ((state.ema_denoiser, True), (state.denoiser, False)):
+        want = smile.reverse_sample(den, obs[:8], state.betas, state.sigmas, torch.Generator().manual_seed(5))
+        assert torch.allclose(got, want) == same

@@ -31,8 +31,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from plumbing import ROOT, demos, evaluation, flags, rundir
 import smile
+from smile import arg
 
 ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 
@@ -40,9 +40,6 @@ ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 # ---------------------------------------------------------------------------------------------
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
-arg = flags.arg
-
-
 @dataclass
 class Args:
     algo: str = arg("bc", f"one of {', '.join(ALGOS)}")
@@ -50,7 +47,7 @@ class Args:
                           "HalfCheetah-v4)")
     dataset: str | None = arg(None, "demonstrations: an .npz (default data/<env>/noise.npz), minari:<dataset_id> or a "
                               "D4RL-layout .hdf5")
-    seed: int = arg(0, "random seed", ">=0")
+    seed: int = arg(0, "random seed", "seed")
     out: str | None = arg(None, "run folder (default runs/<env>/<algo>/seed<k>)")
     force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
     device: str = arg("auto", "'auto', 'cpu' or 'cuda'")
@@ -100,42 +97,41 @@ class Args:
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
-        flags.check_ranges(self)
-        self.env = flags.env_or_datasets(self.env, self.dataset)
-        flags.check_env_id(self.env)
-        flags.check_device(self.device)
+        smile.check_ranges(self)
+        smile.check_env_id(self.env)
+        smile.check_device(self.device)
+        self.variant = self.algo  # the run folder's runs/<env>/<algo>/seed<k>, the summary's "variant"
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))
-        self.dataset = self.dataset or str(ROOT / "data" / self.env / "noise.npz")
-        self.out = self.out or str(ROOT / "runs" / self.env / self.algo / f"seed{self.seed}")
 
 
 def parse_args(argv=None) -> Args:
-    return flags.parse_args(argv, Args, __doc__.split("\n\n")[0])
+    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0])
 
 
 # ---------------------------------------------------------------------------------------------
 # Logging and evaluation shared by all methods (smile.py's files and columns)
 # ---------------------------------------------------------------------------------------------
 class RunLog:
-    """smile.py's files, columns and summary for every method, in a rundir.RunFolder; progress.csv,
+    """smile.py's files, columns and summary for every method, in a smile.RunFolder; progress.csv,
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
 
     def __init__(self, args: Args, env, act_fn, device, signals, data):
-        config = rundir.run_config(args, args.algo, device, samples_are="environment steps" if args.algo in (
+        config = smile.run_config(args, device, samples_are="environment steps" if args.algo in (
             "gail", "rilco") else "updates x batch size")
-        self.args, self.signals, self.commit = args, signals, config["git_commit"]
+        self.args, self.signals, self.commit, self.act_fn, self.device = args, signals, config["git_commit"], act_fn, device
         with signals.held():
-            self.folder = rundir.RunFolder(args.out, config, args.force, args.tensorboard)
+            self.folder = smile.RunFolder(args.out, config, args.force)
+        self.board = smile.open_tensorboard(args.tensorboard, self.folder.resume) if args.tensorboard else None
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
-        self.actor = evaluation.Actor(act_fn, env.action_space, device)
-        self.eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+        self.eval_envs = smile.make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)
         self.n_traj, self.expert_return = len(data["traj_lengths"]), data["expert_return"]
 
     def resume_state(self):
         """The saved training state of an unfinished run of this configuration, or None."""
         saved = self.folder.load_state() if self.folder.resume else None
         if saved is not None:
-            self.rows, self.evals, self.wall_before = saved["log_rows"], saved["log_evals"], saved["log_wall_s"]
+            self.rows, self.wall_before = saved["log_rows"], saved["log_wall_s"]
+            self.evals = {int(k): (it, np.asarray(r)) for k, (it, r) in saved["log_evals"].items()}
             print(f"resuming {self.folder.out} at {saved['log_rows'][-1][1]} samples", file=sys.stderr)
         return saved
 
@@ -143,9 +139,9 @@ class RunLog:
         return self.wall_before + time.time() - self.t_start
 
     def eval(self, iteration, samples, n_traj, n_trans, loss=float("nan")):
-        returns = evaluation.evaluate(self.actor, self.eval_env)
+        returns = smile.evaluate(self.act_fn, self.eval_envs, self.device)
         self.evals[samples] = (iteration, returns)
-        self.rows.append(rundir.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
+        self.rows.append(smile.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
                                                self.wall_s()))
         print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
               f"  trajectories {n_traj}")
@@ -155,19 +151,25 @@ class RunLog:
         """progress.csv, eval.npz, the policy (model: a dict for torch.save) and the training state, each whole."""
         with self.signals.held():
             self.folder.save(self.rows, {k: r for k, (_, r) in self.evals.items()}, model,
-                             None if state is None else {**state, "log_rows": self.rows, "log_evals": self.evals,
-                                                         "log_wall_s": self.wall_s()}, key="samples")
+                             None if state is None else {**state, "log_rows": self.rows, "log_wall_s": self.wall_s(),
+                                                         "log_evals": {k: (it, torch.from_numpy(r)) for k, (it, r)
+                                                                       in self.evals.items()}}, key="samples")
+            if self.board is not None:
+                self.board.write(self.rows)
 
     def finish(self, status, n_traj_final, train_s, iterations, **extra) -> dict:
-        self.eval_env.close()
+        for env in self.eval_envs:
+            env.close()
+        if self.board is not None:
+            self.board.close()
         by_iteration = {it: r for it, r in self.evals.values()}
-        summary = {**rundir.summary(self.args, self.args.algo, status, by_iteration, iterations,
+        summary = {**smile.summary(self.args, status, by_iteration, iterations,
                                       max(self.evals, default=0), self.wall_s(), train_s),
                    "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
         with self.signals.held():
             self.folder.write_json("summary.json", summary)
         self.folder.close()
-        print(rundir.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
+        print(smile.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
         return summary
 
 
@@ -178,8 +180,8 @@ def demonstrator_ids(data) -> np.ndarray:
         labels = data.get(key)
         if labels is not None and np.isfinite(labels).all():
             return np.unique(labels, return_inverse=True)[1]
-    raise SystemExit("error: ILEED needs the demonstrator of each trajectory (traj_noise or traj_checkpoint); "
-                     "make the data set with collect_demos.py")
+    smile.fail("ILEED needs the demonstrator of each trajectory (traj_noise or traj_checkpoint); make the data set "
+               "with collect_demos.py")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,7 +246,7 @@ def coil_select(scores, S, returns, args: Args):
 
 
 def train_offline(args: Args, env, data, device, signals) -> dict:
-    obs_all, act_all, traj_id = demos.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
+    obs_all, act_all, traj_id = smile.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
     if args.clip_actions:
         low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
         act_all = torch.max(torch.min(act_all, high), low)
@@ -277,7 +279,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
     elif args.algo == "coil":
         returns = data.get("traj_returns")
         if returns is None:
-            flags.fail("COIL needs traj_returns (it is return-based); make the data set with collect_demos.py")
+            smile.fail("COIL needs traj_returns (it is return-based); make the data set with collect_demos.py")
         returns = torch.as_tensor(returns, dtype=torch.float32)
         S.update(running_mean=min(0.0, float(returns.min())), stage_min_returns=[])
         opt = torch.optim.Adam(policy.parameters(), lr=args.coil_lr, betas=(0.25, 0.999))
@@ -335,7 +337,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
             idx = S["train_rows"][torch.randint(len(S["train_rows"]), (args.batch_size,), generator=gen, device=device)]
             loss = loss_fn(idx)
             if not torch.isfinite(loss):
-                print(f"\ndiverged at iteration {it}: loss {float(loss)}; {demos.divergence_advice(data)}",
+                print(f"\ndiverged at iteration {it}: loss {float(loss)}; {smile.divergence_advice(data)}",
                       file=sys.stderr)
                 status = "diverged"
                 break
@@ -354,7 +356,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
                          float(np.mean(S["losses"])) if S["losses"] else float("nan"))
                 S["losses"] = []
                 save()
-    except rundir.Interrupted as stop:
+    except smile.Interrupted as stop:
         if bar is not None:
             bar.close()
         print(f"\ninterrupted ({stop}) at iteration {S['iteration']}: rerun the same command to resume from the "
@@ -498,6 +500,20 @@ def reward_wrapper_class():
     return DiscriminatorReward
 
 
+def rms_state(rms) -> dict:
+    """VecNormalize's running mean and variance as tensors (a save that loads with weights_only)."""
+    as_tensor = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+    return {"mean": as_tensor(rms.mean), "var": as_tensor(rms.var), "count": float(rms.count)}
+
+
+def rms_of(saved: dict):
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    rms = RunningMeanStd(shape=tuple(saved["mean"].shape))
+    rms.mean, rms.var, rms.count = saved["mean"].numpy(), saved["var"].numpy(), saved["count"]
+    return rms
+
+
 def train_online(args: Args, env, data, device, signals) -> dict:
     from sb3_contrib import TRPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -523,18 +539,23 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         return torch.as_tensor(model.predict(obs_norm, deterministic=True)[0])
 
     log = RunLog(args, env, act_fn, device, signals, data)
+    # NOTE: SB3's make_vec_env, which made the evaluation envs before smile.evaluate did, drew one number from numpy's
+    # global generator (VecEnv.seed(None)); TRPO's minibatches draw from that generator, so the draw stays: the
+    # committed GAIL and RIL-Co runs keep their numbers.
+    np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32)
     wrapper, S = venv.venv, {"rollouts": 0, "save_due": False}
 
     def state():  # what a resume needs, taken at a rollout boundary (the discriminators just updated)
         return {"trpo": model.get_parameters(), "num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
-                "obs_rms": venv.obs_rms, "ret_rms": venv.ret_rms, "venv_training": venv.training,
+                "obs_rms": rms_state(venv.obs_rms), "ret_rms": rms_state(venv.ret_rms), "venv_training": venv.training,
                 "discs": [d.state_dict() for d in discs.nets], "disc_opts": [o.state_dict() for o in discs.opts],
                 "gen": gen.get_state(), "S": dict(S)}
 
     def restore(saved):
         model.set_parameters(saved["trpo"])
         model.num_timesteps, model._n_updates = saved["num_timesteps"], saved["n_updates"]
-        venv.obs_rms, venv.ret_rms, venv.training = saved["obs_rms"], saved["ret_rms"], saved["venv_training"]
+        venv.obs_rms, venv.ret_rms = rms_of(saved["obs_rms"]), rms_of(saved["ret_rms"])
+        venv.training = saved["venv_training"]
         for d, o, sd, so in zip(discs.nets, discs.opts, saved["discs"], saved["disc_opts"]):
             d.load_state_dict(sd)
             o.load_state_dict(so)
@@ -577,7 +598,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
             log.eval(0, 0, len(data["traj_lengths"]), len(demo_pairs))
             log.save(state=state())
         model.learn(args.env_steps - model.num_timesteps, callback=Loop(), reset_num_timesteps=saved is None)
-    except rundir.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
+    except smile.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
         print(f"\ninterrupted ({stop}); rerun the same command to resume; progress so far is in {args.out}",
               file=sys.stderr)
         log.finish("interrupted", len(data["traj_lengths"]), time.time() - t0,
@@ -588,30 +609,25 @@ def train_online(args: Args, env, data, device, signals) -> dict:
                  len(data["traj_lengths"]), len(demo_pairs))
     with signals.held():
         log.save()
-        rundir.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))
-        rundir.atomic_write(Path(args.out) / "vecnormalize.pkl", lambda p: venv.save(str(p)))
+        smile.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))
+        smile.atomic_write(Path(args.out) / "vecnormalize.pkl", lambda p: venv.save(str(p)))
     return log.finish(status, len(data["traj_lengths"]), time.time() - t0,
                       model.num_timesteps // (args.n_envs * args.n_steps))
 
 
 def main(args: Args) -> dict:
-    import collect_demos
-
-    collect_demos.make_default_dataset(args.dataset, args.env)  # before anything is seeded (as smile.py)
+    """smile.py's run order: the data set and its task, the seed, then the method's own loop in a smile.RunFolder."""
+    env, data = smile.open_data(args, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
     torch.set_num_threads(args.threads)
-    flags.seed_everything(args.seed)
-    device = torch.device("cpu") if args.algo in ("gail", "rilco") else torch.device(
-        ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
-    env = evaluation.make_env(args.env)
-    data = demos.load_dataset(args.dataset, env, extra=("traj_returns", "traj_noise", "traj_checkpoint"),
-                              allow_env_mismatch=args.allow_env_mismatch, strict=args.strict)
-    with rundir.StopSignals() as signals:
+    smile.seed_everything(args.seed)
+    device = torch.device("cpu") if args.algo in ("gail", "rilco") else smile.pick_device(args.device)
+    with smile.StopSignals() as signals:
         try:
             return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device, signals)
-        except rundir.Interrupted as stop:  # before the training loop began (a signal while setting up)
+        except smile.Interrupted as stop:  # before the training loop began (a signal while setting up)
             out = Path(args.out)
             if (out / "config.json").exists() and not (out / "summary.json").exists():
-                rundir.write_text(out / "summary.json", rundir.strict_json(
+                smile.write_text(out / "summary.json", smile.strict_json(
                     {"status": "interrupted", "variant": args.algo, "env": args.env, "seed": args.seed,
                      "final_return_mean": None, "iterations": 0, "samples": 0}))
             print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plumbing import ROOT, evaluation, rundir
 import smile
+from smile import HERE as ROOT
 
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 p.add_argument("--run", default=str(ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
@@ -32,10 +32,10 @@ gen = torch.Generator().manual_seed(0)
 actors = {"one-step pi_phi": policy,
           "naive reverse (T denoiser passes)": lambda obs: smile.reverse_sample(denoiser, obs, betas, sigmas, gen)}
 
-env, times, commit = evaluation.make_env(args.env), {k: [] for k in actors}, rundir.git_commit()
+env, times, commit = smile.make_env(args.env), {k: [] for k in actors}, smile.git_commit()
 for _ in range(a.repeats):
     for name, act_fn in actors.items():
-        obs, _ = env.reset(seed=evaluation.EVAL_SEED)
+        obs, _ = env.reset(seed=smile.EVAL_SEED)
         spent = 0.0
         with torch.no_grad():
             for _ in range(a.decisions):
@@ -49,8 +49,8 @@ for _ in range(a.repeats):
 best = {k: min(v) for k, v in times.items()}
 names = list(actors)
 result = {"env": args.env, "decisions": a.decisions, "seconds": best, "all_runs": times,
-          "ratio": best[names[1]] / best[names[0]], "run": rundir.repo_path(a.run),
-          "command": " ".join(["python"] + rundir.recorded_argv(sys.argv)),
+          "ratio": best[names[1]] / best[names[0]], "run": smile.repo_path(a.run),
+          "command": " ".join(["python"] + smile.recorded_argv(sys.argv)),
           "seed": 0, "git_commit": commit, "T": args.T}
 out = Path(a.out) if a.out else ROOT / "results" / f"bench_decisions_{args.env}.json"
 out.parent.mkdir(parents=True, exist_ok=True)

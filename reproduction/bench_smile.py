@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 
-from plumbing import ROOT, rundir
 import smile
+from smile import HERE as ROOT
 from tests.reference_loop import reference_update_denoiser
 
 
@@ -44,7 +44,7 @@ if __name__ == "__main__":
     p.add_argument("--out", default=str(ROOT / "results" / "bench_fused_vs_loop.json"))
     a = p.parse_args()
 
-    speeds, commit = {"fused": [], "loop": []}, rundir.git_commit()
+    speeds, commit = {"fused": [], "loop": []}, smile.git_commit()
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(a.repeats):
             for name in ("fused", "loop"):
@@ -53,24 +53,24 @@ if __name__ == "__main__":
                         "--threads", str(a.threads), "--device", a.device, "--out", f"{tmp}/{name}{r}"]
                 speeds[name].append(run(argv, reference=name == "loop")["train_iterations_per_s"])
         # what saving the whole training state costs: a default run (evaluation and save every 2500 iterations)
-        saves, real_save = [], rundir.RunFolder.save
+        saves, real_save = [], smile.RunFolder.save
 
         def timed_save(self, *args, **kw):
             t0 = time.perf_counter()
             real_save(self, *args, **kw)
             saves.append(time.perf_counter() - t0)
-        rundir.RunFolder.save = timed_save
+        smile.RunFolder.save = timed_save
         t0 = time.perf_counter()
         run(["--env", a.env, "--iterations", str(a.save_iterations), "--device", a.device, "--out", f"{tmp}/saves"],
             reference=False)
         wall = time.perf_counter() - t0
-        rundir.RunFolder.save = real_save
+        smile.RunFolder.save = real_save
         device = json.loads(Path(f"{tmp}/fused0/config.json").read_text())["device_used"]  # what the runs ran on
     result = {name: max(v) for name, v in speeds.items()}
     result["saving"] = {"iterations": a.save_iterations, "saves": len(saves), "save_s_total": sum(saves),
                         "save_s_mean": sum(saves) / len(saves), "run_wall_s": wall, "share_of_wall": sum(saves) / wall}
     result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
-                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + rundir.recorded_argv(sys.argv)), seed=0,
+                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + smile.recorded_argv(sys.argv)), seed=0,
                   git_commit=commit)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 import smile
-from plumbing import ROOT, rundir
-from plumbing.demos import read_demonstrations
+from smile import HERE as ROOT
+from smile import read_demonstrations
 
 STEPS = (3, 5, 7)  # the k of pi^k in the paper's Fig. 5
 
@@ -57,7 +57,7 @@ def conditioned_q_curves(run_dir: Path, steps=STEPS, seed: int = 0, noise_level:
         obs, act_0 = obs[rows], act_0[rows]
     _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
     return {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
-            "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": rundir.git_commit(), "seed": seed,
+            "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": smile.git_commit(), "seed": seed,
             "curves": curves(den, obs, act_0, sigmas, steps, seed)}
 
 
@@ -95,7 +95,7 @@ def replay_curves(args, at: list) -> dict:
             out[state.iteration] = curves(state.ema_denoiser, obs, act_0, state.sigmas)
 
     args.eval_every, args.iterations = 1, max(at)  # no evaluation is run (NaN): the numbers stay the run's
-    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(save=save, step=lambda: bar.update(1)))
+    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(save=save, tick=lambda: bar.update(1)))
     bar.close()
     return out
 
@@ -107,11 +107,12 @@ def same_run(run_args, args) -> list:
     """The smile.py flags on which a run's recorded arguments differ from these (its data set by SHA-256)."""
     from dataclasses import fields
 
-    from plumbing.demos import source_sha256
+    from smile import dataset_sha256
 
-    names = [f.name for f in fields(smile.Args) if f.name not in SAME_RUN_IGNORES]
+    ignored = SAME_RUN_IGNORES | ({"env"} if args.env is None else set())  # no --env: the data set's, compared below
+    names = [f.name for f in fields(smile.Args) if f.name not in ignored]
     return [n for n in names if getattr(run_args, n) != getattr(args, n)] + (
-        ["dataset"] if source_sha256(run_args.dataset) != source_sha256(args.dataset) else [])
+        ["dataset"] if dataset_sha256(run_args.dataset) != dataset_sha256(args.dataset) else [])
 
 
 def main(argv=None):
@@ -132,25 +133,25 @@ def main(argv=None):
             levels = by_noise_level(a.by_noise_level)
         except (OSError, ValueError, KeyError) as e:
             ap.error(f"--by-noise-level {a.by_noise_level}: {e}")
-        from plumbing.demos import source_sha256
+        from smile import dataset_sha256
 
-        result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {rundir.repo_path(a.by_noise_level)}",
-                  "env": run_args.env, "seed": run_args.seed, "git_commit": rundir.git_commit(),
-                  "run_git_commit": rundir.read_json(a.by_noise_level / "summary.json").get("git_commit"),
-                  "dataset": rundir.repo_path(run_args.dataset), "dataset_sha256": source_sha256(run_args.dataset),
+        result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {smile.repo_path(a.by_noise_level)}",
+                  "env": run_args.env, "seed": run_args.seed, "git_commit": smile.git_commit(),
+                  "run_git_commit": smile.read_json(a.by_noise_level / "summary.json").get("git_commit"),
+                  "dataset": smile.repo_path(run_args.dataset), "dataset_sha256": dataset_sha256(run_args.dataset),
                   "levels": levels}
         out = a.root / "results" / "fig5" / "by_noise_level" / f"{run_args.env}_seed{run_args.seed}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
-        rundir.write_text(out, rundir.strict_json(result) + "\n")
+        smile.write_text(out, smile.strict_json(result) + "\n")
         for lv, x in levels.items():
             print(f"noise {lv}: kept {x['kept_at_end']} of {x['trajectories']}; " + ", ".join(
                 f"{n} argmax {k} (want {w})" for n, (k, w) in x["argmax"].items() if n.startswith("pi0|")), file=sys.stderr)
-        print(f"wrote {rundir.repo_path(out)}", file=sys.stderr)
+        print(f"wrote {smile.repo_path(out)}", file=sys.stderr)
         return result
     if min(a.at) < 1:
         ap.error("--at takes positive iterations")
     args = smile.parse_args(rest)
-    commit = rundir.git_commit()  # the code that runs, taken before the long part
+    commit = smile.git_commit()  # the code that runs, taken before the long part
     final, at, source = None, sorted(set(a.at)), {}
     if a.final_from is not None:
         try:
@@ -159,30 +160,30 @@ def main(argv=None):
             ap.error(f"--final-from {a.final_from}: {e}")
         if differ := same_run(run_args, args):
             ap.error(f"--final-from {a.final_from} is another run: its {', '.join(differ)} differ from this command's")
-        end = int(rundir.read_json(a.final_from / "summary.json")["iterations"])
+        end = int(smile.read_json(a.final_from / "summary.json")["iterations"])
         final = (end, conditioned_q_curves(a.final_from)["curves"])
         at = [it for it in at if it < end]
     by_iteration = replay_curves(args, at) if at else {}
     source = {it: "replay" for it in by_iteration}
     if final is not None:
-        by_iteration[final[0]], source[final[0]] = final[1], f"the run's model.pt ({rundir.repo_path(a.final_from)})"
-    result = {"command": " ".join(["python -m reproduction.conditioned_q"] + rundir.recorded_argv(rest)
+        by_iteration[final[0]], source[final[0]] = final[1], f"the run's model.pt ({smile.repo_path(a.final_from)})"
+    result = {"command": " ".join(["python -m reproduction.conditioned_q"] + smile.recorded_argv(rest)
                                   + ["--at", *map(str, sorted(set(a.at)))]
-                                  + (["--final-from", rundir.repo_path(a.final_from)] if final else [])),
+                                  + (["--final-from", smile.repo_path(a.final_from)] if final else [])),
               "env": args.env, "seed": args.seed, "T": args.T, "git_commit": commit,
-              "dataset": rundir.repo_path(args.dataset), "models": [
+              "dataset": smile.repo_path(args.dataset), "models": [
                   {"iteration": it, "samples": it * args.batch_size, "from": source[it], "curves": c,
                    "argmax": {n: list(v) for n, v in argmaxes(c).items()}} for it, c in sorted(by_iteration.items())]}
-    from plumbing.demos import source_sha256
+    from smile import dataset_sha256
 
-    result["dataset_sha256"] = source_sha256(args.dataset)
+    result["dataset_sha256"] = dataset_sha256(args.dataset)
     out = a.root / "results" / "fig5" / f"{args.env}_seed{args.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    rundir.write_text(out, rundir.strict_json(result) + "\n")
+    smile.write_text(out, smile.strict_json(result) + "\n")
     for m in result["models"]:
         print(f"{m['samples']:.0e} samples: " + ", ".join(f"{n} argmax {k} (want {w})" for n, (k, w) in m["argmax"].items()),
               file=sys.stderr)
-    print(f"wrote {rundir.repo_path(out)}", file=sys.stderr)
+    print(f"wrote {smile.repo_path(out)}", file=sys.stderr)
     return result
 
 

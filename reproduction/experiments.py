@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from reproduction import stats
 from reproduction.conditioned_q import conditioned_q_curves
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
@@ -297,7 +298,6 @@ def plan(profile: str) -> list[Run]:
     runs += [make_run(profile, "ablation_long", env, m, 0, dataset_path(profile, env, setup))
              for env, setup, m in p.ablation_long]
     if p.stage2_tasks:  # the shortfall ablation's stage 2: only for the arms that passed stage 1 (docs/reproducing.md)
-        from reproduction.shortfall import judge_arms
         judged = judge_arms(results_dir(profile) / "runs" / "main")
         failed = {arm for arm, j in judged.items() if j["stage 1"] == "fails"}
         runs = [r for r in runs if r.method not in failed or aggregated(profile, r)]  # a failed arm makes no more runs
@@ -318,6 +318,61 @@ def datasets(profile: str) -> list[tuple[Path, list]]:
         fraction = float(stem.split("_expert")[1]) if "_expert" in stem else None
         seen[r.dataset] = (Path(r.dataset), dataset_command(profile, env, setup, fraction))
     return list(seen.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# The shortfall ablation's two-stage rule (reproduction/shortfall.py reports it; plan() adds stage 2 from it)
+# ---------------------------------------------------------------------------------------------
+def load_runs(root: Path, env: str, method: str) -> list:
+    """The aggregates of one method's seeds on one task under a profile's main/ folder."""
+    return [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{method}_seed*.json"))]
+
+
+ARM_RULE = {"stage 1": PROFILES["shortfall"].tasks, "stage 2": PROFILES["shortfall"].stage2_tasks}
+PAPER_STATES = {"smile_batch256_full": "the batch of 128 (App.)", "smile_passes5": "10 denoiser passes (App., Alg. 1)"}
+
+
+def stage_outcome(verdicts: dict, stage: str) -> str:
+    """"passes", "fails" or "waiting" for one stage from {task: verdict, or None while its runs have not landed}.
+    "fails" as soon as the landed verdicts rule a pass out, "passes" as soon as they make it certain."""
+    tasks = ARM_RULE[stage]
+    v = [verdicts.get(e) for e in tasks]
+    decided = [x for x in v if x is not None and not x.startswith("inconclusive (")]  # fewer than 3 seeds: not yet
+    if stage == "stage 1":
+        holds, against, open_ = decided.count("holds"), decided.count("does not hold"), len(tasks) - len(decided)
+        if against or holds + open_ < 2:
+            return "fails"
+        return "passes" if holds >= 2 and not open_ else "waiting"
+    if any(x not in ("holds", "level") for x in decided):
+        return "fails"
+    return "passes" if len(decided) == len(tasks) else "waiting"
+
+
+def judge_arms(root=None, arms=None) -> dict:
+    """Per arm: its verdict against SMILE with the defaults on every task with runs of both, each stage's outcome,
+    and the decision."""
+    root, out = root or results_dir("shortfall") / "runs" / "main", {}
+    for arm in arms or SHORTFALL_ARMS:
+        tasks = {}
+        for env in ARM_RULE["stage 1"] + ARM_RULE["stage 2"]:
+            a, b = load_runs(root, env, arm), load_runs(root, env, "smile")
+            if a and b:
+                tasks[env] = stats.beats(a, b, env)  # "n": the seeds of each
+        verdicts = {e: t["verdict"] for e, t in tasks.items()}
+        s1 = stage_outcome(verdicts, "stage 1")
+        s2 = stage_outcome(verdicts, "stage 2") if s1 == "passes" else "not run" if s1 == "fails" else "waiting"
+        if s1 == "fails" or s2 == "fails":
+            decision = "stays a flag"
+        elif s2 == "passes":
+            decision = (f"stays a flag: the paper states {PAPER_STATES[arm]} (finding reported)" if arm in PAPER_STATES
+                        else "becomes a default")
+        elif s1 == "passes":
+            decision = (f"stage 2: {arm} on {', '.join(ARM_RULE['stage 2'])}, seeds 0-2 "
+                        f"(python -m reproduction.experiments --profile shortfall)")
+        else:
+            decision = "waiting for runs"
+        out[arm] = {"tasks": tasks, "stage 1": s1, "stage 2": s2, "decision": decision}
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -352,9 +407,9 @@ def data_changed(run: Run) -> bool:
     except (OSError, ValueError, KeyError, TypeError):
         return False
     if str(run.dataset).startswith("minari:"):
-        from plumbing.demos import source_sha256
+        from smile import dataset_sha256
 
-        return made_on != source_sha256(run.dataset)
+        return made_on != dataset_sha256(run.dataset)
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
@@ -380,7 +435,7 @@ def command_changed(run: Run) -> bool:
     --device, --threads, --force), nor the data set, which data_changed compares by its hash."""
     from dataclasses import asdict
 
-    from plumbing.rundir import RunFolder
+    from smile import RunFolder
 
     cli, flags = cli_of(run.argv)
     if cli is None:
@@ -420,7 +475,7 @@ def up_to_date(profile: str, run: Run) -> bool:
 
 @functools.lru_cache(maxsize=None)
 def _sha256(path: str, mtime_ns: int) -> str:
-    from plumbing.demos import file_sha256
+    from smile import file_sha256
 
     return file_sha256(path)
 
@@ -530,8 +585,8 @@ def adopt(profile: str) -> int:
     (Reacher, SMILE, seed 0: every evaluation to 1.6e6 samples, 2026-12-20).
     NOTE: the same method and flags, not always the same bits: main3's runs were made over several commits, and
     one redone here (Hopper, w/o filtering, seed 0, first made on a dirty tree) ended at 3286 against 3297."""
-    from plumbing.demos import read_demonstrations
-    from plumbing.rundir import recorded_argv, write_text
+    from smile import read_demonstrations
+    from smile import recorded_argv, write_text
     from reproduction.summarize_runs import labels_of, same_labels
 
     source = PROFILES[profile].adopt
@@ -577,7 +632,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     import ray
     from tqdm import tqdm
 
-    from plumbing.rundir import IN_USE, lock_holder
+    from smile import IN_USE, lock_holder
 
     adopt(profile)
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
@@ -699,7 +754,7 @@ def figures_dir(profile: str) -> Path:
 def aggregate_run(profile: str, r: Run) -> bool:
     """Write results/<profile>/runs/<name>.json for one finished run (the launcher calls it as each run ends, so
     an interrupted profile keeps every aggregate it made). Returns whether the aggregate exists."""
-    from plumbing.rundir import write_text
+    from smile import write_text
     from reproduction.summarize_runs import summarize
 
     target = results_dir(profile) / "runs" / f"{r.name}.json"
@@ -819,7 +874,7 @@ def main(argv=None):
               f"{e['measured_on']})")
         return 0
     if a.list:
-        from plumbing.rundir import lock_holder, recorded_argv
+        from smile import lock_holder, recorded_argv
 
         known = draws(a.profile)
         for r in plan(a.profile):

@@ -29,7 +29,7 @@ import torch
 from scipy import stats as sstats
 
 import smile
-from plumbing import ROOT, demos, rundir
+from smile import HERE as ROOT
 from reproduction.replay import prepare
 
 K_NEIGHBOURS, STATES_PER_TRAJ = 10, 50
@@ -74,7 +74,7 @@ def take_apart(state, obs_all, act_all, traj_id, before: list, args) -> dict:
         act_pi = smile.acting_policy(state, args.naive_reverse)(obs)  # a^pi(s), as Alg. 2 uses it
         Q = smile.conditioned_q(state.ema_denoiser, obs, act, act_pi, state.sigmas)  # Eq. 13, (n, T+1)
         n_traj = len(state.kept_traj)
-        t_tau = smile.predicted_steps(Q, tid, n_traj, args.zero_sigma)  # Sec. 3.3
+        t_tau = smile.predicted_steps(Q, tid, n_traj, args.t0_candidate)  # Sec. 3.3
         count = torch.bincount(tid, minlength=n_traj).clamp(min=1)
         Q_traj = torch.zeros(n_traj, Q.shape[1]).index_add_(0, tid, Q) / count[:, None]
         T = torch.full((len(obs),), args.T, dtype=torch.long)
@@ -106,7 +106,7 @@ def replay(args, until: int) -> tuple:
 
     args.eval_every = args.filter_every  # save() runs after each pass; the evaluation itself is off (NaN)
     args.iterations = until
-    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(save=save, step=lambda: bar.update(1)))
+    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(save=save, tick=lambda: bar.update(1)))
     bar.close()
     return data, passes
 
@@ -276,7 +276,7 @@ def render(path: Path, root: Path = ROOT):
     traj = {k: np.asarray(v, float) for k, v in result["trajectories"].items()}
     result["correlations"] = correlations(result["passes"], traj)
     result["inverted_pass"] = inverted_pass(result["correlations"])
-    rundir.write_text(path, rundir.strict_json(result) + "\n")
+    smile.write_text(path, smile.strict_json(result) + "\n")
     write_report(result, path.with_suffix(".md"))
     plot(result, root / "figures" / "filter_probe" / f"{path.stem}.png")
 
@@ -293,22 +293,22 @@ def main(argv=None):
     if a.render:
         return render(a.render, a.root)
     args = smile.parse_args(rest)
-    if not args.filter or args.naive_spl:
+    if not args.filtering or args.naive_spl:
         ap.error("the probe takes apart the self-motivated filter: drop --no-filter / --naive-spl")
-    until, commit = args.iterations, rundir.git_commit()  # the code that runs, taken before the long part
+    until, commit = args.iterations, smile.git_commit()  # the code that runs, taken before the long part
     data, passes = replay(args, until)
     if not passes:
         ap.error(f"no filter pass before iteration {until} (one every --filter-every {args.filter_every})")
     group, kind = groups_of(data)
     where = neighbourhood(data["observations"], data["actions"], data["traj_lengths"], group, args.seed)
     traj = {"return": np.asarray(data["traj_returns"], float), **where}
-    result = {"command": " ".join(["python -m reproduction.filter_probe"] + rundir.recorded_argv(rest)),
-              "seed": args.seed, "git_commit": commit, "dataset": rundir.repo_path(args.dataset),
-              "dataset_sha256": demos.source_sha256(args.dataset), "iterations": until, "grouped_by": kind,
+    result = {"command": " ".join(["python -m reproduction.filter_probe"] + smile.recorded_argv(rest)),
+              "seed": args.seed, "git_commit": commit, "dataset": smile.repo_path(args.dataset),
+              "dataset_sha256": smile.dataset_sha256(args.dataset), "iterations": until, "grouped_by": kind,
               "threshold": args.filter_threshold, "trajectories": {k: np.round(v, 5).tolist() for k, v in traj.items()},
               "group_of_trajectory": group.tolist(), "passes": passes}
     if a.compare_to:
-        result["compared_to"], result["rows_compared"] = rundir.repo_path(a.compare_to), compare(passes, a.compare_to)
+        result["compared_to"], result["rows_compared"] = smile.repo_path(a.compare_to), compare(passes, a.compare_to)
     result["groups"] = by_group(passes, traj, group)
     result["critical_pass"] = critical_pass(result["groups"])
     result["correlations"] = correlations(passes, traj)
@@ -316,10 +316,10 @@ def main(argv=None):
     name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_seed{args.seed}"
     out = a.root / "results" / "filter_probe"
     out.mkdir(parents=True, exist_ok=True)
-    rundir.write_text(out / f"{name}.json", rundir.strict_json(result) + "\n")
+    smile.write_text(out / f"{name}.json", smile.strict_json(result) + "\n")
     write_report(result, out / f"{name}.md")
     plot(result, a.root / "figures" / "filter_probe" / f"{name}.png")
-    print(f"wrote {rundir.repo_path(out / name)}.json and .md, and {rundir.repo_path(a.root / 'figures' / 'filter_probe' / name)}.png",
+    print(f"wrote {smile.repo_path(out / name)}.json and .md, and {smile.repo_path(a.root / 'figures' / 'filter_probe' / name)}.png",
           file=sys.stderr)
     return result
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 import smile
-from plumbing import ROOT, demos, evaluation, rundir
+from smile import HERE as ROOT
 from reproduction.replay import prepare
 
 PROBE_ROWS, PROBE_SEED = 20_000, 12345  # rows per part scored at each evaluation; their t and eps
@@ -56,7 +56,7 @@ class Scorer:
 
     def __init__(self, part: dict, best: np.ndarray, args, T: int, in_d: bool = False):
         gen = torch.Generator().manual_seed(PROBE_SEED)
-        obs, act, traj = demos.as_tensors(part, "cpu")
+        obs, act, traj = smile.as_tensors(part, "cpu")
         pick = torch.randperm(len(obs), generator=gen)[:PROBE_ROWS]
         self.obs, self.act, self.traj, self.in_d = obs[pick], act[pick], traj[pick], in_d
         self.t, self.eps = smile.draw_t_eps(len(pick), act.shape[1], T, gen, "cpu")
@@ -99,12 +99,12 @@ def run(args, every: int) -> dict:
     held = held["mask"]
     scorers = {"train": Scorer(train_part, best[~held], args, args.T, in_d=True),
                "held_out": Scorer(held_part, best[held], args, args.T)}
-    eval_env = evaluation.make_eval_env(args.env, args.eval_episodes, args.max_episode_steps)
+    eval_envs = smile.make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)
     bar, curve = tqdm(total=args.iterations, desc=f"SMILE on {args.env}, {held.sum()} trajectories held out",
                       unit="it", mininterval=2), []
 
-    def evaluate(state, act_fn):
-        returns = evaluation.evaluate(evaluation.Actor(act_fn, env.action_space, "cpu"), eval_env)
+    def evaluate(state, policy):
+        returns = smile.evaluate(policy, eval_envs, "cpu")
         curve.append({"iteration": state.iteration, "samples": state.iteration * args.batch_size,
                       "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                       "n_trajectories": int(state.kept_traj.sum()),
@@ -112,9 +112,10 @@ def run(args, every: int) -> dict:
         bar.set_postfix(ret=f"{returns.mean():.1f}", held=f"{curve[-1]['held_out_denoiser_loss']:.4f}", refresh=False)
         return returns
 
-    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(evaluate=evaluate, step=lambda: bar.update(1)))
+    smile.train(args, state, obs_all, act_all, traj_id, smile.Hooks(evaluate=evaluate, tick=lambda: bar.update(1)))
     bar.close()
-    eval_env.close()
+    for env in eval_envs:
+        env.close()
     trained = [c for c in curve if c["iteration"] > 0]
     stop = min(trained, key=lambda c: c["held_out_denoiser_loss"])
     return {"held_out_trajectories": np.flatnonzero(held).tolist(), "curve": curve,
@@ -173,7 +174,7 @@ def early_stop_verdict(paths: list) -> dict:
     normalised returns at the stop and at the end (stats.welch_interval, difference_verdict)."""
     from reproduction import stats
 
-    runs = [rundir.read_json(Path(p)) for p in paths]
+    runs = [smile.read_json(Path(p)) for p in paths]
     env = {r["command"].split("--env ")[1].split()[0] for r in runs}
     if len(env) != 1:
         raise SystemExit(f"the probes are of several tasks: {sorted(env)}")
@@ -186,7 +187,7 @@ def early_stop_verdict(paths: list) -> dict:
                                                                                 for r in runs],
             "stop": stop.round(3).tolist(), "end": end.round(3).tolist(), "d": d, "ci": (lo, hi),
             "p": stats.permutation_p(stop, end), "verdict": stats.difference_verdict(lo, hi, len(runs)),
-            "probes": [rundir.repo_path(p) for p in paths], "commands": [r["command"] for r in runs],
+            "probes": [smile.repo_path(p) for p in paths], "commands": [r["command"] for r in runs],
             "commits": [r["git_commit"] for r in runs], "dataset_sha256": sorted({r.get("dataset_sha256") for r in runs
                                                                                  if r.get("dataset_sha256")})}
 
@@ -203,29 +204,29 @@ def main(argv=None):
     if a.verdict:
         v = early_stop_verdict(a.verdict)
         v = {"command": " ".join(["python -m reproduction.holdout --verdict", *v["probes"]]),
-             "git_commit": rundir.git_commit(), **v}
+             "git_commit": smile.git_commit(), **v}
         out = a.root / "results" / "holdout" / f"{v['env']}_early_stop_verdict.json"
         out.parent.mkdir(parents=True, exist_ok=True)
-        rundir.write_text(out, rundir.strict_json(v) + "\n")
+        smile.write_text(out, smile.strict_json(v) + "\n")
         print(f"{v['env']}, seeds {v['seeds']}: normalised return at the stop {v['stop']} vs at the end {v['end']}; "
               f"d = {v['d']:+.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]: stopping early {v['verdict']}; wrote "
-              f"{rundir.repo_path(out)}")
+              f"{smile.repo_path(out)}")
         return v
     if a.holdout_every < 2:
         ap.error("--holdout-every must be at least 2")
     args = smile.parse_args(rest)
-    commit = rundir.git_commit()  # the code that runs, taken before the long part
+    commit = smile.git_commit()  # the code that runs, taken before the long part
     probed = run(args, a.holdout_every)  # first: a bad data set is one line from load_dataset
-    result = {"command": " ".join(["python -m reproduction.holdout"] + rundir.recorded_argv(
+    result = {"command": " ".join(["python -m reproduction.holdout"] + smile.recorded_argv(
                   (["--holdout-every", str(a.holdout_every)] if a.holdout_every != 5 else []) + rest)),
-              "seed": args.seed, "git_commit": commit, "dataset": rundir.repo_path(args.dataset),
-              "dataset_sha256": demos.source_sha256(args.dataset), **probed}
+              "seed": args.seed, "git_commit": commit, "dataset": smile.repo_path(args.dataset),
+              "dataset_sha256": smile.dataset_sha256(args.dataset), **probed}
     name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_{args.variant}_seed{args.seed}"
     md, png = a.root / "results" / "holdout" / f"{name}.md", a.root / "figures" / "holdout" / f"{name}.png"
     md.parent.mkdir(parents=True, exist_ok=True)
-    rundir.write_text(md.with_suffix(".json"), rundir.strict_json(result) + "\n")
+    smile.write_text(md.with_suffix(".json"), smile.strict_json(result) + "\n")
     report(result, md, png)
-    print(f"wrote {rundir.repo_path(md.with_suffix(''))}.json and .md, and {rundir.repo_path(png)}", file=sys.stderr)
+    print(f"wrote {smile.repo_path(md.with_suffix(''))}.json and .md, and {smile.repo_path(png)}", file=sys.stderr)
     return result
 
 

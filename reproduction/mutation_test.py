@@ -17,7 +17,8 @@ import re
 import subprocess
 from pathlib import Path
 
-from plumbing import ROOT, rundir
+import smile
+from smile import HERE as ROOT
 
 METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
           "x_posterior_mean", "x_policy_loss", "x_conditioned_q", "x_predicted_steps", "x_self_motivated_filter",
@@ -41,7 +42,7 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--report", action="store_true", help="only summarise the last run")
     a = p.parse_args()
-    commit = rundir.git_commit()  # the code mutmut copies now
+    commit = smile.git_commit()  # the code mutmut copies now
     if not a.report:
         subprocess.run(["mutmut", "run", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=ROOT, check=False)
     status = results()

@@ -16,8 +16,8 @@ import time
 from collections import defaultdict
 
 import smile
-from plumbing import ROOT, rundir
-from plumbing.demos import file_sha256
+from smile import HERE as ROOT
+from smile import file_sha256
 
 FULL_ITERATIONS, EVERY = 156_250, 2500
 
@@ -41,7 +41,7 @@ def profile(env: str, iterations: int, seed: int = 0) -> dict:
     phases = [(smile, "update_denoiser", "denoiser update (Eq. 8, 10 passes)"),
               (smile, "update_policy", "policy update (Eq. 10)"), (smile, "update_emas", "EMA"),
               (smile, "self_motivated_step", "filter pass (Eq. 13, Alg. 2)"),
-              (smile, "record_evaluation", "evaluation (10 episodes)"), (rundir.RunFolder, "save", "save")]
+              (smile, "record_evaluation", "evaluation (10 episodes)"), (smile.RunFolder, "save", "save")]
     originals = [(owner, name, timed(owner, name, phase)) for owner, name, phase in phases]
     try:
         with tempfile.TemporaryDirectory() as out:
@@ -64,8 +64,8 @@ def profile(env: str, iterations: int, seed: int = 0) -> dict:
     return {"env": env, "iterations": iterations, "seed": seed, "wall_s": wall, "calls": dict(calls),
             "seconds": dict(spent), "per_call_s": per_call, "full_run_s": full, "full_run_total_s": total,
             "full_run_share": {p: s / total for p, s in full.items()},
-            "command": " ".join(["python", *rundir.recorded_argv(sys.argv)]), "git_commit": rundir.git_commit(),
-            "dataset": rundir.repo_path(args.dataset), "dataset_sha256": file_sha256(args.dataset)}
+            "command": " ".join(["python", *smile.recorded_argv(sys.argv)]), "git_commit": smile.git_commit(),
+            "dataset": smile.repo_path(args.dataset), "dataset_sha256": file_sha256(args.dataset)}
 
 
 if __name__ == "__main__":

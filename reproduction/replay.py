@@ -5,22 +5,20 @@ the command line with the same flags: the evaluations the probes leave out use t
 import torch
 
 import smile
-from plumbing import demos, rundir
-from plumbing.flags import seed_everything
+from smile import seed_everything
 
 LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")
 
 
 def prepare(args, select=None) -> tuple:
-    """(env, data, training data, TrainState, (obs_all, act_all, traj_id)) in rundir.launch's order: threads, seeds,
-    env, data set, then smile.run's tensors and state. `select(data)` may narrow the data set to the part to train on
-    (the held-out probe)."""
+    """(env, data, training data, TrainState, (obs_all, act_all, traj_id)) in smile.main's order: data set and
+    task, threads, seed, then the tensors and the state. `select(data)` may narrow the data set to the part to train
+    on (the held-out probe)."""
+    env, data = smile.open_data(args, extra=LABELS)
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)  # before anything is built: the same initial weights as the command line
-    env = rundir.make_env(args.env)
-    data = demos.load_dataset(args.dataset, env, extra=LABELS)
     train = select(data) if select else data
-    tensors = demos.as_tensors(train, torch.device("cpu"))
+    tensors = smile.as_tensors(train, torch.device("cpu"))
     obs_all, act_all, _ = tensors
     obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None
     state = smile.TrainState(args, obs_all.shape[1], act_all.shape[1], len(train["traj_lengths"]), len(obs_all),

@@ -31,17 +31,14 @@ import json
 import numpy as np
 from pathlib import Path
 
-from plumbing import ROOT, rundir
+import smile
+from smile import HERE as ROOT
 from reproduction import stats
-from reproduction.experiments import PROFILES, SHORTFALL_ARMS
+from reproduction.experiments import (ARM_RULE, PAPER_STATES, PROFILES, SHORTFALL_ARMS, judge_arms,  # noqa: F401
+                                      load_runs, stage_outcome)
 
 TASKS = ["Ant-v4", "Humanoid-v4", "Reacher-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]
 METHODS = ["smile", "smile_no_filter", "bc", "ileed"]
-
-
-def load_runs(root: Path, env: str, method: str) -> list:
-    """The aggregates of one method's seeds on one task under a profile's main/ folder."""
-    return [json.loads(f.read_text()) for f in sorted((root / env).glob(f"{method}_seed*.json"))]
 
 
 def last_quarter_slope(agg: dict) -> float:
@@ -109,53 +106,6 @@ def stop_verdicts(runs: list, env: str) -> dict:
 # passes both becomes a default, unless the paper states the value it changes: then it stays a flag and the
 # finding is reported.
 # The launcher adds the stage-2 runs to profile shortfall's plan once an arm has passed (experiments.plan).
-ARM_RULE = {"stage 1": PROFILES["shortfall"].tasks, "stage 2": PROFILES["shortfall"].stage2_tasks}
-PAPER_STATES = {"smile_batch256_full": "the batch of 128 (App.)", "smile_passes5": "10 denoiser passes (App., Alg. 1)"}
-
-
-def stage_outcome(verdicts: dict, stage: str) -> str:
-    """"passes", "fails" or "waiting" for one stage from {task: verdict, or None while its runs have not landed}.
-    "fails" as soon as the landed verdicts rule a pass out, "passes" as soon as they make it certain."""
-    tasks = ARM_RULE[stage]
-    v = [verdicts.get(e) for e in tasks]
-    decided = [x for x in v if x is not None and not x.startswith("inconclusive (")]  # fewer than 3 seeds: not yet
-    if stage == "stage 1":
-        holds, against, open_ = decided.count("holds"), decided.count("does not hold"), len(tasks) - len(decided)
-        if against or holds + open_ < 2:
-            return "fails"
-        return "passes" if holds >= 2 and not open_ else "waiting"
-    if any(x not in ("holds", "level") for x in decided):
-        return "fails"
-    return "passes" if len(decided) == len(tasks) else "waiting"
-
-
-def judge_arms(root=ROOT / "results" / "shortfall" / "runs" / "main", arms=None) -> dict:
-    """Per arm: its verdict against SMILE with the defaults on every task with runs of both, each stage's outcome,
-    and the decision."""
-    out = {}
-    for arm in arms or SHORTFALL_ARMS:
-        tasks = {}
-        for env in ARM_RULE["stage 1"] + ARM_RULE["stage 2"]:
-            a, b = load_runs(root, env, arm), load_runs(root, env, "smile")
-            if a and b:
-                tasks[env] = stats.beats(a, b, env)  # "n": the seeds of each
-        verdicts = {e: t["verdict"] for e, t in tasks.items()}
-        s1 = stage_outcome(verdicts, "stage 1")
-        s2 = stage_outcome(verdicts, "stage 2") if s1 == "passes" else "not run" if s1 == "fails" else "waiting"
-        if s1 == "fails" or s2 == "fails":
-            decision = "stays a flag"
-        elif s2 == "passes":
-            decision = (f"stays a flag: the paper states {PAPER_STATES[arm]} (finding reported)" if arm in PAPER_STATES
-                        else "becomes a default")
-        elif s1 == "passes":
-            decision = (f"stage 2: {arm} on {', '.join(ARM_RULE['stage 2'])}, seeds 0-2 "
-                        f"(python -m reproduction.experiments --profile shortfall)")
-        else:
-            decision = "waiting for runs"
-        out[arm] = {"tasks": tasks, "stage 1": s1, "stage 2": s2, "decision": decision}
-    return out
-
-
 def arms_markdown(judged: dict) -> str:
     envs = [e for e in ARM_RULE["stage 1"] + ARM_RULE["stage 2"] if any(e in j["tasks"] for j in judged.values())]
     if not envs:
@@ -286,7 +236,7 @@ if __name__ == "__main__":
             raise SystemExit("error: no runs in results/shortfall/runs/main/ yet "
                              "(python -m reproduction.experiments --profile shortfall)")
         judged = judge_arms(root)
-        meta = {"command": "python -m reproduction.shortfall --arms", "git_commit": rundir.git_commit(),
+        meta = {"command": "python -m reproduction.shortfall --arms", "git_commit": smile.git_commit(),
                 "source": "results/shortfall/runs/main", "rule": "docs/reproducing.md; reproduction/shortfall.py ARM_RULE"}
         out.mkdir(parents=True, exist_ok=True)
         (out / "arms.json").write_text(json.dumps({**meta, "arms": judged}, indent=1) + "\n")
@@ -308,7 +258,7 @@ if __name__ == "__main__":
     out = Path(a.out) if a.out else ROOT / "results" / "shortfall" / suffix
     out.mkdir(parents=True, exist_ok=True)
     meta = {"command": "python -m reproduction.shortfall" + (f" --runs {a.runs}" if suffix else ""),
-            "git_commit": rundir.git_commit(), "source": f"{a.runs} (2e7 samples, {'-'.join(map(str, seeds))} seeds)"}
+            "git_commit": smile.git_commit(), "source": f"{a.runs} (2e7 samples, {'-'.join(map(str, seeds))} seeds)"}
     (out / "diagnosis.json").write_text(json.dumps({**meta, "tasks": d}, indent=1) + "\n")
     (out / "diagnosis.md").write_text(f"Made by `{meta['command']}` at commit {meta['git_commit'][:10]} from "
                                       f"{meta['source']}.\n\n{markdown(d)}\n")

@@ -79,18 +79,19 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         import gymnasium as gym
         import torch
 
-        from plumbing import evaluation, rundir
+        import smile
 
         space, gen = gym.make(env).action_space, torch.Generator().manual_seed(seed)
         low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
         uniform = lambda obs: low + (high - low) * torch.rand(len(obs), len(low), generator=gen)  # noqa: E731
-        venv = evaluation.make_eval_env(env, episodes, 1000)
-        returns = evaluation.evaluate(evaluation.Actor(uniform, space, "cpu"), venv)  # the evaluation's start states
-        venv.close()
+        envs = smile.make_eval_envs(env, episodes, 1000)
+        returns = smile.evaluate(uniform, envs, "cpu")  # the evaluation's start states
+        for e in envs:
+            e.close()
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
-                      "seed": seed, "command": f"python -m reproduction.stats --env {env}", "git_commit": rundir.git_commit()}
+                      "seed": seed, "command": f"python -m reproduction.stats --env {env}", "git_commit": smile.git_commit()}
         RANDOM_RETURNS.parent.mkdir(parents=True, exist_ok=True)
-        rundir.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
+        smile.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
 
 
@@ -102,23 +103,26 @@ def expert_reference(env: str, episodes: int = REFERENCE_EPISODES) -> float | No
     cache = json.loads(EXPERT_RETURNS.read_text()) if EXPERT_RETURNS.exists() else {}
     if env not in cache:
         import gymnasium as gym
+        import torch
 
         import collect_demos
-        from plumbing import demos, evaluation, rundir
+        import smile
 
         path = collect_demos.expert_path(collect_demos.parse_args(["--env", env]))
         if not path.exists():
             return None
         actor = collect_demos.load_actor(path, gym.make(env))
-        venv = evaluation.make_eval_env(env, episodes, 1000)
-        returns = evaluation.evaluate(actor, venv)  # SB3's Actor.predict: deterministic, in the action space
-        venv.close()
+        envs = smile.make_eval_envs(env, episodes, 1000)
+        predict = lambda obs: torch.as_tensor(actor.predict(obs.numpy(), deterministic=True)[0])  # noqa: E731
+        returns = smile.evaluate(predict, envs, "cpu")  # SB3's Actor.predict: deterministic, in the action space
+        for e in envs:
+            e.close()
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
                       "min": float(np.min(returns)), "expert": str(path.relative_to(ROOT)),
-                      "expert_sha256": demos.file_sha256(path),
-                      "command": f"python -m reproduction.stats --reference {env}", "git_commit": rundir.git_commit()}
+                      "expert_sha256": smile.file_sha256(path),
+                      "command": f"python -m reproduction.stats --reference {env}", "git_commit": smile.git_commit()}
         EXPERT_RETURNS.parent.mkdir(parents=True, exist_ok=True)
-        rundir.write_text(EXPERT_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
+        smile.write_text(EXPERT_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
 
 

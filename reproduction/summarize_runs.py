@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plumbing.demos import read_demonstrations
-from plumbing.rundir import recorded_argv, repo_path
+from smile import read_demonstrations
+from smile import recorded_argv, repo_path
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 
@@ -90,8 +90,8 @@ def backfill_sha(folder: Path) -> dict:
     when that file's labels are the ones the aggregate recorded. Returns {"filled": n, "missing": {data set: n},
     "differ": {data set: n}}: a missing file is to be made first (the launcher's --list names its command), a file
     whose labels differ is another data set and is never given."""
-    from plumbing.demos import file_sha256
-    from plumbing.rundir import write_text
+    from smile import file_sha256
+    from smile import write_text
 
     cache, out = {}, {"filled": 0, "missing": Counter(), "differ": Counter()}
     for f in sorted(Path(folder).rglob("*.json")):
@@ -124,8 +124,8 @@ def compare_draws(folder: Path) -> str:
     set (its first aggregate; all of one profile's runs of a task share one), per noise level, the mean recorded
     return, the mean return here, and how many trajectories moved by more than 1% of the expert's return. A
     markdown table headed by the command, the commit and each file's SHA-256."""
-    from plumbing.demos import file_sha256
-    from plumbing.rundir import git_commit
+    from smile import file_sha256
+    from smile import git_commit
 
     seen, rows, shas = set(), [], []
     for f in sorted(Path(folder).rglob("*.json")):

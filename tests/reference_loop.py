@@ -17,7 +17,7 @@ def rowwise_forward(den, obs, act_t, t):
     return h
 
 
-def reference_update_denoiser(state, obs, act_0, passes=10, kind="l1"):
+def reference_update_denoiser(state, obs, act_0, passes=10, norm="l1"):
     """Alg. 1 as written: `passes` separate passes of Eq. 8, loss / passes accumulated, one step."""
     P = passes
     state.opt_denoiser.zero_grad(set_to_none=True)
@@ -25,7 +25,7 @@ def reference_update_denoiser(state, obs, act_0, passes=10, kind="l1"):
     rowwise = lambda o, a, tt: rowwise_forward(state.denoiser, o, a, tt)  # noqa: E731
     total = 0.0
     for t_p, eps_p in zip(t.chunk(P), eps.chunk(P)):
-        loss_p = smile.denoiser_loss(rowwise, obs, act_0, t_p, eps_p, state.sigmas, kind) / P
+        loss_p = smile.denoiser_loss(rowwise, obs, act_0, t_p, eps_p, state.sigmas, norm) / P
         loss_p.backward()
         total = total + loss_p.detach()
     state.opt_denoiser.step()

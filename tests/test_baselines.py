@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from baselines import methods as baselines
-from plumbing import evaluation, rundir
+import smile
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 torch.set_num_threads(1)
@@ -66,7 +66,7 @@ def test_each_method_writes_smiles_outputs(algo, demos, tmp_path, monkeypatch):
                 "train_iterations_per_s", "n_trajectories_final"):
         assert key in summary
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
-    assert header == rundir.PROGRESS
+    assert header == smile.PROGRESS
     assert np.isfinite(summary["final_return_mean"])
     assert not list(tmp_path.glob("SB3-*"))  # TRPO logs nowhere: no empty folder per run in the user's tmp
 
@@ -289,9 +289,9 @@ def test_offline_budget_is_updates_times_batch_and_evaluations_start_the_same(de
     rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
     assert summary["iterations"] == 50 and summary["samples"] == 12800
     assert [int(r["samples"]) for r in rows] == [0, 6400, 12800] and [int(r["iteration"]) for r in rows] == [0, 25, 50]
-    env = evaluation.make_eval_env("HalfCheetah-v4", 3, 30)
-    zero = evaluation.Actor(lambda o: torch.zeros(len(o), ACT_DIM), env.action_space, "cpu")
-    first, second = evaluation.evaluate(zero, env), evaluation.evaluate(zero, env)
+    envs = smile.make_eval_envs("HalfCheetah-v4", 3, 30)
+    zero = lambda o: torch.zeros(len(o), ACT_DIM)  # noqa: E731
+    first, second = smile.evaluate(zero, envs, "cpu"), smile.evaluate(zero, envs, "cpu")
     assert (first == second).all() and len(set(first.tolist())) == 3  # the same 3 starts each time, 3 different ones
 
 

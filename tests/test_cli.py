@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-from plumbing import evaluation
 import smile
 from conftest import ROOT, TINY, read_progress, run_cli
 
@@ -132,7 +131,9 @@ def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, t
     del w_raw["args"]["normalize_obs"]  # as saved before the flag existed (and before checksums were kept)
     torch.save(w_raw, raw / "model.pt")
     (raw / "checksums.json").unlink()
-    args, den, pol = smile.load_run(raw)
+    with pytest.raises(ValueError, match="cannot verify model.pt"):  # no checksums.json: not loaded unless told
+        smile.load_run(raw)
+    args, den, pol = smile.load_run(raw, allow_unverified=True)
     assert not args.normalize_obs and not hasattr(pol, "obs_mean")
     s = torch.as_tensor(obs[:5])
     torch.testing.assert_close(pol(s), pol.net(s))  # raw: the network sees s itself
@@ -166,14 +167,14 @@ def test_bad_flags():
 def test_docs_list_every_flag_with_its_default():
     doc = (ROOT / "docs" / "running.md").read_text()
     for f in smile.fields(smile.Args):
-        flag = "--" + f.name.replace("_", "-")
+        flag = "--" + smile.flag_of(f)
         name = f"`{flag} / --no-{flag[2:]}`" if f.type == "bool" else f"`{flag}`"
         assert f"| {name} | `{f.default}` |" in doc, f.name
 
 
 def test_evaluation_keeps_the_task_time_limit():
-    assert evaluation.episode_limit("Reacher-v4", 1000) == 50
-    assert evaluation.episode_limit("HalfCheetah-v4", 1000) == 1000
-    assert evaluation.episode_limit("HalfCheetah-v4", 15) == 15
+    assert smile.episode_limit("Reacher-v4", 1000) == 50
+    assert smile.episode_limit("HalfCheetah-v4", 1000) == 1000
+    assert smile.episode_limit("HalfCheetah-v4", 15) == 15
 
 

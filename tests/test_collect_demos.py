@@ -186,10 +186,12 @@ def test_a_first_run_that_makes_the_data_gives_the_numbers_of_every_later_run(tm
     from baselines import methods
 
     (tmp_path / "experts").symlink_to(ROOT / "experts")
-    for module in (smile, methods, collect_demos):
-        monkeypatch.setattr(module, "ROOT", tmp_path)
-    parse = collect_demos.parse_args  # keep the test fast: 11 trajectories of 20 steps
-    monkeypatch.setattr(collect_demos, "parse_args", lambda argv: parse([*argv, "--n-per-level", "1", "--max-steps", "20"]))
+    monkeypatch.setattr(smile, "HERE", tmp_path)  # data/ and runs/ there; collect_demos.py runs as a command
+    (tmp_path / "collect_demos.py").write_text(  # keep the test fast: 11 trajectories of 20 steps
+        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import collect_demos, smile\n"
+        f"smile.HERE = collect_demos.HERE = __import__('pathlib').Path({str(tmp_path)!r})\n"
+        "collect_demos.main([*sys.argv[1:], '--expert-dir', str(smile.HERE / 'experts'), '--n-per-level', '1', "
+        "'--max-steps', '20'])\n")
     if cli == "smile":
         argv = ["--iterations", "30", "--eval-every", "15", "--filter-every", "15", "--min-trajectories", "2",
                 "--eval-episodes", "2", "--max-episode-steps", "20", "--batch-size", "16"]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import read_progress
+from plumbing import formats
 
 TINY = ["--iterations", "40", "--eval-every", "20", "--filter-every", "20", "--eval-episodes", "2",
         "--max-episode-steps", "15", "--ema-start", "5", "--min-trajectories", "2", "--batch-size", "32"]
@@ -81,7 +82,7 @@ def test_minari_and_hdf5_train_like_the_same_steps(store, tmp_path):
 
 
 def test_hdf5_trajectories_end_at_terminals_and_timeouts(tmp_path):
-    from plumbing import demos
+    import smile
 
     path = tmp_path / "d.hdf5"
     with h5py.File(path, "w") as f:
@@ -90,7 +91,7 @@ def test_hdf5_trajectories_end_at_terminals_and_timeouts(tmp_path):
         f["terminals"] = np.eye(1, 10, 2, dtype=bool)[0]  # ends after step 2
         f["timeouts"] = np.eye(1, 10, 6, dtype=bool)[0]  # and after step 6; steps 7-9 are a last, open trajectory
         f.attrs["env_id"] = "Hopper-v5"
-    data = demos.read_d4rl_hdf5(path)
+    data = formats.read_d4rl_hdf5(path)
     assert data["traj_lengths"].tolist() == [3, 4, 3] and data["traj_returns"].tolist() == [3.0, 18.0, 24.0]
     assert str(data["env_id"]) == "Hopper-v5" and np.isnan(data["traj_noise"]).all()
 
@@ -114,7 +115,7 @@ def test_load_dataset_refuses_bad_input_with_one_line(store, tmp_path, monkeypat
     """The checks the command lines run before they write anything (load_dataset: exit 1 and one line)."""
     import gymnasium as gym
 
-    from plumbing import demos
+    import smile
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(store[0] if case != "no store" else tmp_path / "empty_store"))
     bad_dims, empty = tmp_path / "dims.hdf5", tmp_path / "empty.hdf5"
@@ -132,7 +133,7 @@ def test_load_dataset_refuses_bad_input_with_one_line(store, tmp_path, monkeypat
         "no store": (f"minari:{DATASET_ID}", "HalfCheetah-v5", "in the local store"),
     }[case]
     with pytest.raises(SystemExit) as e:
-        demos.load_dataset(source, gym.make(env))
+        smile.load_dataset(source, gym.make(env))
     err = capsys.readouterr().err
     assert e.value.code == 1 and message in err and len(err.strip().splitlines()) == 1, err
 
@@ -141,7 +142,7 @@ def test_to_minari_round_trip_gives_the_same_arrays(tiny_dataset, tmp_path, monk
     """collect_demos.py --to-minari writes an .npz as a Minari data set; reading it back gives the .npz's arrays and
     per-trajectory labels (the last observation Minari adds is dropped)."""
     import collect_demos
-    from plumbing import demos
+    import smile
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
     data = dict(np.load(tiny_dataset))
@@ -149,7 +150,7 @@ def test_to_minari_round_trip_gives_the_same_arrays(tiny_dataset, tmp_path, monk
     data["terminals"][24] = True  # a trajectory that ends in a terminal state
     np.savez(tmp_path / "labelled.npz", **data)
     collect_demos.main(["--to-minari", "smile-tests/round-trip-v0", "--from-npz", str(tmp_path / "labelled.npz")])
-    back = demos.read_minari("smile-tests/round-trip-v0")
+    back = formats.read_minari("smile-tests/round-trip-v0")
     for k in ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths", "traj_noise"):
         np.testing.assert_array_equal(back[k], data[k], err_msg=k)
     assert str(back["env_id"]) == "HalfCheetah-v4"

@@ -263,7 +263,7 @@ def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
     records the old expert's return are both out of date: the launcher reruns them (the folder with --force);
     runs on the shipped expert's data are left alone."""
     import numpy as np
-    from plumbing.demos import file_sha256
+    from smile import file_sha256
     monkeypatch.setattr(ex, "ROOT", tmp_path)
     monkeypatch.setattr(ex, "make_datasets", lambda profile, runs: None)
     (tmp_path / "experts" / "Hopper-v4").mkdir(parents=True)
@@ -295,39 +295,39 @@ def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
 def test_the_launcher_leaves_a_run_that_another_process_writes(tmp_path, monkeypatch, capsys):
     """A run whose folder is locked by a live process is reported as running elsewhere, never launched twice, and
     --list marks it running."""
-    from plumbing import rundir
+    import smile
 
     monkeypatch.setattr(ex, "ROOT", tmp_path)
     r = ex.make_run("smoke", "main", "HalfCheetah-v4", "smile", 0, tmp_path / "noise.npz")
     r.out.mkdir(parents=True)
-    fd = rundir.take_lock(r.out)
+    fd = smile.take_lock(r.out)
     try:
         status = ex.run_profile("smoke", runs=[r])
         assert status == {r.name: f"already running elsewhere (process {os.getpid()})"}
         capsys.readouterr()
-        assert sorted(p.name for p in r.out.iterdir()) == [rundir.LOCK]  # nothing was started there
+        assert sorted(p.name for p in r.out.iterdir()) == [smile.LOCK]  # nothing was started there
         monkeypatch.setattr(ex, "plan", lambda profile: [r])
         ex.main(["--profile", "smoke", "--list"])
         assert capsys.readouterr().out.split()[:2] == ["running", r.name]
     finally:
-        rundir.release_lock(fd)
+        os.close(fd)
 
 
 def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_dataset, tmp_path, monkeypatch):
     """Two launchers can pass the lock check at the same moment; the CLI that comes second exits 2 naming the live
     PID, and its launcher reports the run as running elsewhere (not failed, not retried)."""
-    from plumbing import rundir
+    import smile
 
     r = ex.make_run("smoke", "lock_check", "HalfCheetah-v4", "smile", 0, tiny_dataset)  # no aggregate of it exists
     r.out = tmp_path / "run"
     r.argv[r.argv.index("--out") + 1] = str(r.out)
     r.out.mkdir()
-    fd = rundir.take_lock(r.out)
-    monkeypatch.setattr(rundir, "lock_holder", lambda out: None)  # as if the other process took it just after
+    fd = smile.take_lock(r.out)
+    monkeypatch.setattr(smile, "lock_holder", lambda out: None)  # as if the other process took it just after
     try:
         status = ex.run_profile("smoke", runs=[r])
     finally:
-        rundir.release_lock(fd)
+        os.close(fd)
     assert list(status) == [r.name] and status[r.name].startswith("already running elsewhere: error:")
     assert f"in use by process {os.getpid()}" in status[r.name] and not (r.out / "config.json").exists()
 
@@ -338,8 +338,8 @@ def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_onl
     per-trajectory labels the aggregate recorded). A dirty one, one with other flags, one made on another draw of
     the data set, one whose data set is not here, or one shortfall already has, is not adopted; an adopted
     aggregate says where it came from. main5 adopts from main3 (no main3 aggregate is here)."""
-    from plumbing.demos import read_demonstrations
-    from plumbing.rundir import recorded_argv
+    from smile import read_demonstrations
+    from smile import recorded_argv
     from reproduction.summarize_runs import labels_of
 
     monkeypatch.setattr(ex, "ROOT", tmp_path)  # run folders and data sets under tmp_path, away from live runs
@@ -381,8 +381,8 @@ def test_a_profiles_runs_of_a_data_set_never_mix_two_draws_of_it(tiny_dataset, t
     another kind of CPU), its runs of that data set wait (the launcher starts none, --list says "other draw") and
     nothing of that data set is adopted; on the recorded draw they run and are adopted, and an adopted aggregate
     that recorded no SHA-256 (main3's) gets the file's. A task no run has read yet takes whatever draw is here."""
-    from plumbing.demos import file_sha256, read_demonstrations
-    from plumbing.rundir import recorded_argv
+    from smile import file_sha256, read_demonstrations
+    from smile import recorded_argv
     from reproduction.summarize_runs import labels_of
 
     monkeypatch.setattr(ex, "ROOT", tmp_path)
@@ -438,7 +438,7 @@ def test_backfill_sha_gives_the_sha_only_where_the_data_sets_labels_match(tiny_d
     """summarize_runs --backfill-sha: an aggregate without dataset_sha256 gets the SHA-256 of its data set file when
     the file's per-trajectory labels are the recorded ones; one whose labels differ, or whose file is missing, is
     left as it is and reported."""
-    from plumbing.demos import file_sha256, read_demonstrations
+    from smile import file_sha256, read_demonstrations
     from reproduction import summarize_runs as sr
 
     monkeypatch.setattr(sr, "ROOT", tiny_dataset.parent)
@@ -462,7 +462,7 @@ def test_compare_draws_reports_per_noise_level_how_far_the_recorded_data_set_is_
                                                                                                    tmp_path, monkeypatch):
     """summarize_runs --compare-draws: one row per data set and noise level with the recorded and the present mean
     return, and how many trajectories moved by more than 1% of the expert's return; one aggregate per data set."""
-    from plumbing.demos import file_sha256
+    from smile import file_sha256
     from reproduction import summarize_runs as sr
 
     data = dict(np.load(tiny_dataset))

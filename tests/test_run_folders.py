@@ -3,6 +3,7 @@ overwrite (--force), data set identity, checks of data and flags before anything
 disk, damaged files, atomic files; for smile.py, the offline baselines and collect_demos.py's early check."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -16,7 +17,6 @@ import torch
 
 import smile
 from conftest import RESUMABLE, TINY, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
-from plumbing import demos, rundir
 
 torch.set_num_threads(1)
 
@@ -29,7 +29,7 @@ def test_one_writer_per_run_folder(tiny_dataset, tmp_path):
     proc = start("smile.py", *argv)
     try:
         wait_for(lambda: n_rows(out) >= 2)
-        assert rundir.lock_holder(out) == proc.pid
+        assert smile.lock_holder(out) == proc.pid
         config = (out / "config.json").read_text()
         second = run_cli(*argv)
         assert second.returncode == 2 and "Traceback" not in second.stderr
@@ -41,8 +41,8 @@ def test_one_writer_per_run_folder(tiny_dataset, tmp_path):
     finally:
         proc.kill()
         proc.communicate(timeout=60)
-    assert rundir.lock_holder(out) is None  # no stale lock: the next process takes the folder at once
-    rundir.release_lock(rundir.take_lock(out))
+    assert smile.lock_holder(out) is None  # no stale lock: the next process takes the folder at once
+    os.close(smile.take_lock(out))
 
 
 def test_temporary_files_of_live_writers_are_kept(tmp_path):
@@ -51,11 +51,11 @@ def test_temporary_files_of_live_writers_are_kept(tmp_path):
     out.mkdir()
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        live, dead, old = (out / f"{rundir.TMP_PREFIX}{sleeper.pid}-model.pt", out / f"{rundir.TMP_PREFIX}999999999-model.pt",
-                           out / f"{rundir.TMP_PREFIX}state.pt")
+        live, dead, old = (out / f"{smile.TMP_PREFIX}{sleeper.pid}-model.pt", out / f"{smile.TMP_PREFIX}999999999-model.pt",
+                           out / f"{smile.TMP_PREFIX}state.pt")
         for f in (live, dead, old):
             f.write_bytes(b"partial")
-        rundir.RunFolder(out, {"x": 1}).close()
+        smile.RunFolder(out, {"x": 1}).close()
         assert live.exists() and not dead.exists() and not old.exists()
     finally:
         sleeper.kill()
@@ -210,10 +210,10 @@ def test_observation_rows_far_out_of_scale_are_reported_or_refused(tiny_dataset,
     assert "warning: " in capsys.readouterr().err
     import gymnasium as gym
 
-    clean = demos.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
-    assert "far out of scale" not in capsys.readouterr().err and "lower --lr" in demos.divergence_advice(clean)
-    huge = demos.load_dataset(tmp_path / "huge.npz", gym.make("HalfCheetah-v4"))
-    assert huge["out_of_scale"] == (2, [3]) and "check the data" in demos.divergence_advice(huge)  # not the lr
+    clean = smile.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
+    assert "far out of scale" not in capsys.readouterr().err and "lower --lr" in smile.divergence_advice(clean)
+    huge = smile.load_dataset(tmp_path / "huge.npz", gym.make("HalfCheetah-v4"))
+    assert huge["out_of_scale"] == (2, [3]) and "check the data" in smile.divergence_advice(huge)  # not the lr
 
 
 def test_a_data_set_of_the_shipped_expert_is_not_out_of_scale(tmp_path):
@@ -223,7 +223,7 @@ def test_a_data_set_of_the_shipped_expert_is_not_out_of_scale(tmp_path):
 
     out = collect_demos.collect(collect_demos.parse_args(["--env", "HalfCheetah-v4", "--n-per-level", "1",
                                                           "--out", str(tmp_path / "d.npz")]))
-    assert demos.out_of_scale_rows(np.load(out)["observations"]) is None
+    assert smile.out_of_scale_rows(np.load(out)["observations"]) is None
 
 
 def test_float64_is_cast_and_far_outside_actions_are_reported(tiny_dataset, tmp_path, capsys):
@@ -232,12 +232,12 @@ def test_float64_is_cast_and_far_outside_actions_are_reported(tiny_dataset, tmp_
     data = dict(np.load(tiny_dataset))
     env = gym.make("HalfCheetah-v4")
     np.savez(tmp_path / "f64.npz", **{k: v.astype(np.float64) if v.dtype == np.float32 else v for k, v in data.items()})
-    loaded = demos.load_dataset(tmp_path / "f64.npz", env)
+    loaded = smile.load_dataset(tmp_path / "f64.npz", env)
     assert loaded["observations"].dtype == loaded["actions"].dtype == np.float32
     assert "warning" not in capsys.readouterr().err  # the box's own actions: no warning
     data["actions"][:10] *= 100  # 10 of 100 rows far outside [-1, 1]
     np.savez(tmp_path / "far.npz", **data)
-    demos.load_dataset(tmp_path / "far.npz", env)
+    smile.load_dataset(tmp_path / "far.npz", env)
     err = capsys.readouterr().err
     share = 100 * np.mean(np.abs(data["actions"]) > 5)
     assert "warning" in err and f"{share:.2f}%" in err
@@ -319,7 +319,7 @@ def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp
     from them to the numbers of an uninterrupted run."""
     argv = ["--dataset", str(tiny_dataset), *TINY]
     smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
-    saves, real = [0], rundir.atomic_write
+    saves, real = [0], smile.atomic_write
 
     def half_then_full(tmp):
         tmp.write_bytes(b"half")
@@ -331,7 +331,7 @@ def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp
             if saves[0] == 3:  # the disk fills half-way through writing the third state
                 return real(path, half_then_full)
         return real(path, write)
-    monkeypatch.setattr(rundir, "atomic_write", full_on_the_third)
+    monkeypatch.setattr(smile, "atomic_write", full_on_the_third)
     out = tmp_path / "full"
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
@@ -341,7 +341,7 @@ def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp
     assert [line for line in err if line.startswith("error")] == [
         f"error: disk full while saving in {out}; the last save is whole: free space and rerun the same command to resume"]
     assert torch.load(out / "state.pt", weights_only=False)["iteration"] == 20  # the second save, whole
-    monkeypatch.setattr(rundir, "atomic_write", real)
+    monkeypatch.setattr(smile, "atomic_write", real)
     smile.main(smile.parse_args([*argv, "--out", str(out)]))
     assert outcome(out) == outcome(tmp_path / "ref")
 
@@ -359,7 +359,7 @@ def test_damaged_weights_or_state_are_never_used_silently(tiny_dataset, tmp_path
     (out / "state.pt").write_bytes(bytes(raw))
     capsys.readouterr()
     smile.main(smile.parse_args([*argv, "--out", str(out)]))
-    assert "does not match its SHA-256 in checksums.json (damaged); starting over" in capsys.readouterr().err
+    assert "state.pt does not match its SHA-256 in checksums.json; starting" in capsys.readouterr().err
     assert outcome(out) == outcome(tmp_path / "ref")
     smile.load_run(out)
     raw = bytearray((out / "model.pt").read_bytes())
@@ -370,7 +370,7 @@ def test_damaged_weights_or_state_are_never_used_silently(tiny_dataset, tmp_path
 
 
 def test_strict_json_writes_null_for_nan():
-    text = rundir.strict_json({"a": float("nan"), "b": [1.0, float("inf")], "c": 2})
+    text = smile.strict_json({"a": float("nan"), "b": [1.0, float("inf")], "c": 2})
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2}
 
 
@@ -382,11 +382,11 @@ def test_atomic_write_keeps_the_old_file_whole_on_failure(tmp_path):
         p.write_text("new but trunc")
         raise OSError("disk full")
     with pytest.raises(OSError):
-        rundir.atomic_write(target, half_then_fail)
+        smile.atomic_write(target, half_then_fail)
     assert target.read_text() == "old" and no_temporary_files(tmp_path)
-    (tmp_path / f"{rundir.TMP_PREFIX}model.pt").write_bytes(b"left by SIGKILL")
-    rundir.RunFolder(tmp_path / "new", {"x": 1})
-    rundir.RunFolder(tmp_path, {"x": 1}, force=True)
+    (tmp_path / f"{smile.TMP_PREFIX}model.pt").write_bytes(b"left by SIGKILL")
+    smile.RunFolder(tmp_path / "new", {"x": 1})
+    smile.RunFolder(tmp_path, {"x": 1}, force=True)
     assert no_temporary_files(tmp_path)
 
 
@@ -405,7 +405,7 @@ def test_load_run_reads_weights_saved_on_cuda(tiny_dataset, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="CUDA"):
             torch.load(dst)  # what load_run did before map_location
-    args, den, pol = smile.load_run(dst.parent, allow_unfinished=True)  # a folder of weights only
+    args, den, pol = smile.load_run(dst.parent, allow_unfinished=True, allow_unverified=True)  # weights only
     ref = torch.load(src)
     for k, v in pol.state_dict().items():
         torch.testing.assert_close(v, ref["policy"][k])
@@ -423,15 +423,15 @@ def test_collect_demos_checks_out_before_the_rollouts(tmp_path):
 def test_paths_are_recorded_repo_relative_also_behind_a_link(tmp_path, monkeypatch):
     """A data/ folder linked to another disk (or a worktree's data/ linked to the main checkout's) is still recorded
     as data/..., never as this machine's absolute path; a path outside the repository stays as given."""
-    from plumbing import rundir
+    import smile
 
     repo, disk = tmp_path / "repo", tmp_path / "disk"
     (disk / "Hopper-v4").mkdir(parents=True)
     (disk / "Hopper-v4" / "noise.npz").write_bytes(b"x")
     repo.mkdir()
     (repo / "data").symlink_to(disk)
-    monkeypatch.setattr(rundir, "ROOT", repo)
-    assert rundir.repo_path(repo / "data" / "Hopper-v4" / "noise.npz") == "data/Hopper-v4/noise.npz"
-    assert rundir.recorded_argv(["--dataset", str(repo / "data" / "Hopper-v4" / "noise.npz")]) == [
+    monkeypatch.setattr(smile, "HERE", repo)
+    assert smile.repo_path(repo / "data" / "Hopper-v4" / "noise.npz") == "data/Hopper-v4/noise.npz"
+    assert smile.recorded_argv(["--dataset", str(repo / "data" / "Hopper-v4" / "noise.npz")]) == [
         "--dataset", "data/Hopper-v4/noise.npz"]
-    assert rundir.repo_path(disk / "Hopper-v4" / "noise.npz") == str(disk / "Hopper-v4" / "noise.npz")
+    assert smile.repo_path(disk / "Hopper-v4" / "noise.npz") == str(disk / "Hopper-v4" / "noise.npz")

@@ -220,7 +220,7 @@ def test_the_committed_references_come_from_a_clean_commit_and_the_shipped_exper
     command, a commit without uncommitted changes, and (experts) the SHA-256 of the expert file shipped now."""
     import json
 
-    from plumbing import demos
+    import smile
 
     experts, randoms = (json.loads((stats.ROOT / "results" / f).read_text()) for f in ("expert_returns.json", "random_returns.json"))
     for cache in (experts, randoms):
@@ -228,7 +228,7 @@ def test_the_committed_references_come_from_a_clean_commit_and_the_shipped_exper
             assert ref["command"].startswith("python -m reproduction.stats") and env in ref["command"]
             assert len(ref["git_commit"]) == 40, (env, ref["git_commit"])  # a '-dirty' suffix makes it longer
     for env, ref in experts.items():
-        assert ref["episodes"] >= 30 and ref["expert_sha256"] == demos.file_sha256(stats.ROOT / ref["expert"]), env
+        assert ref["episodes"] >= 30 and ref["expert_sha256"] == smile.file_sha256(stats.ROOT / ref["expert"]), env
 
 
 def test_fig5_argmax_claims_within_one_step():

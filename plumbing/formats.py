@@ -1,0 +1,111 @@
+"""Data sets in other formats than the .npz of collect_demos.py, read into its arrays (smile.py imports this module
+only for such a --dataset). Nothing is downloaded. A problem is a ValueError with one line, which the caller shows.
+    minari:<dataset_id>   a Minari data set in the local store (MINARI_DATASETS_PATH, else ~/.minari/datasets)
+    <file>.hdf5 / .h5     D4RL's layout: observations, actions, rewards, terminals, timeouts, one row per step;
+                          a trajectory ends after each terminal or timeout (the last one at the file's end)"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+MINARI = "minari:"
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+LABELS = ("traj_noise", "traj_checkpoint", "traj_returns")  # per-trajectory labels (collect_demos.py --to-minari)
+
+
+def read(source) -> dict:
+    """The .npz layout's arrays from minari:<id> or a D4RL-layout .hdf5."""
+    if str(source).startswith(MINARI):
+        return read_minari(str(source)[len(MINARI):])
+    return read_d4rl_hdf5(Path(source))
+
+
+def from_episodes(episodes: list, env_id: str | None) -> dict:
+    """The .npz layout from [(observations (T, obs_dim), actions (T, act_dim), rewards, terminals, timeouts)]."""
+    cat = lambda i: np.concatenate([np.asarray(e[i]) for e in episodes])  # noqa: E731
+    data = {k: cat(i) for i, k in enumerate(D4RL_KEYS)}
+    data["traj_lengths"] = np.array([len(e[1]) for e in episodes], np.int64)
+    data["traj_returns"] = np.array([float(np.sum(e[2])) for e in episodes])
+    data["traj_noise"] = np.full(len(episodes), np.nan)  # no labels of expertise: SMILE needs none
+    if env_id:
+        data["env_id"] = np.array(str(env_id))
+    return data
+
+
+def open_minari(dataset_id: str):
+    """minari.load_dataset from the local store, never downloading."""
+    try:
+        import minari
+        from minari.storage.datasets_root_dir import get_dataset_path
+    except ImportError:
+        raise ValueError("--dataset minari:...: the minari package is missing (pip install -r requirements.txt)")
+    try:
+        return minari.load_dataset(dataset_id, download=False)
+    except FileNotFoundError:
+        raise ValueError(f"no Minari data set {dataset_id!r} in the local store {get_dataset_path()} (set "
+                         f"MINARI_DATASETS_PATH to the folder that holds it; nothing is downloaded)")
+    except Exception as e:  # a malformed id or a damaged store: minari's own errors vary by version
+        raise ValueError(f"cannot read the Minari data set {dataset_id!r}: {type(e).__name__}: {str(e).splitlines()[0]}")
+
+
+def read_minari(dataset_id: str) -> dict:
+    """Observations (T+1 per episode in Minari: the last is the state after the final step) are cut to the T that
+    were acted on; the labels collect_demos.py --to-minari keeps in the step infos come back."""
+    ds = open_minari(dataset_id)
+    if ds.observation_space.shape is None or len(ds.observation_space.shape) != 1:
+        raise ValueError(f"minari:{dataset_id}: observations are {ds.observation_space}; SMILE needs flat Box observations")
+    episodes, labels = [], {}
+    for ep in ds.iterate_episodes():
+        if len(ep.actions) == 0:
+            raise ValueError(f"minari:{dataset_id}: episode {ep.id} has no steps")
+        episodes.append((ep.observations[:len(ep.actions)], ep.actions, ep.rewards, ep.terminations, ep.truncations))
+        for key in LABELS:
+            if isinstance(ep.infos, dict) and key in ep.infos:
+                labels.setdefault(key, []).append(np.asarray(ep.infos[key])[0])
+    if not episodes:
+        raise ValueError(f"minari:{dataset_id} holds no episode")
+    data = from_episodes(episodes, ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
+    data.update({k: np.array(v) for k, v in labels.items() if len(v) == len(episodes)})
+    return data
+
+
+def read_d4rl_hdf5(path: Path) -> dict:
+    """An env id is read from the file's attributes 'env_id' or 'env' where it has one."""
+    try:
+        import h5py
+    except ImportError:
+        raise ValueError(f"--dataset {path}: the h5py package is missing (pip install -r requirements.txt)")
+    if not path.exists():
+        raise ValueError(f"no data set at {path}")
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in D4RL_KEYS if not isinstance(f.get(k), h5py.Dataset)]
+            if missing:
+                raise ValueError(f"{path} lacks the arrays {missing}; expected D4RL's layout {list(D4RL_KEYS)}")
+            arrays = {k: f[k][()] for k in D4RL_KEYS}
+            env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
+    except OSError as e:
+        raise ValueError(f"cannot read {path}: not a complete HDF5 file ({str(e).splitlines()[0]})")
+    env_id = env_id.decode() if isinstance(env_id, bytes) else env_id
+    N = len(arrays["actions"])
+    if N == 0:
+        raise ValueError(f"{path} holds no steps")
+    if any(np.shape(arrays[k])[:1] != (N,) for k in D4RL_KEYS):
+        raise ValueError(f"{path}: {', '.join(f'{k} {np.shape(v)}' for k, v in arrays.items())} do not have one row per step")
+    ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    bounds = [0, *ends[ends < N], N]
+    return from_episodes([tuple(arrays[k][a:b] for k in D4RL_KEYS) for a, b in zip(bounds[:-1], bounds[1:])], env_id)
+
+
+def source_sha256(source) -> str:
+    """SHA-256 of a Minari data set: every file of it in the store, names and bytes."""
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    h = hashlib.sha256()
+    for f in sorted(p for p in Path(get_dataset_path(str(source)[len(MINARI):])).rglob("*") if p.is_file()):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()

@@ -1,0 +1,123 @@
+"""smile.py is a leaf: copied alone into an empty folder beside an .npz, and run with `python -I` (so that no module of
+the repository can be imported), it trains, resumes exactly after SIGKILL, refuses a second writer and bad input with
+one line, and says which repository file a flag's extra needs. The project's import graph has no cycle."""
+
+import ast
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import RESUMABLE, ROOT, TINY, n_rows, outcome, wait_for
+
+STDLIB_OR_CORE = set(sys.stdlib_module_names) | {"numpy", "torch", "gymnasium", "tqdm", "mujoco", "__future__"}
+
+
+@pytest.fixture
+def alone(tmp_path, tiny_dataset):
+    folder = tmp_path / "alone"
+    folder.mkdir()
+    shutil.copy(ROOT / "smile.py", folder / "smile.py")
+    shutil.copy(tiny_dataset, folder / "d.npz")
+    return folder
+
+
+def smile_alone(folder, *argv, wait=True):
+    cmd = [sys.executable, "-I", "smile.py", "--dataset", "d.npz", *argv]
+    if wait:
+        return subprocess.run(cmd, cwd=folder, capture_output=True, text=True, timeout=300)
+    return subprocess.Popen(cmd, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_smile_py_alone_runs_resumes_and_refuses(alone):
+    res = smile_alone(alone, "--out", "full", *RESUMABLE)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "finished at iteration 600" in res.stdout and (alone / "full" / "model.pt").exists()
+    proc = smile_alone(alone, "--out", "killed", *RESUMABLE, wait=False)  # SIGKILL mid-run, then the same command
+    try:
+        wait_for(lambda: n_rows(alone / "killed") >= 4 or proc.poll() is not None)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert n_rows(alone / "killed") < 13, "the run ended before it was killed: no resume was tested"
+    res = smile_alone(alone, "--out", "killed", *RESUMABLE)
+    assert res.returncode == 0 and "resuming killed from iteration" in res.stderr, res.stderr[-2000:]
+    assert outcome(alone / "killed") == outcome(alone / "full")  # progress.csv, filter.csv and summary: the same
+    writer = smile_alone(alone, "--out", "busy", *RESUMABLE, "--iterations", "1000000", wait=False)  # a second writer on a live folder
+    try:
+        wait_for(lambda: (alone / "busy" / "config.json").exists())
+        res = smile_alone(alone, "--out", "busy", *RESUMABLE, "--iterations", "1000000")
+        assert res.returncode == 2 and "is in use by process" in res.stderr
+    finally:
+        writer.kill()
+        writer.wait()
+    res = smile_alone(alone, "--out", "full", *RESUMABLE)  # a finished run is not overwritten
+    assert res.returncode == 2 and "pass --force" in res.stderr
+
+
+@pytest.mark.parametrize("argv, code, message", [
+    (["--lr", "fast"], 2, "invalid float value"),
+    (["--seed", str(2**32)], 2, "--seed must be in [0, 2^32)"),
+    (["--env", "Hopper-v4"], 1, "needs (N, 11)"),
+    (["--dataset", "minari:mujoco/hopper/expert-v0"], 2, "need plumbing/formats.py of the repository"),
+    (["--dataset", "d.hdf5"], 2, "need plumbing/formats.py of the repository"),
+    (["--tensorboard", "tb"], 2, "--tensorboard needs plumbing/tensorboard.py of the repository"),
+])
+def test_smile_py_alone_bad_input_and_extras_are_one_line(alone, argv, code, message):
+    res = smile_alone(alone, "--out", "o", *argv, *TINY)
+    assert res.returncode == code and message in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr and len([line for line in res.stderr.splitlines() if "error:" in line]) == 1
+    assert not (alone / "o" / "progress.csv").exists()
+
+
+def test_smile_py_alone_without_a_data_set_names_what_it_needs(alone):
+    res = subprocess.run([sys.executable, "-I", "smile.py", "--env", "Hopper-v4"], cwd=alone, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2 and "needs collect_demos.py and experts/Hopper-v4/" in res.stderr
+
+
+def project_imports() -> dict:
+    """{module: project modules it imports anywhere, function-local imports included}."""
+    files = [p for p in ROOT.rglob("*.py") if ".git" not in p.parts]
+    name = lambda p: ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")  # noqa: E731
+    modules = {name(p): p for p in files}
+    graph = {}
+    for mod, path in modules.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+                if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else [])
+            deps |= {t for t in targets if t in modules and t != mod}
+        graph[mod] = deps
+    return graph
+
+
+def test_smile_py_imports_only_the_standard_library_and_its_four_packages_at_the_top():
+    tree = ast.parse((ROOT / "smile.py").read_text())
+    top = {a.name.split(".")[0] for n in tree.body if isinstance(n, ast.Import) for a in n.names}
+    top |= {n.module.split(".")[0] for n in tree.body if isinstance(n, ast.ImportFrom)}
+    assert top <= STDLIB_OR_CORE, top - STDLIB_OR_CORE
+    assert project_imports()["smile"] <= {"plumbing", "plumbing.formats", "plumbing.tensorboard"}  # under their flags
+
+
+def test_the_import_graph_has_no_cycle():
+    graph, done, path = project_imports(), set(), []
+
+    def visit(mod):
+        if mod in path:
+            raise AssertionError(f"import cycle: {' -> '.join(path[path.index(mod):] + [mod])}")
+        if mod in done:
+            return
+        path.append(mod)
+        for dep in sorted(graph[mod]):
+            visit(dep)
+        path.pop()
+        done.add(mod)
+
+    for mod in sorted(graph):
+        visit(mod)
+    assert "plumbing.formats" in graph and "smile" in graph["collect_demos"]  # the graph is the project's
