@@ -1242,6 +1242,8 @@ def main(args: Args) -> dict:
     obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None  # as the BC baseline
     state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device, obs_stats)
     config = run_config(args, device)
+    if args.tensorboard and Path(args.tensorboard).exists() and not Path(args.tensorboard).is_dir():
+        fail(f"--tensorboard {args.tensorboard} is a file: it needs a folder (made if missing)", 2)
     with StopSignals() as signals:
         with signals.held():
             folder = RunFolder(args.out, config, args.force)

@@ -29,6 +29,7 @@ import argparse
 import functools
 import json
 import os
+import shlex
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -892,7 +893,7 @@ def main(argv=None):
             if state != "finished" and lock_holder(r.out):
                 state = "running"  # a live process holds its folder
             cmd = recorded_argv(r.argv[1:])  # as the runs record it
-            print(f"{state:10s} {r.name:55s} python {' '.join(cmd)}")
+            print(f"{state:10s} {r.name:55s} python {shlex.join(cmd)}")  # pasted into a shell, runs what it says
         return 0
     failed = {}
     if not a.aggregate:

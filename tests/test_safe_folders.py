@@ -1,0 +1,186 @@
+"""A run folder is safe to share: no code runs from it, damage is reported without a checksum record, two kills
+between the renames of saves never throw away a whole save, a data set names a task and never a module, and bad
+input is one line with the documented exit code."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import smile
+from conftest import ROOT, TINY, outcome, run_cli
+
+
+class Payload:
+    """Unpickling it runs a shell command that makes a marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def plant(path: Path, marker: Path, record: bool):
+    """A pickle that runs code, in place of a run file; its SHA-256 recorded in checksums.json, or no record."""
+    torch.save({"x": Payload(marker)}, path)
+    sums = path.parent / smile.CHECKSUMS
+    if record:
+        sums.write_text(json.dumps({**json.loads(sums.read_text()), path.name: [smile.file_sha256(path)]}))
+    else:
+        sums.unlink(missing_ok=True)
+
+
+@pytest.mark.parametrize("record", [True, False])
+def test_a_pickle_in_state_pt_or_model_pt_never_runs(tiny_dataset, tmp_path, record):
+    out, marker = tmp_path / "run", tmp_path / "marker"
+    argv = ["--dataset", str(tiny_dataset), "--out", str(out), *TINY]
+    assert run_cli(*argv).returncode == 0
+    (out / "summary.json").unlink()  # as if it was killed: the next start resumes from state.pt
+    plant(out / "state.pt", marker, record)
+    res = run_cli(*argv)
+    assert res.returncode == 0 and not marker.exists(), res.stderr[-1500:]
+    assert "starting" in res.stderr and "resuming" not in res.stderr  # reported, and not resumed
+    plant(out / "model.pt", marker, record)
+    with pytest.raises(Exception):
+        smile.load_run(out, allow_unverified=True)
+    assert not marker.exists()
+
+
+def test_a_baselines_save_never_runs_a_pickle(tiny_dataset, tmp_path):
+    out, marker = tmp_path / "bc", tmp_path / "marker"
+    argv = ["--algo", "bc", "--dataset", str(tiny_dataset), "--out", str(out), "--num-samples", "3200",
+            "--eval-every-samples", "1600", "--batch-size", "32", "--eval-episodes", "1", "--max-episode-steps", "10"]
+    assert run_cli(*argv, script="baselines").returncode == 0
+    (out / "summary.json").unlink()
+    plant(out / "state.pt", marker, record=True)
+    res = run_cli(*argv, script="baselines")
+    assert res.returncode == 0 and not marker.exists() and "state.pt is unreadable" in res.stderr, res.stderr[-1500:]
+
+
+@pytest.mark.parametrize("sums", ["deleted", "truncated"])
+def test_flipped_bytes_without_a_record_are_reported(tiny_dataset, tmp_path, sums):
+    out = tmp_path / "run"
+    argv = ["--dataset", str(tiny_dataset), "--out", str(out), *TINY]
+    assert run_cli(*argv).returncode == 0
+    (out / "summary.json").unlink()
+    for name in ("state.pt", "model.pt"):
+        raw = bytearray((out / name).read_bytes())
+        raw[len(raw) // 2: len(raw) // 2 + 64] = bytes(64)
+        (out / name).write_bytes(raw)
+    if sums == "deleted":
+        (out / smile.CHECKSUMS).unlink()
+    else:
+        (out / smile.CHECKSUMS).write_text((out / smile.CHECKSUMS).read_text()[:20])
+    with pytest.raises(ValueError, match="cannot verify model.pt"):
+        smile.load_run(out, allow_unfinished=True)
+    res = run_cli(*argv)
+    assert "cannot verify state.pt" in res.stderr and "resuming" not in res.stderr, res.stderr[-1500:]
+
+
+class Killed(BaseException):
+    """A SIGKILL at a chosen rename: the process stops there, with the files as they are on disk."""
+
+
+@pytest.mark.parametrize("kills", [(15, 7), (13, 5), (15, 5), (13, 7)])
+def test_two_kills_between_the_renames_of_saves_resume_from_the_last_whole_save(tiny_dataset, tmp_path, monkeypatch,
+                                                                                 capsys, kills):
+    """Renames: 1 config.json; each save 7 (progress, filter, eval, checksums, model.pt, checksums, state.pt), so 13 is
+    model.pt's and 15 state.pt's of the second save, each after its checksum landed. The second start resumes from
+    the first save and is killed at its own 5th or 7th rename, the same window again; the third ends with the
+    uninterrupted numbers, never 'starting over'."""
+    argv = ["--dataset", str(tiny_dataset), *TINY]
+    smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
+    out, real = tmp_path / "run", os.replace
+    for kill_at in kills:
+        calls = [0]
+
+        def replace(src, dst):
+            calls[0] += 1
+            if calls[0] == kill_at:
+                raise Killed
+            return real(src, dst)
+        monkeypatch.setattr(os, "replace", replace)
+        with pytest.raises(Killed):
+            smile.main(smile.parse_args([*argv, "--out", str(out)]))
+        monkeypatch.setattr(os, "replace", real)
+    capsys.readouterr()
+    smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    err = capsys.readouterr().err
+    assert "resuming" in err and "starting" not in err, err
+    assert outcome(out) == outcome(tmp_path / "ref")
+
+
+def test_a_data_set_names_a_task_never_a_module(tiny_dataset, tmp_path):
+    data = dict(np.load(tiny_dataset))
+    np.savez(tmp_path / "zen.npz", **{**data, "env_id": np.array("this:Zen-v0")})
+    res = run_cli("--dataset", str(tmp_path / "zen.npz"), "--out", str(tmp_path / "o"), *TINY)
+    assert res.returncode == 1 and "not a task id of the form Name-vN" in res.stderr, res.stderr
+    assert "Beautiful is better than ugly" not in res.stdout + res.stderr and not (tmp_path / "o").exists()
+
+
+def bad_data_sets(tiny_dataset, tmp_path) -> dict:
+    data = dict(np.load(tiny_dataset))
+    files = {}
+
+    def save(name, **change):
+        files[name] = tmp_path / f"{name}.npz"
+        np.savez(files[name], **{**data, **change})
+    save("expert_return_text", expert_return=np.array("high"))
+    save("expert_return_two", expert_return=np.array([1.0, 2.0]))
+    save("env_id_ints", env_id=np.array([1, 2]))
+    save("complex_obs", observations=data["observations"] + 1j)
+    one = {k: data[k][:1] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    save("one_row", **one, traj_lengths=np.array([1]), traj_returns=np.zeros(1), traj_noise=np.zeros(1))
+    files["npy_named_npz"] = tmp_path / "npy.npz"
+    with open(files["npy_named_npz"], "wb") as f:
+        np.save(f, data["observations"])
+    return files
+
+
+@pytest.mark.parametrize("case, message", [
+    ("expert_return_text", "expert_return must be one number"), ("expert_return_two", "expert_return must be one number"),
+    ("env_id_ints", "env_id must be one string"), ("complex_obs", "is not real-valued"),
+    ("one_row", "needs at least 2"), ("npy_named_npz", "holds one array, not the named arrays")])
+def test_bad_data_is_one_line_exit_1_and_nothing_written(tiny_dataset, tmp_path, case, message):
+    path = bad_data_sets(tiny_dataset, tmp_path)[case]
+    out = tmp_path / "o"
+    res = run_cli("--env", "HalfCheetah-v4", "--dataset", str(path), "--out", str(out), *TINY)
+    errors = [line for line in res.stderr.splitlines() if "error" in line.lower()]
+    assert res.returncode == 1 and message in res.stderr and len(errors) == 1, res.stderr
+    assert "Traceback" not in res.stderr and not out.exists()
+
+
+def test_bad_flags_are_one_line_exit_2_and_nothing_written(tiny_dataset, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    for argv, message in ([["--seed", str(2**32)], "--seed must be in [0, 2^32)"],
+                          [["--tensorboard", str(tmp_path / "afile")], "is a file: it needs a folder"]):
+        out = tmp_path / "o"
+        res = run_cli("--dataset", str(tiny_dataset), "--out", str(out), *argv, *TINY)
+        assert res.returncode == 2 and message in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert not out.exists()
+
+
+def test_an_hdf5_whose_observations_are_a_group_is_one_line(tmp_path):
+    import h5py
+
+    with h5py.File(tmp_path / "g.hdf5", "w") as f:
+        f.create_group("observations")
+        for k in ("actions", "rewards", "terminals", "timeouts"):
+            f[k] = np.zeros(10)
+    res = run_cli("--env", "Hopper-v4", "--dataset", str(tmp_path / "g.hdf5"), "--out", str(tmp_path / "o"), *TINY)
+    assert res.returncode == 1 and "lacks the arrays ['observations']" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_list_prints_commands_a_shell_runs_as_they_read(tmp_path):
+    weird = tmp_path / "a;b $(x).npz"
+    res = subprocess.run([sys.executable, "-m", "reproduction.experiments", "--profile", "custom", "--source",
+                          f"Hopper-v4={weird}", "--list"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    lines = [line for line in res.stdout.splitlines() if "smile.py" in line]
+    assert lines and all(re.search(r"'[^']*a;b \$\(x\)\.npz'", line) for line in lines), res.stdout + res.stderr
