@@ -618,6 +618,7 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
 
 # === The data set: the .npz of collect_demos.py, checked before anything is written =================
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
+LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")  # per trajectory, if a data set has them: SMILE reads none
 MINARI = "minari:"
 OUT_OF_SCALE, TAIL = 1e4, 0.001  # see out_of_scale_rows
 FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
@@ -648,7 +649,7 @@ def read_demonstrations(source) -> dict:
             fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/formats.py of the repository "
                  f"(and minari, h5py); this file alone reads the .npz of collect_demos.py", 2)
         try:
-            return formats.read(source)
+            return formats.read(source, LABELS)
         except ValueError as e:
             fail(str(e))
     try:

@@ -17,7 +17,7 @@ import torch
 import smile
 from tests.reference_loop import rowwise_forward
 
-ROOT = Path(__file__).resolve().parent
+from conftest import ROOT  # noqa: E402
 torch.set_num_threads(1)
 
 

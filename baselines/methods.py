@@ -617,7 +617,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
 
 def main(args: Args) -> dict:
     """smile.py's run order: the data set and its task, the seed, then the method's own loop in a smile.RunFolder."""
-    env, data = smile.open_data(args, extra=("traj_returns", "traj_noise", "traj_checkpoint"))
+    env, data = smile.open_data(args, extra=smile.LABELS)
     torch.set_num_threads(args.threads)
     smile.seed_everything(args.seed)
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else smile.pick_device(args.device)

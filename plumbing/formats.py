@@ -13,13 +13,13 @@ import numpy as np
 
 MINARI = "minari:"
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
-LABELS = ("traj_noise", "traj_checkpoint", "traj_returns")  # per-trajectory labels (collect_demos.py --to-minari)
 
 
-def read(source) -> dict:
-    """The .npz layout's arrays from minari:<id> or a D4RL-layout .hdf5."""
+def read(source, labels=()) -> dict:
+    """The .npz layout's arrays from minari:<id> (with the per-trajectory `labels` its step infos keep, as
+    collect_demos.py --to-minari writes them) or a D4RL-layout .hdf5."""
     if str(source).startswith(MINARI):
-        return read_minari(str(source)[len(MINARI):])
+        return read_minari(str(source)[len(MINARI):], labels)
     return read_d4rl_hdf5(Path(source))
 
 
@@ -51,24 +51,24 @@ def open_minari(dataset_id: str):
         raise ValueError(f"cannot read the Minari data set {dataset_id!r}: {type(e).__name__}: {str(e).splitlines()[0]}")
 
 
-def read_minari(dataset_id: str) -> dict:
+def read_minari(dataset_id: str, labels=("traj_returns", "traj_noise", "traj_checkpoint")) -> dict:
     """Observations (T+1 per episode in Minari: the last is the state after the final step) are cut to the T that
     were acted on; the labels collect_demos.py --to-minari keeps in the step infos come back."""
     ds = open_minari(dataset_id)
     if ds.observation_space.shape is None or len(ds.observation_space.shape) != 1:
         raise ValueError(f"minari:{dataset_id}: observations are {ds.observation_space}; SMILE needs flat Box observations")
-    episodes, labels = [], {}
+    episodes, found = [], {}
     for ep in ds.iterate_episodes():
         if len(ep.actions) == 0:
             raise ValueError(f"minari:{dataset_id}: episode {ep.id} has no steps")
         episodes.append((ep.observations[:len(ep.actions)], ep.actions, ep.rewards, ep.terminations, ep.truncations))
-        for key in LABELS:
+        for key in labels:
             if isinstance(ep.infos, dict) and key in ep.infos:
-                labels.setdefault(key, []).append(np.asarray(ep.infos[key])[0])
+                found.setdefault(key, []).append(np.asarray(ep.infos[key])[0])
     if not episodes:
         raise ValueError(f"minari:{dataset_id} holds no episode")
     data = from_episodes(episodes, ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
-    data.update({k: np.array(v) for k, v in labels.items() if len(v) == len(episodes)})
+    data.update({k: np.array(v) for k, v in found.items() if len(v) == len(episodes)})
     return data
 
 

@@ -37,10 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
+import smile
 from reproduction import stats
 from reproduction.conditioned_q import conditioned_q_curves
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository
+from smile import HERE as ROOT  # noqa: E402  (the repository)
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
                   "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (results/REPORT.md)
@@ -702,13 +703,20 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         return True
 
     bar = tqdm(total=len(todo), desc=f"{profile} runs", unit="run", smoothing=0)
+    import signal
+
+    stop = []  # Ctrl-C, SIGTERM: noted here, acted on between two waits (raised inside ray.wait it would be lost)
+    handlers = {s: signal.signal(s, lambda signum, frame: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         for r in todo:
             if not submit(r):
                 status[r.name] = "FAILED: no data set " + str(Path(r.dataset).relative_to(ROOT))
                 bar.update(1)
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
+        while pending and not stop:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # back to Python each second: signals
+            if not ready:
+                continue
+            ref = ready[0]
             r, log = pending.pop(ref)
             try:
                 rc, tail = ray.get(ref)
@@ -732,10 +740,37 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                     bar.write(f"{r.name}: finished, but not aggregated ({type(e).__name__}: {e}); --aggregate retries")
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
+        if stop:
+            stopped = stop_runs([r for r, _ in pending.values()])
+            bar.close()
+            print(f"interrupted ({signal.Signals(stop[0]).name}): {stopped} run(s) in flight stopped at their last save "
+                  f"(status 'interrupted'); rerun the same command to resume them", file=sys.stderr)
+            raise SystemExit(128 + stop[0])
     finally:
         bar.close()
         ray.shutdown()
+        for s, h in handlers.items():
+            signal.signal(s, h)
     return status
+
+
+def stop_runs(runs: list, timeout: float = 120.0) -> int:
+    """SIGTERM to the process that writes each run's folder (its lock's PID, on this machine), then wait until every
+    one has let its folder go: each writes its "interrupted" summary and exits 143, and a rerun resumes it."""
+    import signal
+    import time
+
+    lock_holder = smile.lock_holder
+    pids = {r.name: pid for r in runs if (pid := lock_holder(r.out)) and pid > 0}
+    for pid in pids.values():
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    deadline = time.time() + timeout
+    while time.time() < deadline and any(lock_holder(r.out) for r in runs):
+        time.sleep(0.1)
+    return len(pids)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,14 +7,11 @@ import torch
 import smile
 from smile import seed_everything
 
-LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")
-
-
 def prepare(args, select=None) -> tuple:
     """(env, data, training data, TrainState, (obs_all, act_all, traj_id)) in smile.main's order: data set and
     task, threads, seed, then the tensors and the state. `select(data)` may narrow the data set to the part to train
     on (the held-out probe)."""
-    env, data = smile.open_data(args, extra=LABELS)
+    env, data = smile.open_data(args, extra=smile.LABELS)
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)  # before anything is built: the same initial weights as the command line
     train = select(data) if select else data

@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository
+from smile import HERE as ROOT  # noqa: E402  (the repository)
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
 EXPERT_RETURNS = ROOT / "results" / "expert_returns.json"
 REFERENCE_EPISODES = 30  # the expert's reference: 30 episodes, the runs' 10 evaluation start states and 20 more

@@ -22,7 +22,7 @@ import numpy as np
 from smile import read_demonstrations
 from smile import recorded_argv, repo_path
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository
+from smile import HERE as ROOT  # noqa: E402  (the repository)
 
 
 def summarize(run: Path) -> dict:
@@ -68,7 +68,7 @@ def summarize(run: Path) -> dict:
     return out
 
 
-LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")
+from smile import LABELS  # noqa: E402
 
 
 def labels_of(data: dict) -> dict:

@@ -13,7 +13,7 @@ import torch
 from baselines import methods as baselines
 import smile
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository
+from conftest import ROOT  # noqa: E402
 torch.set_num_threads(1)
 OBS_DIM, ACT_DIM = 17, 6  # HalfCheetah-v4
 W = np.random.default_rng(0).normal(0, 0.15, (OBS_DIM, ACT_DIM)).astype(np.float32)

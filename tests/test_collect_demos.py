@@ -13,7 +13,7 @@ import torch
 import collect_demos
 from conftest import read_progress
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository
+from conftest import ROOT  # noqa: E402
 SHIPPED = sorted(p.parent.name for p in (ROOT / "experts").glob("*/expert.pt"))
 TINY = ["--env", "HalfCheetah-v4", "--levels", "0", "0.5", "--n-per-level", "1", "--max-steps", "50"]
 

@@ -184,3 +184,53 @@ def test_list_prints_commands_a_shell_runs_as_they_read(tmp_path):
                           f"Hopper-v4={weird}", "--list"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     lines = [line for line in res.stdout.splitlines() if "smile.py" in line]
     assert lines and all(re.search(r"'[^']*a;b \$\(x\)\.npz'", line) for line in lines), res.stdout + res.stderr
+
+
+LAUNCHER = """
+import sys
+from pathlib import Path
+from reproduction import experiments as ex
+out, data = Path(sys.argv[1]), sys.argv[2]
+argv = [sys.executable, str(ex.ROOT / "smile.py"), "--dataset", data, "--out", str(out), *sys.argv[3:]]
+ex.make_datasets = lambda profile, runs: None
+ex.aggregate_run = lambda profile, r: None
+ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_test", 0, data, argv, out)])
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_dataset, tmp_path, sig):
+    """Ctrl-C or SIGTERM of the launcher: the run in flight ends with its "interrupted" summary, no process is left
+    writing its folder, the launcher says so in one line and exits 130 / 143, and the run resumes from there."""
+    import signal
+    import time
+
+    from conftest import RESUMABLE, n_rows, wait_for
+
+    out = tmp_path / "run"
+    argv = [*RESUMABLE, "--iterations", "100000"]
+    launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(out), str(tiny_dataset), *argv], cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        wait_for(lambda: n_rows(out) >= 2 or launcher.poll() is not None, timeout=180)
+        child = smile.lock_holder(out)
+        assert child and child > 0, launcher.communicate(timeout=60)
+        launcher.send_signal(getattr(signal, sig))
+        _, err = launcher.communicate(timeout=180)
+    finally:
+        launcher.kill()
+    assert launcher.returncode == 128 + getattr(signal, sig), err[-2000:]
+    assert "Traceback" not in err and len([line for line in err.splitlines() if line.startswith("interrupted")]) == 1
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    time.sleep(0.5)
+    assert smile.lock_holder(out) is None and not smile.pid_alive(child)  # no orphan writes on
+    saved = n_rows(out)
+    rerun = subprocess.Popen([sys.executable, str(ROOT / "smile.py"), "--dataset", str(tiny_dataset), "--out", str(out),
+                              *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: n_rows(out) > saved + 1 or rerun.poll() is not None, timeout=180)
+        assert rerun.poll() is None, rerun.communicate()[1][-1500:]  # it runs on from the last save
+    finally:
+        rerun.send_signal(signal.SIGTERM)
+        _, err = rerun.communicate(timeout=120)
+    assert "resuming" in err and rerun.returncode == 143, err[-1500:]
