@@ -736,8 +736,9 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             if state == "finished":
                 try:  # results/<profile>/runs/: ready to commit as each run lands
                     aggregate_run(profile, r)
-                except Exception as e:  # noqa: BLE001  never let one aggregate stop the runs in flight
-                    bar.write(f"{r.name}: finished, but not aggregated ({type(e).__name__}: {e}); --aggregate retries")
+                except Exception as e:  # noqa: BLE001  never let one aggregate stop the runs in flight; but it failed
+                    status[r.name] = (f"FAILED (finished, but not aggregated: {type(e).__name__}: {e}; fix the run "
+                                      f"folder, then --aggregate retries)")
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
         if stop:

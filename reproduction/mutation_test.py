@@ -1,4 +1,4 @@
-"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about 15 minutes of one core).
+"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about 35 minutes of one core).
 
     pip install mutmut==3.8.1
     python -m reproduction.mutation_test            # mutate the method functions, run test_smile.py on each mutant
@@ -44,7 +44,8 @@ if __name__ == "__main__":
     a = p.parse_args()
     commit = smile.git_commit()  # the code mutmut copies now
     if not a.report:
-        subprocess.run(["mutmut", "run", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=ROOT, check=False)
+        subprocess.run(["mutmut", "run", "--max-children", "1", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=ROOT,
+                       check=False)  # one mutant at a time: the other core stays free
     status = results()
     by_function = collections.defaultdict(collections.Counter)
     for name, s in status.items():

@@ -156,7 +156,8 @@ if mode == "diverge":
 def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, monkeypatch, capsys):
     """Through Ray on this machine: a finished run is not launched, a run killed by SIGKILL (leaving a truncated
     summary) is retried once and finishes, a run that exits with an error is reported with its log tail and not
-    retried, nor is a diverged run; each run that finishes is aggregated at once; main exits 1 when a run failed."""
+    retried, nor is a diverged run; each run that finishes is aggregated at once, and one whose aggregate fails is a
+    failure too; main exits 1 when a run failed."""
     script = tmp_path / "fake_run.py"
     script.write_text(FAKE_RUN)
     monkeypatch.setattr(ex, "ROOT", tmp_path)
@@ -179,7 +180,8 @@ def test_ray_launcher_retries_a_dead_run_once_and_reports_failures(tmp_path, mon
     status = ex.run_profile("smoke", jobs=2, runs=runs)
     assert set(status) == {r.name for r in runs[1:]}  # the finished one was not launched
     assert sorted(aggregated) == sorted([runs[1].name, runs[4].name])
-    assert status[runs[1].name] == "done" and (runs[1].out / "tries").read_text() == "xx"
+    assert status[runs[1].name].startswith("FAILED (finished, but not aggregated: ValueError: a damaged file")
+    assert (runs[1].out / "tries").read_text() == "xx"  # retried once, then finished: not aggregated is a failure
     assert status[runs[4].name] == "done" and (runs[4].out / "tries").read_text() == "x"
     assert status[runs[2].name].startswith("FAILED (unfinished, exit 1)") and (runs[2].out / "tries").read_text() == "x"
     assert "error: something the user must fix" in status[runs[2].name]  # the log tail
