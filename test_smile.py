@@ -17,7 +17,6 @@ import torch
 import smile
 from tests.reference_loop import rowwise_forward
 
-from conftest import ROOT  # noqa: E402
 torch.set_num_threads(1)
 
 

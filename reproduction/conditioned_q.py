@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 import smile
+from reproduction.replay import prepare
 from smile import HERE as ROOT
 from smile import read_demonstrations
 
@@ -84,7 +85,6 @@ def replay_curves(args, at: list) -> dict:
     """{iteration: curves} of the EMA eps_theta of a replayed run at each iteration of `at` (the last ends it)."""
     from tqdm import tqdm
 
-    from reproduction.replay import prepare
 
     _, data, _, state, (obs_all, act_all, traj_id) = prepare(args)
     obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
@@ -107,12 +107,11 @@ def same_run(run_args, args) -> list:
     """The smile.py flags on which a run's recorded arguments differ from these (its data set by SHA-256)."""
     from dataclasses import fields
 
-    from smile import dataset_sha256
 
     ignored = SAME_RUN_IGNORES | ({"env"} if args.env is None else set())  # no --env: the data set's, compared below
     names = [f.name for f in fields(smile.Args) if f.name not in ignored]
     return [n for n in names if getattr(run_args, n) != getattr(args, n)] + (
-        ["dataset"] if dataset_sha256(run_args.dataset) != dataset_sha256(args.dataset) else [])
+        ["dataset"] if smile.dataset_sha256(run_args.dataset) != smile.dataset_sha256(args.dataset) else [])
 
 
 def main(argv=None):
@@ -133,12 +132,11 @@ def main(argv=None):
             levels = by_noise_level(a.by_noise_level)
         except (OSError, ValueError, KeyError) as e:
             ap.error(f"--by-noise-level {a.by_noise_level}: {e}")
-        from smile import dataset_sha256
 
         result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {smile.repo_path(a.by_noise_level)}",
                   "env": run_args.env, "seed": run_args.seed, "git_commit": smile.git_commit(),
                   "run_git_commit": smile.read_json(a.by_noise_level / "summary.json").get("git_commit"),
-                  "dataset": smile.repo_path(run_args.dataset), "dataset_sha256": dataset_sha256(run_args.dataset),
+                  "dataset": smile.repo_path(run_args.dataset), "dataset_sha256": smile.dataset_sha256(run_args.dataset),
                   "levels": levels}
         out = a.root / "results" / "fig5" / "by_noise_level" / f"{run_args.env}_seed{run_args.seed}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -174,9 +172,8 @@ def main(argv=None):
               "dataset": smile.repo_path(args.dataset), "models": [
                   {"iteration": it, "samples": it * args.batch_size, "from": source[it], "curves": c,
                    "argmax": {n: list(v) for n, v in argmaxes(c).items()}} for it, c in sorted(by_iteration.items())]}
-    from smile import dataset_sha256
 
-    result["dataset_sha256"] = dataset_sha256(args.dataset)
+    result["dataset_sha256"] = smile.dataset_sha256(args.dataset)
     out = a.root / "results" / "fig5" / f"{args.env}_seed{args.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     smile.write_text(out, smile.strict_json(result) + "\n")

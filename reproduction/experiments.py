@@ -38,8 +38,10 @@ from pathlib import Path
 import numpy as np
 
 import smile
+from baselines import methods
 from reproduction import stats
 from reproduction.conditioned_q import conditioned_q_curves
+from reproduction.summarize_runs import labels_of, same_labels, summarize
 
 from smile import HERE as ROOT  # noqa: E402  (the repository)
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
@@ -409,9 +411,8 @@ def data_changed(run: Run) -> bool:
     except (OSError, ValueError, KeyError, TypeError):
         return False
     if str(run.dataset).startswith("minari:"):
-        from smile import dataset_sha256
 
-        return made_on != dataset_sha256(run.dataset)
+        return made_on != smile.dataset_sha256(run.dataset)
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
@@ -419,12 +420,8 @@ def cli_of(argv: list) -> tuple:
     """(the module whose parse_args reads a run's command, the command's flags): smile (python smile.py ...), the
     baselines (python -m baselines ...), or (None, []) for another command."""
     if len(argv) > 1 and Path(argv[1]).name == "smile.py":
-        import smile
-
         return smile, argv[2:]
     if argv[1:3] == ["-m", "baselines"]:
-        from baselines import methods
-
         return methods, argv[3:]
     return None, []
 
@@ -437,7 +434,6 @@ def command_changed(run: Run) -> bool:
     --device, --threads, --force), nor the data set, which data_changed compares by its hash."""
     from dataclasses import asdict
 
-    from smile import RunFolder
 
     cli, flags = cli_of(run.argv)
     if cli is None:
@@ -449,7 +445,7 @@ def command_changed(run: Run) -> bool:
     if not isinstance(made, dict):
         return False
     want = asdict(cli.parse_args(flags))
-    skip = RunFolder.IGNORED | {"dataset"}
+    skip = smile.RunFolder.IGNORED | {"dataset"}
     return any(k in made and json.dumps(made[k]) != json.dumps(v) for k, v in want.items() if k not in skip)
 
 
@@ -477,9 +473,8 @@ def up_to_date(profile: str, run: Run) -> bool:
 
 @functools.lru_cache(maxsize=None)
 def _sha256(path: str, mtime_ns: int) -> str:
-    from smile import file_sha256
 
-    return file_sha256(path)
+    return smile.file_sha256(path)
 
 
 def sha256_of(path) -> str:
@@ -587,9 +582,6 @@ def adopt(profile: str) -> int:
     (Reacher, SMILE, seed 0: every evaluation to 1.6e6 samples, 2026-12-20).
     NOTE: the same method and flags, not always the same bits: main3's runs were made over several commits, and
     one redone here (Hopper, w/o filtering, seed 0, first made on a dirty tree) ended at 3286 against 3297."""
-    from smile import read_demonstrations
-    from smile import recorded_argv, write_text
-    from reproduction.summarize_runs import labels_of, same_labels
 
     source = PROFILES[profile].adopt
     if source is None:
@@ -602,12 +594,12 @@ def adopt(profile: str) -> int:
         agg = json.loads(theirs.read_text())
         commits = [agg.get("git_commit", "-dirty"), agg["summary"].get("git_commit", "-dirty")]
         if (any(c.endswith("-dirty") for c in commits) or replaced_expert(r.env, agg.get("expert_return"))
-                or command_words(agg["command"]) != command_words(" ".join(["python"] + recorded_argv(r.argv[1:])))):
+                or command_words(agg["command"]) != command_words(" ".join(["python"] + smile.recorded_argv(r.argv[1:])))):
             continue
         if not Path(r.dataset).exists():
             continue  # cannot tell whether it is the same data set
         if r.dataset not in labels:
-            labels[r.dataset] = labels_of(read_demonstrations(r.dataset))
+            labels[r.dataset] = labels_of(smile.read_demonstrations(r.dataset))
         if not same_labels(agg, labels[r.dataset]) or other_draw(profile, r, known):
             continue  # another draw of the data set, or not the one this profile's runs of it were made on
         sha = sha256_of(r.dataset)
@@ -619,7 +611,7 @@ def adopt(profile: str) -> int:
         known.setdefault(as_recorded(r.dataset), set()).add(sha)
         agg["adopted_from"] = f"results/{source}/runs/{r.name}.json"
         mine.parent.mkdir(parents=True, exist_ok=True)
-        write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")
+        smile.write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")
         n += 1
     return n
 
@@ -634,12 +626,11 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     import ray
     from tqdm import tqdm
 
-    from smile import IN_USE, lock_holder
 
     adopt(profile)
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
     todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
-    holders = {r.name: lock_holder(r.out) for r in todo}
+    holders = {r.name: smile.lock_holder(r.out) for r in todo}
     status = {name: f"already running elsewhere (process {pid})" for name, pid in holders.items() if pid}
     todo = [r for r in todo if r.name not in status]  # another process writes its folder: never run it twice
     make_datasets(profile, todo)
@@ -729,8 +720,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                 continue
             if state == "finished":
                 status[r.name] = "done"
-            elif rc == 2 and IN_USE in tail:  # another process took the folder after the check above
-                status[r.name] = "already running elsewhere: " + next(line for line in tail.splitlines() if IN_USE in line)
+            elif rc == 2 and smile.IN_USE in tail:  # another process took the folder after the check above
+                status[r.name] = "already running elsewhere: " + next(line for line in tail.splitlines() if smile.IN_USE in line)
             else:
                 status[r.name] = f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{tail}"
             if state == "finished":
@@ -761,15 +752,14 @@ def stop_runs(runs: list, timeout: float = 120.0) -> int:
     import signal
     import time
 
-    lock_holder = smile.lock_holder
-    pids = {r.name: pid for r in runs if (pid := lock_holder(r.out)) and pid > 0}
+    pids = {r.name: pid for r in runs if (pid := smile.lock_holder(r.out)) and pid > 0}
     for pid in pids.values():
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
             pass
     deadline = time.time() + timeout
-    while time.time() < deadline and any(lock_holder(r.out) for r in runs):
+    while time.time() < deadline and any(smile.lock_holder(r.out) for r in runs):
         time.sleep(0.1)
     return len(pids)
 
@@ -791,9 +781,6 @@ def figures_dir(profile: str) -> Path:
 def aggregate_run(profile: str, r: Run) -> bool:
     """Write results/<profile>/runs/<name>.json for one finished run (the launcher calls it as each run ends, so
     an interrupted profile keeps every aggregate it made). Returns whether the aggregate exists."""
-    from smile import write_text
-    from reproduction.summarize_runs import summarize
-
     target = results_dir(profile) / "runs" / f"{r.name}.json"
     if r.finished() and data_changed(r):
         print(f"not aggregated, {r.name} ran on an older {Path(r.dataset).relative_to(ROOT)}: rerun it")
@@ -806,7 +793,7 @@ def aggregate_run(profile: str, r: Run) -> bool:
             print(f"not aggregated, a file of {r.name} does not parse: {e}")
             return target.exists()
         target.parent.mkdir(parents=True, exist_ok=True)
-        write_text(target, json.dumps(reduced, separators=(",", ":")) + "\n")  # atomic: a kill leaves no half file
+        smile.write_text(target, json.dumps(reduced, separators=(",", ":")) + "\n")  # atomic: a kill leaves no half file
     return target.exists()
 
 
@@ -911,7 +898,6 @@ def main(argv=None):
               f"{e['measured_on']})")
         return 0
     if a.list:
-        from smile import lock_holder, recorded_argv
 
         known = draws(a.profile)
         for r in plan(a.profile):
@@ -926,9 +912,9 @@ def main(argv=None):
                 state = "aggregated"
             elif state != "finished" and other_draw(a.profile, r, known):
                 state = "other draw"  # this machine makes another draw of its data set: it runs on another kind
-            if state != "finished" and lock_holder(r.out):
+            if state != "finished" and smile.lock_holder(r.out):
                 state = "running"  # a live process holds its folder
-            cmd = recorded_argv(r.argv[1:])  # as the runs record it
+            cmd = smile.recorded_argv(r.argv[1:])  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {shlex.join(cmd)}")  # pasted into a shell, runs what it says
         return 0
     failed = {}

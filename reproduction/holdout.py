@@ -24,6 +24,7 @@ import torch
 
 import smile
 from smile import HERE as ROOT
+from reproduction import stats
 from reproduction.replay import prepare
 
 PROBE_ROWS, PROBE_SEED = 20_000, 12345  # rows per part scored at each evaluation; their t and eps
@@ -172,8 +173,6 @@ def report(result: dict, md: Path, png: Path):
 def early_stop_verdict(paths: list) -> dict:
     """Over seeds: "stopping at the lowest held-out loss beats running to the end", by the claims rule on the
     normalised returns at the stop and at the end (stats.welch_interval, difference_verdict)."""
-    from reproduction import stats
-
     runs = [smile.read_json(Path(p)) for p in paths]
     env = {r["command"].split("--env ")[1].split()[0] for r in runs}
     if len(env) != 1:

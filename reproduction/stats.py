@@ -44,10 +44,11 @@ from __future__ import annotations
 import argparse
 import json
 import warnings
-from pathlib import Path
 
 import numpy as np
 
+import collect_demos
+import smile
 from smile import HERE as ROOT  # noqa: E402  (the repository)
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
 EXPERT_RETURNS = ROOT / "results" / "expert_returns.json"
@@ -79,8 +80,6 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         import gymnasium as gym
         import torch
 
-        import smile
-
         space, gen = gym.make(env).action_space, torch.Generator().manual_seed(seed)
         low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
         uniform = lambda obs: low + (high - low) * torch.rand(len(obs), len(low), generator=gen)  # noqa: E731
@@ -104,9 +103,6 @@ def expert_reference(env: str, episodes: int = REFERENCE_EPISODES) -> float | No
     if env not in cache:
         import gymnasium as gym
         import torch
-
-        import collect_demos
-        import smile
 
         path = collect_demos.expert_path(collect_demos.parse_args(["--env", env]))
         if not path.exists():

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+import smile
 from smile import read_demonstrations
 from smile import recorded_argv, repo_path
 
@@ -90,8 +91,6 @@ def backfill_sha(folder: Path) -> dict:
     when that file's labels are the ones the aggregate recorded. Returns {"filled": n, "missing": {data set: n},
     "differ": {data set: n}}: a missing file is to be made first (the launcher's --list names its command), a file
     whose labels differ is another data set and is never given."""
-    from smile import file_sha256
-    from smile import write_text
 
     cache, out = {}, {"filled": 0, "missing": Counter(), "differ": Counter()}
     for f in sorted(Path(folder).rglob("*.json")):
@@ -107,14 +106,14 @@ def backfill_sha(folder: Path) -> dict:
             out["missing"][name] += 1
             continue
         if name not in cache:
-            cache[name] = (labels_of(read_demonstrations(path)), file_sha256(path))
+            cache[name] = (labels_of(read_demonstrations(path)), smile.file_sha256(path))
         labels, sha = cache[name]
         if not same_labels(agg, labels):
             out["differ"][name] += 1
             continue
         agg["dataset_sha256"] = sha
         agg["dataset_sha256_by"] = "labels: the file's per-trajectory returns and labels equal the ones recorded here"
-        write_text(f, json.dumps(agg, separators=(",", ":")) + "\n")
+        smile.write_text(f, json.dumps(agg, separators=(",", ":")) + "\n")
         out["filled"] += 1
     return out
 
@@ -124,8 +123,6 @@ def compare_draws(folder: Path) -> str:
     set (its first aggregate; all of one profile's runs of a task share one), per noise level, the mean recorded
     return, the mean return here, and how many trajectories moved by more than 1% of the expert's return. A
     markdown table headed by the command, the commit and each file's SHA-256."""
-    from smile import file_sha256
-    from smile import git_commit
 
     seen, rows, shas = set(), [], []
     for f in sorted(Path(folder).rglob("*.json")):
@@ -150,9 +147,9 @@ def compare_draws(folder: Path) -> str:
             rows.append(f"| {name} | {'all' if level is None else f'{level:g}'} | {pick.sum()} | "
                         f"{old[pick].mean():.1f} | {new[pick].mean():.1f} | {new[pick].mean() - old[pick].mean():+.1f} | "
                         f"{moved} of {pick.sum()} |")
-        shas.append(f"{name}: {file_sha256(ROOT / name)}")
+        shas.append(f"{name}: {smile.file_sha256(ROOT / name)}")
     head = [f"Made by `python -m reproduction.summarize_runs --compare-draws {repo_path(folder)}` at commit "
-            f"{git_commit()}. Data sets here (SHA-256): " + "; ".join(shas) + ".", "",
+            f"{smile.git_commit()}. Data sets here (SHA-256): " + "; ".join(shas) + ".", "",
             "| data set | noise std | trajectories | mean return recorded | mean return here | here - recorded | "
             "moved by > 1% of the expert |", "|---|---|---|---|---|---|---|"]
     return "\n".join(head + rows) + "\n"

@@ -82,8 +82,6 @@ def test_minari_and_hdf5_train_like_the_same_steps(store, tmp_path):
 
 
 def test_hdf5_trajectories_end_at_terminals_and_timeouts(tmp_path):
-    import smile
-
     path = tmp_path / "d.hdf5"
     with h5py.File(path, "w") as f:
         f["observations"], f["actions"] = np.zeros((10, 3)), np.zeros((10, 2))
