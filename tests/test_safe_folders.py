@@ -138,6 +138,17 @@ def bad_data_sets(tiny_dataset, tmp_path) -> dict:
     save("complex_obs", observations=data["observations"] + 1j)
     one = {k: data[k][:1] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
     save("one_row", **one, traj_lengths=np.array([1]), traj_returns=np.zeros(1), traj_noise=np.zeros(1))
+    files["huge_header"] = tmp_path / "huge.npz"  # a header that declares 73 TiB of observations
+    import io
+    import zipfile
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**13,)})
+    with zipfile.ZipFile(files["huge_header"], "w") as z:
+        for k, v in data.items():
+            member = io.BytesIO()
+            np.save(member, v)
+            z.writestr(f"{k}.npy", header.getvalue() + bytes(64) if k == "observations" else member.getvalue())
     files["npy_named_npz"] = tmp_path / "npy.npz"
     with open(files["npy_named_npz"], "wb") as f:
         np.save(f, data["observations"])
@@ -147,7 +158,8 @@ def bad_data_sets(tiny_dataset, tmp_path) -> dict:
 @pytest.mark.parametrize("case, message", [
     ("expert_return_text", "expert_return must be one number"), ("expert_return_two", "expert_return must be one number"),
     ("env_id_ints", "env_id must be one string"), ("complex_obs", "is not real-valued"),
-    ("one_row", "needs at least 2"), ("npy_named_npz", "holds one array, not the named arrays")])
+    ("one_row", "needs at least 2"), ("npy_named_npz", "holds one array, not the named arrays"),
+    ("huge_header", "not a complete .npz data set (MemoryError")])
 def test_bad_data_is_one_line_exit_1_and_nothing_written(tiny_dataset, tmp_path, case, message):
     path = bad_data_sets(tiny_dataset, tmp_path)[case]
     out = tmp_path / "o"
