@@ -107,10 +107,6 @@ def parse_args(argv=None) -> Args:
 # ---------------------------------------------------------------------------------------------
 # Environment and expert
 # ---------------------------------------------------------------------------------------------
-def make_env(env_id: str):
-    return smile.make_env(env_id)
-
-
 def expert_path(args: Args) -> Path:
     """experts/<env>/expert.pt, or the actor a carried-over expert's card points to (a -v5 task's -v4 expert)."""
     card = Path(args.expert_dir) / args.env / "card.json"
@@ -123,7 +119,7 @@ def carry_over(args: Args) -> None:
     the spaces match: its return measured on --env goes into experts/<env>/card.json, which points to its weights
     (no copy). Whether it is good enough there is the card's measured return: compare it with the source's."""
     source = Path(args.expert_dir) / args.carry_over_from / "expert.pt"
-    env = make_env(args.env)
+    env = smile.make_env(args.env)
     actor = load_actor(source, env)  # refuses other spaces
     mean, std = evaluate_actor(actor, args.env, args.eval_episodes)
     src_mean, src_std = evaluate_actor(actor, args.carry_over_from, args.eval_episodes)
@@ -225,7 +221,7 @@ def train_expert(args: Args) -> None:
             from sbx import SAC
         except ImportError:
             raise SystemExit("error: --backend sbx needs the optional package sbx-rl: pip install sbx-rl") from None
-        export = lambda model: sbx_to_sb3_actor(model, make_env(args.env))  # noqa: E731  (the task's own spaces)
+        export = lambda model: sbx_to_sb3_actor(model, smile.make_env(args.env))  # noqa: E731  (the task's own spaces)
     else:
         from stable_baselines3 import SAC
 
@@ -240,7 +236,7 @@ def train_expert(args: Args) -> None:
     state = json.loads(state_file.read_text()) if resume else {"wall_s": 0.0, "obs_float32": True}
     # The replay buffer stores observations as float32 (the networks see float32 anyway): a 1M-transition
     # Humanoid buffer is then 3 GB, not 6. Runs begun before this option resume with the task's float64.
-    env = make_env(args.env)
+    env = smile.make_env(args.env)
     if state.get("obs_float32", False):
         import gymnasium as gym
 
@@ -261,11 +257,6 @@ def train_expert(args: Args) -> None:
     state.update(target_steps=args.steps, seed=state.get("seed", args.seed), backend=args.backend)
     t_start, wall_before = time.time(), state["wall_s"]
 
-    def atomic(path: Path, save):  # a kill mid-save leaves the previous file whole
-        tmp = path.with_name(path.name + ".tmp")
-        save(tmp)
-        os.replace(tmp, path)
-
     class Checkpoints(BaseCallback):
         def _on_training_start(self):
             self.bar = tqdm(total=args.steps, initial=self.model.num_timesteps, desc=f"SAC {args.env}",
@@ -275,11 +266,11 @@ def train_expert(args: Args) -> None:
             self.bar.update(1)
             n = self.model.num_timesteps
             if n % every == 0:
-                atomic(ckpt_dir / f"actor_{n}.pt", lambda p: export(self.model).save(str(p)))
-                atomic(train_dir / "model.zip", lambda p: self.model.save(p))
-                atomic(train_dir / "replay_buffer.pkl", lambda p: self.model.save_replay_buffer(p))
+                smile.atomic_write(ckpt_dir / f"actor_{n}.pt", lambda p: export(self.model).save(str(p)))
+                smile.atomic_write(train_dir / "model.zip", lambda p: self.model.save(p))
+                smile.atomic_write(train_dir / "replay_buffer.pkl", lambda p: self.model.save_replay_buffer(p))
                 state["wall_s"] = wall_before + time.time() - t_start
-                atomic(state_file, lambda p: p.write_text(json.dumps(state)))
+                smile.atomic_write(state_file, lambda p: p.write_text(json.dumps(state)))
                 ep = [e["r"] for e in self.model.ep_info_buffer][-5:]
                 self.bar.write(f"checkpoint {n}: recent training return {np.mean(ep) if ep else float('nan'):.0f}")
             return True
@@ -297,7 +288,7 @@ def train_expert(args: Args) -> None:
           f"({args.eval_episodes} deterministic episodes)")
     actor.save(str(out_dir / "expert.pt"))
     state["steps_done"] = int(model.num_timesteps)
-    atomic(state_file, lambda p: p.write_text(json.dumps(state)))
+    smile.atomic_write(state_file, lambda p: p.write_text(json.dumps(state)))
     made_by, algorithm = recipe(args.env, state)
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=state["seed"], wall_s=wall,
                mean=mean, std=std, episodes=args.eval_episodes, source=made_by, algorithm=algorithm)
@@ -328,7 +319,7 @@ def ship_checkpoint(args: Args) -> None:
     have = sorted(int(p.stem.split("_")[1]) for p in ckpt_dir.glob("actor_*.pt"))
     if step not in have:
         raise SystemExit(f"error: no checkpoint {step} in {ckpt_dir}; there are: {', '.join(map(str, have)) or 'none'}")
-    env = make_env(args.env)
+    env = smile.make_env(args.env)
     actor = load_actor(ckpt_dir / f"actor_{step}.pt", env)
     later = [s for s in have if s > step]
     if later:
@@ -354,7 +345,7 @@ def import_run(args: Args) -> None:
     from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
-    env = make_env(args.env)
+    env = smile.make_env(args.env)
     zips = sorted(Path(args.import_run).glob("sac_*_steps.zip"), key=lambda p: int(p.stem.split("_")[1]))
     if not zips:
         raise SystemExit(f"error: no sac_<steps>_steps.zip in {args.import_run}")
@@ -410,7 +401,7 @@ def import_sb3(args: Args) -> None:
     from stable_baselines3.sac.policies import SACPolicy
 
     torch.set_num_threads(1)
-    env = make_env(args.env)
+    env = smile.make_env(args.env)
     path = Path(args.import_sb3)
     state, version = sb3_policy_state(path)
     actor_sd = {k.removeprefix("actor."): v for k, v in state.items() if k.startswith("actor.")}
@@ -526,7 +517,7 @@ def collect(args: Args) -> Path:
     import torch
 
     torch.set_num_threads(1)
-    env = make_env(args.env)
+    env = smile.make_env(args.env)
     name = args.setup if args.expert_fraction is None else f"{args.setup}_expert{args.expert_fraction:g}"
     out = Path(args.out) if args.out else HERE / "data" / args.env / f"{name}.npz"
     if out.exists() and not args.force:

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import collect_demos
+import smile
 from conftest import read_progress
 
 from conftest import ROOT  # noqa: E402
@@ -94,7 +95,7 @@ def test_checkpoint_setup(tmp_path):
 @pytest.mark.parametrize("env_id", SHIPPED)
 def test_shipped_expert_matches_its_card(env_id):
     """One deterministic episode with SB3's evaluate_policy lands near the card's mean return."""
-    env = collect_demos.make_env(env_id)
+    env = smile.make_env(env_id)
     actor = collect_demos.load_actor(ROOT / "experts" / env_id / "expert.pt", env)
     card = json.loads((ROOT / "experts" / env_id / "card.json").read_text())
     mean, _ = collect_demos.evaluate_actor(actor, env_id, n_episodes=1, seed=7)
