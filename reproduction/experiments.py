@@ -19,8 +19,13 @@ Profiles:
   quick     a tenth of the budget, one or two seeds, for 2 CPU cores (see QUICK below and docs/reproducing.md)
   main3     the main claims at the full budget, 3 seeds, six tasks; the rest at reduced budgets (MAIN3 below)
   ablation  SMILE with one of BC's choices at a time, vs BC, 3 seeds at 2e6 samples (why SMILE trails BC early)
+  online5e6 GAIL and RIL-Co on HalfCheetah at 5e6 env steps, 3 seeds (where their 1e6 numbers are heading)
+  main5     the verdicts at the paper's 5 seeds and equal budgets, six tasks, the checkpoint setup and Fig. 7 (MAIN5)
+  shortfall SMILE with one choice changed on Humanoid, Ant and Reacher, 3 seeds at 2e7; stage 2 for an arm that passes
+  custom    your own demonstrations (--source ENV=DATASET): SMILE, w/o filtering and BC, 3 seeds
   paper     six tasks, five seeds, 2e7 samples / 1e6 env steps, every method on every setup (a Ray cluster:
             python -m reproduction.experiments --profile paper --address auto)
+`--help` lists them as the code has them (PROFILES); a test checks that this list names each.
 """
 
 from __future__ import annotations

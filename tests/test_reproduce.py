@@ -485,3 +485,8 @@ def test_compare_draws_reports_per_noise_level_how_far_the_recorded_data_set_is_
     assert rows == [["all", "4", "263.8", "250.0", "-13.8", "1 of 4 |"],
                     ["0", "2", "177.5", "150.0", "-27.5", "1 of 2 |"],
                     ["0.5", "2", "350.0", "350.0", "+0.0", "0 of 2 |"]]
+
+
+def test_the_launchers_docstring_names_every_profile():
+    doc = ex.__doc__.split("Profiles:")[1]
+    assert all(f"\n  {name} " in doc for name in ex.PROFILES), [n for n in ex.PROFILES if f"\n  {n} " not in doc]
