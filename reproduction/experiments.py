@@ -171,15 +171,19 @@ PROFILES = {
     # default 1e6 env steps; Fig. 7 (5% and 14% expert data, SMILE at 2e7 against RIL-Co at 1e6, for "beats and is
     # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
     # draw of its data set, with its SHA-256: main3's clean runs at the same commands are adopted where main5 made none
-    # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours
+    # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours. Naive SPL with the paper's fixed
+    # rule (Tab. 2 as the paper states it) runs at 2e6 samples, where main3's runs of it had settled (Hopper 3299 of
+    # 3307 at 2e6); SMILE is scored against it at the same samples
     "main5": Profile(
-        tasks=TASKS, seeds=[0, 1, 2, 3, 4], offline=["smile", "smile_no_filter", "naive_spl_median", "bc", "ileed", "coil"],
+        tasks=TASKS, seeds=[0, 1, 2, 3, 4],
+        offline=["smile", "smile_no_filter", "naive_spl_median", "naive_spl", "bc", "ileed", "coil"],
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
         ckpt_tasks=["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], fraction_seeds=[0, 1, 2],
         long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
-        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3"),
+        fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3",
+        reduced={"naive_spl": ["--num-samples", "2e6"]}),  # Tab. 2 as the paper states it: the fixed rule, at 2e6
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
     # the defaults' runs are main5's seeds 0-2 (adopted once they land). Stage 2 (the other three tasks) only for an
     # arm that passes stage 1

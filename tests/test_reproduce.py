@@ -78,7 +78,9 @@ def test_plans_cover_every_figure_with_distinct_folders():
     fraction = [r for r in main5 if r.group.startswith("fraction")]  # Fig. 7: 3 seeds, SMILE and RIL-Co, 2 tasks
     assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco") for s in (0, 1, 2)}
     assert {ex.budget_of(r) for r in fraction if r.method == "smile"} == {2e7}
-    assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5)
+    assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5 if r.method != "naive_spl")
+    assert {ex.budget_of(r) for r in main5 if r.method == "naive_spl"} == {2e6} and len(
+        [r for r in main5 if r.method == "naive_spl"]) == 30  # Tab. 2's fixed rule: 5 seeds, six tasks, at 2e6
     shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main5
     arms = {r.method: r.argv[r.argv.index("--out") + 2:] for r in shortfall}
     assert arms == {"smile": [], **ex.SHORTFALL_ARMS} and {r.env for r in shortfall} == {"Humanoid-v4", "Ant-v4", "Reacher-v4"}
