@@ -88,33 +88,35 @@ class Killed(BaseException):
     """A SIGKILL at a chosen rename: the process stops there, with the files as they are on disk."""
 
 
-@pytest.mark.parametrize("kills", [(15, 7), (13, 5), (15, 5), (13, 7)])
-def test_two_kills_between_the_renames_of_saves_resume_from_the_last_whole_save(tiny_dataset, tmp_path, monkeypatch,
-                                                                                 capsys, kills):
-    """Renames: 1 config.json; each save 7 (progress, filter, eval, checksums, model.pt, checksums, state.pt), so 13 is
-    model.pt's and 15 state.pt's of the second save, each after its checksum landed. The second start resumes from
-    the first save and is killed at its own 5th or 7th rename, the same window again; the third ends with the
-    uninterrupted numbers, never 'starting over'."""
+def test_two_kills_at_any_renames_of_the_saves_resume_from_the_last_whole_save(tiny_dataset, tmp_path, monkeypatch,
+                                                                              capsys):
+    """Renames: 1 config.json; each save 7 (progress, filter, eval, checksums, model.pt, checksums, state.pt). The
+    first start is killed at each rename of its second save (9-15), the second, resumed from the first save, at each
+    rename of its own first save (1-7): all 49 pairs. The third start resumes (never 'starting over') and ends with
+    the uninterrupted numbers. With the old record [new, previous record], (15, 7) lost the whole save."""
     argv = ["--dataset", str(tiny_dataset), *TINY]
     smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
-    out, real = tmp_path / "run", os.replace
-    for kill_at in kills:
-        calls = [0]
+    want, real = outcome(tmp_path / "ref"), os.replace
+    for first in range(9, 16):
+        for second in range(1, 8):
+            out = tmp_path / f"run_{first}_{second}"
+            for kill_at in (first, second):
+                calls = [0]
 
-        def replace(src, dst):
-            calls[0] += 1
-            if calls[0] == kill_at:
-                raise Killed
-            return real(src, dst)
-        monkeypatch.setattr(os, "replace", replace)
-        with pytest.raises(Killed):
+                def replace(src, dst):
+                    calls[0] += 1
+                    if calls[0] == kill_at:
+                        raise Killed
+                    return real(src, dst)
+                monkeypatch.setattr(os, "replace", replace)
+                with pytest.raises(Killed):
+                    smile.main(smile.parse_args([*argv, "--out", str(out)]))
+                monkeypatch.setattr(os, "replace", real)
+            capsys.readouterr()
             smile.main(smile.parse_args([*argv, "--out", str(out)]))
-        monkeypatch.setattr(os, "replace", real)
-    capsys.readouterr()
-    smile.main(smile.parse_args([*argv, "--out", str(out)]))
-    err = capsys.readouterr().err
-    assert "resuming" in err and "starting" not in err, err
-    assert outcome(out) == outcome(tmp_path / "ref")
+            err = capsys.readouterr().err
+            assert "resuming" in err and "starting" not in err, (first, second, err)
+            assert outcome(out) == want, (first, second)
 
 
 def test_a_data_set_names_a_task_never_a_module(tiny_dataset, tmp_path):
