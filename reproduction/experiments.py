@@ -98,6 +98,8 @@ class Profile:
     sources: dict = field(default_factory=dict)  # env -> your own data set (minari:<id>, .hdf5, .npz) for the main group
     stage2_tasks: list = field(default_factory=list)  # shortfall: where an arm that passed stage 1 (and SMILE) also
     # runs, `seeds` each; which arms passed, shortfall.judge_arms reads from the landed aggregates
+    table2: dict = field(default_factory=dict)  # env -> methods run in group "table2" on a second draw of its noise
+    # data set (data/table2/<env>/noise.npz), `seeds` each: Tab. 2 and Fig. 4 compare these runs among themselves only
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -172,18 +174,22 @@ PROFILES = {
     # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
     # draw of its data set, with its SHA-256: main3's clean runs at the same commands are adopted where main5 made none
     # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours. Naive SPL with the paper's fixed
-    # rule (Tab. 2 as the paper states it) runs at 2e6 samples, where main3's runs of it had settled (Hopper 3299 of
-    # 3307 at 2e6); SMILE is scored against it at the same samples
+    # rule (Tab. 2 as the paper states it) runs at 2e6 samples; SMILE is scored against it at the same samples (its
+    # curve cut there). On HalfCheetah, Walker2d and Humanoid, whose main draw was made on another kind of CPU,
+    # Tab. 2 and Fig. 4 run in group "table2": SMILE, naive SPL (and naive reverse) at 2e6 on a second draw, so that
+    # each comparison reads one draw. Fig. 4 (naive reverse at 2e6) on Hopper and (table2) HalfCheetah
     "main5": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4],
         offline=["smile", "smile_no_filter", "naive_spl_median", "naive_spl", "bc", "ileed", "coil"],
-        online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=[],
+        online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=["Hopper-v4"],
         ckpt_tasks=["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
         fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], fraction_seeds=[0, 1, 2],
         long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
         fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3",
-        reduced={"naive_spl": ["--num-samples", "2e6"]}),  # Tab. 2 as the paper states it: the fixed rule, at 2e6
+        reduced={k: ["--num-samples", "2e6"] for k in ("naive_spl", "reverse", "table2")},
+        table2={"HalfCheetah-v4": ["smile", "naive_spl", "naive_reverse"], "Walker2d-v4": ["smile", "naive_spl"],
+                "Humanoid-v4": ["smile", "naive_spl"]}),
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
     # the defaults' runs are main5's seeds 0-2 (adopted once they land). Stage 2 (the other three tasks) only for an
     # arm that passes stage 1
@@ -235,18 +241,20 @@ def external(source) -> bool:
     return str(source).startswith("minari:") or Path(str(source)).suffix in (".hdf5", ".h5")
 
 
-def dataset_path(profile: str, env: str, setup: str = "noise", fraction: float | None = None) -> Path:
+def dataset_path(profile: str, env: str, setup: str = "noise", fraction: float | None = None, draw: str = "") -> Path:
+    """The data set a run reads; draw="table2": a second file made by the same command (the Tab. 2 group's own draw)."""
     p = PROFILES[profile]
-    if setup == "noise" and fraction is None and env in p.sources:
+    if setup == "noise" and fraction is None and env in p.sources and not draw:
         return p.sources[env]  # --source: the user's own, used as given
     name = setup if fraction is None else f"{setup}_expert{fraction:g}"
     base = ROOT / p.data_dir if p.data_dir else ROOT / "data"
-    return base / env / f"{name}.npz"
+    return (base / draw if draw else base) / env / f"{name}.npz"
 
 
-def dataset_command(profile: str, env: str, setup: str = "noise", fraction: float | None = None) -> list:
+def dataset_command(profile: str, env: str, setup: str = "noise", fraction: float | None = None,
+                    out: Path | None = None) -> list:
     cmd = [sys.executable, "collect_demos.py", "--env", env, "--setup", setup, *PROFILES[profile].data_flags,
-           "--out", str(dataset_path(profile, env, setup, fraction))]
+           "--out", str(out or dataset_path(profile, env, setup, fraction))]
     return cmd + (["--expert-fraction", f"{fraction:g}"] if fraction is not None else [])
 
 
@@ -291,6 +299,8 @@ def plan(profile: str) -> list[Run]:
             runs += [make_run(profile, "main", env, m, seed, dataset_path(profile, env)) for m in p.offline]
             if env in p.online_tasks and seed in p.online_seeds:
                 runs += [make_run(profile, "main", env, m, seed, dataset_path(profile, env)) for m in p.online]
+        for env, methods_ in p.table2.items():
+            runs += [make_run(profile, "table2", env, m, seed, dataset_path(profile, env, draw="table2")) for m in methods_]
         for env in p.reverse_tasks if seed in (p.reverse_seeds or p.seeds) else []:
             runs.append(make_run(profile, "reverse", env, "naive_reverse", seed, dataset_path(profile, env)))
         for env in p.ckpt_tasks:
@@ -329,7 +339,7 @@ def datasets(profile: str) -> list[tuple[Path, list]]:
         env, stem = Path(r.dataset).parent.name, Path(r.dataset).stem
         setup = "checkpoints" if stem == "checkpoints" else "noise"
         fraction = float(stem.split("_expert")[1]) if "_expert" in stem else None
-        seen[r.dataset] = (Path(r.dataset), dataset_command(profile, env, setup, fraction))
+        seen[r.dataset] = (Path(r.dataset), dataset_command(profile, env, setup, fraction, Path(r.dataset)))
     return list(seen.values())
 
 
