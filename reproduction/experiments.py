@@ -827,8 +827,11 @@ def aggregate(profile: str) -> dict:
     fig5_run = make_run(profile, "main", p.fig5_task, "smile", p.seeds[0], dataset_path(profile, p.fig5_task))
     if fig5_run.finished():
         (res / "fig5_conditioned_q.json").write_text(json.dumps(conditioned_q_curves(fig5_run.out), indent=1) + "\n")
-    for env in p.reverse_tasks:
-        r = make_run(profile, "main", env, "smile", p.seeds[0], dataset_path(profile, env))
+    fig4 = [make_run(profile, "main", env, "smile", p.seeds[0], dataset_path(profile, env)) for env in p.reverse_tasks]
+    fig4 += [make_run(profile, "table2", env, "smile", p.seeds[0], dataset_path(profile, env, draw="table2"))
+             for env, methods_ in p.table2.items() if "naive_reverse" in methods_]
+    for r in fig4:  # Fig. 4's timing: the decisions of SMILE's trained seed-0 run, by pi_phi and by naive reverse
+        env = r.env
         out = res / f"bench_decisions_{env}.json"
         if r.finished() and (not out.exists() or (r.out / "model.pt").stat().st_mtime > out.stat().st_mtime):
             decisions = "50" if profile == "smoke" else "1000"

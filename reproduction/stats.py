@@ -131,6 +131,17 @@ def reference_of(runs: list, env: str) -> float:
     return (expert_reference(env) if same else None) or recorded
 
 
+def reference_error(runs: list, env: str) -> tuple:
+    """(standard error, episodes) of the 1 of the scale for these runs: the 30-episode reference's std / sqrt(30)
+    from results/expert_returns.json when the scale is that reference (reference_of), else (0.0, None): a data set's
+    recorded return has no spread on record, and is taken as exact."""
+    cache = json.loads(EXPERT_RETURNS.read_text()) if EXPERT_RETURNS.exists() else {}
+    ref = cache.get(env)
+    if not ref or "std" not in ref or not np.isclose(reference_of(runs, env), ref["mean"], rtol=0, atol=1e-9):
+        return 0.0, None
+    return float(ref["std"]) / np.sqrt(ref["episodes"]), int(ref["episodes"])
+
+
 def normalised(score, env: str, expert: float):
     r = random_return(env)
     return (np.asarray(score, float) - r) / (expert - r)
@@ -213,6 +224,58 @@ def welch_interval(a, b, confidence: float = CONFIDENCE) -> tuple:
     return (float(d), float(lo), float(hi)) if d.ndim == 0 else (d, lo, hi)
 
 
+def ratio_interval(scores, env: str, expert: float, expert_se: float = 0.0, expert_n: int | None = None,
+                   confidence: float = CONFIDENCE) -> tuple:
+    """(mean, lo, hi, se, df) of the mean normalised score y = (mean(x) - random) / (E - random) when the 1 of the
+    scale, E, is itself a mean over expert_n episodes with standard error expert_se: the delta method's variance
+    var(x)/n/(E - r)^2 + (y * expert_se / (E - r))^2, with Welch-Satterthwaite's degrees of freedom. With
+    expert_se = 0 it is the one-sample t interval of the normalised scores (t_interval)."""
+    from scipy import stats as sps
+
+    x = normalised(scores, env, expert)
+    n, mean, gap = len(x), float(x.mean()), expert - random_return(env)
+    if n < 2:
+        return mean, -np.inf, np.inf, np.inf, 0.0
+    v_runs, v_ref = x.var(ddof=1) / n, (mean * expert_se / gap) ** 2
+    if v_runs + v_ref == 0:
+        return mean, mean, mean, 0.0, float(n - 1)
+    df = (v_runs + v_ref) ** 2 / (v_runs ** 2 / (n - 1) + (v_ref ** 2 / (expert_n - 1) if v_ref else 0.0))
+    se = float(np.sqrt(v_runs + v_ref))
+    half = float(sps.t.ppf((1 + confidence) / 2, df)) * se
+    return mean, mean - half, mean + half, se, float(df)
+
+
+POWER = 0.8  # the power column: the smallest effect a cell calls "holds" (or "does not hold") this often
+
+
+def detectable(se: float, df: float, margin: float = 0.0, power: float = POWER, confidence: float = CONFIDENCE) -> float:
+    """The smallest true distance from the threshold (margin + delta * se) at which a t interval with this standard
+    error and these degrees of freedom clears the margin with probability `power`: delta is the noncentrality of
+    the noncentral t (scipy's nct) whose upper tail beyond the interval's t quantile is `power`. The cell's own
+    spreads give se; an effect smaller than this is one the cell would mostly call inconclusive."""
+    from scipy import optimize
+    from scipy import stats as sps
+
+    if not np.isfinite(se) or df < 1:
+        return float("inf")
+    if se == 0:
+        return float(margin)
+    crit = float(sps.t.ppf((1 + confidence) / 2, df))
+    delta = optimize.brentq(lambda nc: sps.nct.sf(crit, df, nc) - power, 0.0, 100.0)
+    return float(margin + delta * se)
+
+
+def welch_se(a, b) -> tuple:
+    """(se, df) of mean(a) - mean(b) from the two samples' spreads (Welch, Satterthwaite's df)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if min(len(a), len(b)) < 2:
+        return float("inf"), 0.0
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return 0.0, float(len(a) + len(b) - 2)
+    return float(np.sqrt(va + vb)), float((va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1)))
+
+
 def permutation_p(a, b) -> float:
     """Exact two-sided permutation p-value of mean(a) - mean(b) = 0 over every split of the pooled values (scipy's
     permutation_test; 3 vs 3 seeds: 20 splits, so p >= 0.1; 5 vs 5: 252, p >= 0.008)."""
@@ -275,11 +338,15 @@ def comparable(runs_a: list, runs_b: list) -> tuple:
 
 
 def reaches_expert(runs: list, env: str) -> dict:
-    """Claim "SMILE reaches the expert" on one task from its runs' aggregates."""
+    """Claim "SMILE reaches the expert" on one task from its runs' aggregates: the interval of the mean normalised
+    score carries the seeds' spread and the reference's own standard error (ratio_interval); "detectable" is the
+    smallest distance from 1 - TOLERANCE the cell decides with 80% power."""
     expert, scores = reference_of(runs, env), [run_score(r) for r in runs]
-    mean, lo, hi = t_interval(normalised(scores, env, expert))
+    expert_se, expert_n = reference_error(runs, env)
+    mean, lo, hi, se, df = ratio_interval(scores, env, expert, expert_se, expert_n)
     return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean(scores)),
-            "expert": expert, "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
+            "expert": expert, "expert_se": expert_se / (expert - random_return(env)), "expert_episodes": expert_n,
+            "detectable": detectable(se, df), "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
 
 
 def falls_short(runs: list, env: str) -> dict:
@@ -288,6 +355,19 @@ def falls_short(runs: list, env: str) -> dict:
     hold when it lies above."""
     c = reaches_expert(runs, env)
     return {**c, "verdict": {"holds": "does not hold", "does not hold": "holds"}.get(c["verdict"], c["verdict"])}
+
+
+NEAR_RANDOM = 0.25  # Tab. 2's collapse: the paper's naive SPL scores 0.08 or less of its SMILE on five tasks
+
+
+def near_random(runs: list, env: str) -> dict:
+    """Claim "naive SPL collapses to near random" (Tab. 2's numbers): holds when the interval of the mean normalised
+    score (reaches_expert's, with the reference's error) lies below NEAR_RANDOM, does not hold when above."""
+    c = reaches_expert(runs, env)
+    lo, hi = c["ci"]
+    v = c["verdict"] if c["verdict"].startswith("inconclusive (") else (
+        "holds" if hi < NEAR_RANDOM else "does not hold" if lo > NEAR_RANDOM else "inconclusive")
+    return {**c, "verdict": v}
 
 
 # === Fig. 3 and Table 1: what the filter does, from each run's filter log =============================
@@ -309,6 +389,19 @@ def noise_separation(agg: dict) -> float:
         return float("nan")
     drop, keep = noise[~kept][:, None], noise[kept][None, :]
     return float((drop > keep).mean() + 0.5 * (drop == keep).mean())
+
+
+def clean_kept(agg: dict) -> float:
+    """Fig. 3's other half for one run: the share of the noise-free demonstrations (noise std 0) still in D at the
+    end of the run (1 when no pass was applied). NaN without noise labels or without a noise-free demonstration."""
+    noise = np.array([np.nan if x is None else x for x in agg.get("traj_noise", [])], float)
+    if not len(noise) or not np.isfinite(noise).all() or not (noise == 0).any():
+        return float("nan")
+    passes = [p for p in agg.get("filter_passes", []) if p["applied"]]
+    if not passes:
+        return 1.0
+    kept = {i for i, k in zip(passes[-1]["traj_index"], passes[-1]["kept"]) if k}
+    return float(np.mean([i in kept for i in np.flatnonzero(noise == 0)]))
 
 
 def table1_passes(agg: dict, env: str) -> list:
@@ -349,9 +442,12 @@ def per_seed_claim(values, threshold: float) -> dict:
     """A claim decided on one number per seed (NaN seeds left out): its t interval against the threshold."""
     x = np.array([v for v in values if np.isfinite(v)], float)
     if not len(x):
-        return {"n": 0, "mean": float("nan"), "ci": (float("nan"),) * 2, "verdict": verdict(0, 0, threshold, 0)}
+        return {"n": 0, "mean": float("nan"), "ci": (float("nan"),) * 2, "detectable": float("inf"),
+                "verdict": verdict(0, 0, threshold, 0)}
     mean, lo, hi = t_interval(x)
-    return {"n": len(x), "mean": mean, "ci": (lo, hi), "verdict": verdict(lo, hi, threshold, len(x))}
+    se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("inf")
+    return {"n": len(x), "mean": mean, "ci": (lo, hi), "detectable": detectable(se, len(x) - 1),
+            "verdict": verdict(lo, hi, threshold, len(x))}
 
 
 def second_half_spread(agg: dict, env: str, expert: float) -> float:
@@ -368,13 +464,14 @@ def steadier(runs_a: list, runs_b: list, env: str) -> dict:
     runs_a, runs_b, budget = comparable(runs_a, runs_b)
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "spread_a": float("nan"),
-                "spread_b": float("nan"), "budget": budget, "verdict": "not comparable"}
+                "spread_b": float("nan"), "budget": budget, "detectable": float("nan"), "verdict": "not comparable"}
     expert = reference_of(runs_a, env)
     xa = np.array([second_half_spread(r, env, expert) for r in runs_a])
     xb = np.array([second_half_spread(r, env, expert) for r in runs_b])
     d, lo, hi = welch_interval(xb, xa)
     return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xb, xa),
             "spread_a": float(xa.mean()), "spread_b": float(xb.mean()), "budget": budget,
+            "detectable": detectable(*welch_se(xb, xa), MARGIN),
             "verdict": difference_verdict(lo, hi, min(len(runs_a), len(runs_b)))}
 
 
@@ -397,7 +494,7 @@ def beats(runs_a: list, runs_b: list, env: str) -> dict:
     runs_a, runs_b, budget = comparable(runs_a, runs_b) if "summary" in runs_a[0] else (runs_a, runs_b, "")
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "mean_a": float("nan"),
-                "mean_b": float("nan"), "budget": budget, "verdict": "not comparable"}
+                "mean_b": float("nan"), "budget": budget, "detectable": float("nan"), "verdict": "not comparable"}
     expert = reference_of(runs_a, env)
     xa = normalised([run_score(r) for r in runs_a], env, expert)
     xb = normalised([run_score(r) for r in runs_b], env, expert)
@@ -405,7 +502,7 @@ def beats(runs_a: list, runs_b: list, env: str) -> dict:
     n = min(len(runs_a), len(runs_b))
     return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xa, xb),
             "mean_a": float(xa.mean()), "mean_b": float(xb.mean()), "budget": budget,
-            "verdict": difference_verdict(lo, hi, n)}
+            "detectable": detectable(*welch_se(xa, xb), MARGIN), "verdict": difference_verdict(lo, hi, n)}
 
 
 def beats_over_tasks(scores_a: dict, scores_b: dict, reps: int = REPS, seed: int = 0) -> dict:

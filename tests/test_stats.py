@@ -294,6 +294,7 @@ def test_fig3_and_table1_claims_from_the_filter_log():
     bad = filter_log_run(predicted=[[1, 2, 3, 4, 5, 6], [1, 2, 3, 4, 5, 6], [1, 1, 3, 3]],
                          kept=[[1] * 6, [0, 0, 1, 1, 1, 1], [0, 0, 1, 1]], returns_at_passes=[450, 750, 1000])
     assert stats.noise_separation(bad) == 0.0
+    assert stats.clean_kept(good) == 1.0 and stats.clean_kept(bad) == 0.0  # Reacher's kind ends without a clean demo
     assert stats.steps_rank_correlation(bad, "X") == pytest.approx(-(1 + 1 + tied) / 3)
     half = filter_log_run(predicted=[[1, 1, 1, 1, 1, 1]], kept=[[1, 0, 1, 0, 1, 0]], returns_at_passes=[450])
     assert stats.noise_separation(half) == 0.5  # one of each level dropped: the noise plays no part
@@ -307,7 +308,7 @@ def test_fig3_and_table1_claims_from_the_filter_log():
     assert stats.table1_passes(slow, "X") == []  # the policy never reached 40%: no Table 1 row
     # over seeds: the t interval against the threshold, seeds without a value left out
     assert stats.per_seed_claim([1.0, 1.0, 1.0, float("nan")], 0.5) == {"n": 3, "mean": 1.0, "ci": (1.0, 1.0),
-                                                                       "verdict": "holds"}
+                                                                       "detectable": 0.0, "verdict": "holds"}
     assert stats.per_seed_claim([0.0, 0.1, 0.05], 0.5)["verdict"] == "does not hold"
     assert stats.per_seed_claim([0.2, 0.9, 0.6], 0.5)["verdict"] == "inconclusive"
     assert stats.per_seed_claim([1.0, 1.0], 0.5)["verdict"].startswith("inconclusive (2 seeds")
@@ -406,3 +407,62 @@ def test_shortfall_arms_are_judged_by_the_two_stage_rule_as_soon_as_the_landed_r
     assert j["smile_passes5"]["decision"].startswith("stays a flag: the paper states 10 denoiser passes")
     table = shortfall.arms_markdown(j)
     assert "holds: d = +0.100" in table and "level: d = +0.000" in table
+
+
+def test_ratio_interval_without_the_references_error_is_the_t_interval():
+    x = np.array([900.0, 950.0, 1010.0, 980.0, 940.0])
+    mean, lo, hi, se, df = stats.ratio_interval(x, "X", 1000.0)
+    assert (mean, lo, hi) == pytest.approx(stats.t_interval(x / 1000.0)) and df == 4
+    wide = stats.ratio_interval(x, "X", 1000.0, expert_se=50.0, expert_n=30)
+    assert wide[0] == mean and wide[1] < lo and wide[2] > hi  # the reference's error only widens it
+
+
+def test_reaches_expert_carries_the_references_error_at_its_nominal_rate():
+    """A method truly at 0.95 of an expert whose 30-episode reference has a standard error of 0.055 of the scale
+    (Ant's): ignoring that error calls "holds" or "does not hold" about a quarter of the time each way; carried
+    by the ratio interval, at most 5% each way."""
+    rng, sims, m = np.random.default_rng(1), 1000, 30
+    false = {"with": [0, 0], "without": [0, 0]}
+    for _ in range(sims):
+        episodes = rng.normal(1000.0, 300.0, m)
+        x = rng.normal(950.0, 30.0, 5)
+        for key, se in (("with", episodes.std(ddof=1) / np.sqrt(m)), ("without", 0.0)):
+            _, lo, hi, _, _ = stats.ratio_interval(x, "X", episodes.mean(), se, m)
+            v = stats.verdict(lo, hi, 1 - stats.TOLERANCE, 5)
+            false[key][0] += v == "holds"
+            false[key][1] += v == "does not hold"
+    assert max(false["with"]) / sims <= 0.05
+    assert min(false["without"]) / sims >= 0.15
+
+
+def test_reaches_expert_reads_the_references_spread(tmp_path, monkeypatch):
+    cache = tmp_path / "expert_returns.json"
+    cache.write_text(json.dumps({"Ant-v4": {"mean": 4000.0, "std": 1300.0, "episodes": 30}}))
+    monkeypatch.setattr(stats, "EXPERT_RETURNS", cache)
+    monkeypatch.setattr(stats, "reference_of", lambda runs, env: 4000.0)
+    runs = [fake_run([0, r, r]) for r in (3790, 3800, 3810, 3805, 3795)]
+    c = stats.reaches_expert(runs, "Ant-v4")
+    assert c["expert_se"] == pytest.approx(1300 / np.sqrt(30) / 4000) and c["expert_episodes"] == 30
+    assert c["ci"][0] < 0.9 and c["ci"][1] > 1.0 and c["verdict"] == "inconclusive"  # the seeds alone: [0.949, 0.951]
+
+
+@pytest.mark.parametrize("n", [3, 5])
+def test_detectable_is_the_difference_called_holds_with_80_percent_power(n):
+    rng, sims, sd = np.random.default_rng(2), 4000, 0.05
+    d80 = stats.detectable(sd * np.sqrt(2 / n), 2 * n - 2, stats.MARGIN)  # the cell's spreads, known exactly
+    rate = lambda d: np.mean(stats.welch_interval(rng.normal(0.8 + d, sd, (sims, n)),  # noqa: E731
+                                                  rng.normal(0.8, sd, (sims, n)))[1] > stats.MARGIN)
+    assert 0.70 <= rate(d80) <= 0.88
+    assert rate(d80 / 2) < 0.4
+    one = stats.detectable(sd / np.sqrt(n), n - 1)  # one-sample: the distance above the threshold
+    lows = np.array([stats.t_interval(x)[1] for x in rng.normal(0.95 + one, sd, (sims, n))])
+    assert 0.72 <= np.mean(lows > 0.95) <= 0.88
+    assert stats.detectable(0.0, 4, 0.02) == 0.02 and stats.detectable(np.inf, 4) == np.inf
+
+
+def test_near_random_is_decided_against_a_quarter_of_the_scale():
+    low = [fake_run([0, r, r]) for r in (90, 100, 110, 95, 105)]
+    mid = [fake_run([0, r, r]) for r in (200, 300, 250, 280, 220)]
+    high = [fake_run([0, r, r]) for r in (700, 720, 710, 690, 705)]
+    assert [stats.near_random(x, "X")["verdict"] for x in (low, mid, high)] == ["holds", "inconclusive", "does not hold"]
+    assert stats.near_random(low[:2], "X")["verdict"].startswith("inconclusive (2 seeds")
