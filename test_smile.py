@@ -235,8 +235,8 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
     if kind == "ideal":
         assert (t_tau[~better] == 0).all(), t_tau  # Prop. 3.4: the policy is the cleaner one
     else:
-        # NOTE: a trained eps_theta only partly reproduces this (results/REPORT.md, "What we found about
-        # the filter"): at the worse demos' states it partly fits the individual noisy actions, which makes
+        # NOTE: a trained eps_theta only partly reproduces this (results/REPORT.md, "The filter
+        # (Fig. 3, Table 1)"): at the worse demos' states it partly fits the individual noisy actions, which makes
         # the policy look like their noised version. We check the order, not the exact cut.
         assert t_tau[~better].float().mean() < t_tau[better].float().mean() - 1, t_tau
     # the minimum: with min_trajectories above what would remain, nothing is applied (Sec. 4.3)

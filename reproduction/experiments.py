@@ -51,7 +51,7 @@ from reproduction.summarize_runs import labels_of, same_labels, summarize
 from smile import HERE as ROOT  # noqa: E402  (the repository)
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
-                  "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # the paper's regime (results/REPORT.md)
+                  "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # ours: the median loss at the 1st pass
                   "naive_reverse": ["--naive-reverse"]}
 # The SMILE-vs-BC ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
 SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],

@@ -164,12 +164,17 @@ def test_bad_flags():
         assert "error" in res.stderr
 
 
-def test_docs_list_every_flag_with_its_default():
-    doc = (ROOT / "docs" / "running.md").read_text()
+def test_help_lists_every_flag_with_its_default():
+    """`--help` is the flag list (docs/running.md points to it): each field of Args is there with its default."""
+    import re
+
+    text = run_cli("--help").stdout
+    entries = {}  # first flag of each option -> its help, whitespace collapsed
+    for chunk in re.split(r"\n(?=  -)", text[text.index("options:"):])[1:]:
+        entries[chunk.split()[0].rstrip(",")] = " ".join(chunk.split())
     for f in smile.fields(smile.Args):
-        flag = "--" + smile.flag_of(f)
-        name = f"`{flag} / --no-{flag[2:]}`" if f.type == "bool" else f"`{flag}`"
-        assert f"| {name} | `{f.default}` |" in doc, f.name
+        help_ = entries["--" + smile.flag_of(f)]
+        assert f"(default: {f.default})" in help_, (f.name, help_)
 
 
 def test_evaluation_keeps_the_task_time_limit():

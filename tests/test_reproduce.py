@@ -492,3 +492,59 @@ def test_compare_draws_reports_per_noise_level_how_far_the_recorded_data_set_is_
 def test_the_launchers_docstring_names_every_profile():
     doc = ex.__doc__.split("Profiles:")[1]
     assert all(f"\n  {name} " in doc for name in ex.PROFILES), [n for n in ex.PROFILES if f"\n  {n} " not in doc]
+
+
+def test_the_result_blocks_of_readme_and_report_are_their_rendering():
+    """Every number the README and the report take from the results sits in a block that render_docs writes from
+    the committed results; a hand edit, or results that moved without a render, fail here by name."""
+    from reproduction import render_docs
+
+    assert render_docs.render(check=True) == []
+    for doc in render_docs.DOCS:
+        assert render_docs.BLOCK.search(doc.read_text()), doc  # each document takes its numbers from blocks
+    # a block the renderer does not know is an error, not silently kept
+    with pytest.raises(KeyError):
+        render_docs.rendered("<!-- rendered: no-such-block -->\nx\n<!-- /rendered -->")
+
+
+def test_a_hand_edited_block_is_caught(tmp_path):
+    from reproduction import render_docs
+
+    doc = tmp_path / "doc.md"
+    good = render_docs.rendered("intro\n<!-- rendered: reference -->\n<!-- /rendered -->\n")
+    doc.write_text(good.replace("4368.1", "4400.0"))
+    assert render_docs.render(check=True, docs=[doc]) and doc.read_text() != good  # reported, not rewritten
+    render_docs.render(docs=[doc])
+    assert doc.read_text() == good
+
+
+# Decimals the prose may carry: the rule's constants and the paper's hyperparameters, a version and an arXiv id
+RULE_CONSTANTS = {"0.95", "0.02", "-0.02", "±0.02", "0.25", "0.01", "0.05", "0.5", "0.995", "0.6", "3.11", "2310.15815"}
+
+
+def prose(text: str) -> str:
+    """The text outside rendered blocks, code fences, inline code and link targets."""
+    import re
+
+    from reproduction import render_docs
+
+    text = render_docs.BLOCK.sub("", text)
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    text = re.sub(r"`[^`]*`", "", text)
+    text = re.sub(r"\b(Sec|Prop|Eq|Alg|Fig|Tab|Table)s?\.? \d+(\.\d+)?(-\d+(\.\d+)?)?", "", text)  # the paper's numbering
+    return re.sub(r"\]\([^)]*\)", "]", text)
+
+
+def test_no_typed_result_numbers_no_dates_and_about_12000_words():
+    import re
+
+    from reproduction import render_docs
+
+    docs = render_docs.DOCS + sorted((ex.ROOT / "docs").glob("*.md"))
+    for doc in render_docs.DOCS:
+        decimals = set(re.findall(r"(?<![\w.])[-+±]?\d+\.\d+(?![\w.])", prose(doc.read_text()))) - RULE_CONSTANTS
+        assert not decimals, (doc.name, sorted(decimals))  # a result's number belongs in a rendered block
+    for doc in docs:
+        assert not re.search(r"\b20\d\d-[01]\d-[0-3]\d\b", doc.read_text()), doc.name  # no diary
+    words = sum(len(doc.read_text().split()) for doc in docs)
+    assert words <= 12500, words

@@ -1,0 +1,325 @@
+"""The result numbers of README.md and results/REPORT.md, written from the committed results.
+
+A document marks each block it takes from the results:
+
+    <!-- rendered: NAME -->
+    ...written here, never by hand...
+    <!-- /rendered -->
+
+and BLOCKS[NAME] makes its text from results/main5/claims.md (the notebook's table of verdicts), the aggregates
+under results/<profile>/runs/ and the other committed JSON. The notebook calls `render()` after it writes
+claims.md; tests/test_reproduce.py fails when a committed document differs from its rendering, or when a decimal
+number or a date stands outside a block.
+
+    python -m reproduction.render_docs           # rewrite the blocks of README.md and results/REPORT.md
+    python -m reproduction.render_docs --check   # exit 1, naming the block, when one differs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from smile import HERE as ROOT  # noqa: E402  (the repository)
+DOCS = [ROOT / "README.md", ROOT / "results" / "REPORT.md"]
+MAIN = ROOT / "results" / "main5"
+BLOCK = re.compile(r"(<!-- rendered: ([\w-]+) -->\n)(.*?)(<!-- /rendered -->)", re.S)
+COLUMNS = ["claim", "ours", "budget", "interval", "power", "p", "holm", "verdict", "paper"]
+TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]
+
+
+def claims(path: Path = MAIN / "claims.md") -> dict:
+    """{claim: {column: cell}} from a claims.md table (cells keep their markdown, `&#124;` for a pipe)."""
+    rows = {}
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) == len(COLUMNS) and cells[0] != "claim":
+            rows[cells[0]] = dict(zip(COLUMNS, cells))
+    return rows
+
+
+def score(row: dict) -> str:
+    """"0.645 [0.54, 0.75]" or "d = +0.132 [0.04, 0.26]": a row's number and its interval."""
+    return f"{row['ours'].split(' (')[0]} {row['interval']}".strip()
+
+
+def table(rows: list, columns: list, names: list | None = None) -> str:
+    names = names or columns
+    out = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
+    return "\n".join(out + ["| " + " | ".join(r[c] for c in columns) + " |" for r in rows])
+
+
+def select(pattern: str) -> list:
+    return [r for name, r in claims().items() if re.search(pattern, name)]
+
+
+def where(pattern: str, verdict: str) -> list:
+    """The tasks (in the paper's order) of the rows matching pattern whose verdict is `verdict`."""
+    rows = {t: r for t in TASKS for name, r in claims().items() if re.search(pattern.format(t=re.escape(t)), name)}
+    return [t.removesuffix("-v4") for t, r in rows.items() if r["verdict"] == verdict]
+
+
+def listing(tasks: list) -> str:
+    return "none" if not tasks else ", ".join(tasks)
+
+
+# === The blocks =================================================================================
+def compact(pattern: str) -> str:
+    """The rows matching pattern as claim | number [interval] | 80% power at | verdict | paper."""
+    rows = [{**r, "number": score(r)} for r in select(pattern)]
+    return table(rows, ["claim", "number", "power", "verdict", "paper"],
+                 ["claim", "ours [95% interval]", "80% power at", "verdict", "paper"])
+
+
+def headline() -> str:
+    return "\n".join(line for line in (MAIN / "headline.md").read_text().splitlines() if line.startswith("|"))
+
+
+def findings() -> str:
+    c = claims()
+    fixed = "naive SPL \\(fixed rule, the paper's\\)"
+    lines = [
+        f"- **SMILE reaches the expert** on {listing(where('^SMILE reaches the expert on {t}$', 'holds'))}; not on "
+        f"{listing(where('^SMILE reaches the expert on {t}$', 'does not hold'))}; inconclusive on "
+        f"{listing(where('^SMILE reaches the expert on {t}$', 'inconclusive'))} "
+        f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
+        f"- **Tab. 2, the paper's fixed rule** (2e6 samples, SMILE scored at the same samples): naive SPL collapses to "
+        f"near random on {listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'holds'))}, not on "
+        f"{listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'does not hold'))}; SMILE beats it "
+        f"on {listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}. With our median rule at 2e7 it "
+        f"collapses on {listing(where('^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}', 'holds'))}.",
+        f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
+        f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
+        f"**RIL-Co does not reach it on Humanoid** ({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}).",
+        f"- **The filter** drops noisier demonstrations than it keeps on "
+        f"{listing(where('^Fig. 3: the filter drops noisier demonstrations than it keeps on {t}$', 'holds'))}, but "
+        f"ends without a noise-free one on "
+        f"{listing(where('^Fig. 3: the noise-free demonstrations are still in D at the end on {t}$', 'does not hold'))}.",
+    ]
+    return "\n".join(lines)
+
+
+def full_budget() -> str:
+    """The README's table of the seed-0 runs at the paper's budget (results/quick/runs/long/)."""
+    out = ["| command | final return (10 episodes) | best | expert (its card) | trajectories left | wall time |",
+           "|---|---|---|---|---|---|"]
+    for env in ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"):
+        agg = json.loads((ROOT / "results" / "quick" / "runs" / "long" / env / "smile_seed0.json").read_text())
+        s, card = agg["summary"], json.loads((ROOT / "experts" / env / "card.json").read_text())
+        levels = [float(k) for k, n in agg["kept_final_by_noise_level"].items() if n]
+        out.append(f"| `python smile.py --env {env}` | {s['final_return_mean']:.0f} +- {s['final_return_std']:.0f} | "
+                   f"{s['best_return_mean']:.0f} | {card['eval_return_mean']:.1f} +- {card['eval_return_std']:.1f} | "
+                   f"{s['n_trajectories_final']} of {len(agg['traj_returns'])}, all at noise <= {max(levels):g} | "
+                   f"{s['wall_s'] / 60:.0f} min |")
+    return "\n".join(out)
+
+
+def seeds() -> str:
+    """Seeds per method and task of main5's main group, and of the second draw's Tab. 2 / Fig. 4 group."""
+    names = {"smile": "SMILE", "smile_no_filter": "w/o filtering", "naive_spl_median": "naive SPL (median)",
+             "bc": "BC", "ileed": "ILEED", "coil": "COIL", "gail": "GAIL", "rilco": "RIL-Co",
+             "naive_spl": "naive SPL (fixed)", "naive_reverse": "naive reverse"}
+    out = ["| task | " + " | ".join(names.values()) + " |", "|---|" + "---|" * len(names)]
+    for env in TASKS:
+        cells = []
+        for m in names:
+            main = len(list((MAIN / "runs" / "main" / env).glob(f"{m}_seed*.json")))
+            second = len(list((MAIN / "runs" / "table2" / env).glob(f"{m}_seed*.json")))
+            rev = len(list((MAIN / "runs" / "reverse" / env).glob(f"{m}_seed*.json")))
+            n = main or rev
+            cells.append("-" if not (n or second) else f"{n}" if not second else f"{second} (second draw)")
+        out.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def reaches() -> str:
+    return compact(r"^SMILE reaches the expert on ")
+
+
+def over_tasks() -> str:
+    rows = [{**r, "number": score(r), "tasks": r["ours"].split("(")[1].split(";")[0].rstrip(")")} for r in select(r"^SMILE beats .* over \d tasks")]
+    return table(rows, ["claim", "number", "tasks", "verdict"], ["claim", "ours [95% interval]", "tasks", "verdict"])
+
+
+def table2() -> str:
+    return compact(r"^Tab. 2: ")
+
+
+def table2_left() -> str:
+    """How much of D the fixed rule still trains on when its budget ends (results/main5/table2_naive_spl.csv)."""
+    import csv
+
+    rows = list(csv.DictReader((MAIN / "table2_naive_spl.csv").read_text().splitlines()))
+    fixed = [r for r in rows if r["rule"].startswith("fixed") and r["d_left"]]
+    return "; ".join(f"{r['task'].removesuffix('-v4')} {float(r['d_left']):.0%}" for r in fixed) or "no runs"
+
+
+def fig2_secondary() -> str:
+    return compact(r"^Fig. 2: ")
+
+
+def filter_rows() -> str:
+    return compact(r"^Fig. 3: |^Table 1: ")
+
+
+def other_figures() -> str:
+    return compact(r"^Fig. [4567]|expert data: ")
+
+
+def checkpoints() -> str:
+    """The checkpoint setup's comparisons, a sentence per baseline: on which tasks each verdict."""
+    out = []
+    for m in ("SMILE w/o filtering", "BC", "ILEED", "COIL"):
+        v = {x: where(f"^Checkpoint setup: SMILE beats {re.escape(m)} on {{t}}$", x)
+             for x in ("holds", "level", "inconclusive", "does not hold")}
+        out.append(f"SMILE beats {m}: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in v.items() if ts) + ".")
+    return " ".join(out)
+
+
+def inconclusive() -> str:
+    """Every inconclusive row of claims.md beside the smallest effect its cell could have decided."""
+    rows = [{**r, "number": score(r)} for r in claims().values() if r["verdict"] == "inconclusive"]
+    return table(rows, ["claim", "number", "power"], ["inconclusive claim", "ours [95% interval]", "80% power at"])
+
+
+def reference() -> str:
+    """The experts' references: mean, spread, episodes and standard error on the scale (results/expert_returns.json)."""
+    refs = json.loads((ROOT / "results" / "expert_returns.json").read_text())
+    rand = json.loads((ROOT / "results" / "random_returns.json").read_text())
+    out = ["| task | reference (episodes) | std over episodes | lowest episode | standard error, share of the scale |",
+           "|---|---|---|---|---|"]
+    for env in TASKS:
+        r, gap = refs[env], refs[env]["mean"] - rand[env]["mean"]
+        out.append(f"| {env} | {r['mean']:.1f} ({r['episodes']}) | {r['std']:.1f} | {r['min']:.1f} | "
+                   f"{r['std'] / np.sqrt(r['episodes']) / gap:.3f} |")
+    return "\n".join(out)
+
+
+def holdout() -> str:
+    """Reacher's early stop against the end of the run (results/holdout/Reacher-v4_early_stop_verdict.json)."""
+    v = json.loads((ROOT / "results" / "holdout" / "Reacher-v4_early_stop_verdict.json").read_text())
+    return (f"stopping at the lowest held-out loss (iterations {', '.join(map(str, v['stop_iterations']))}) scores "
+            f"{', '.join(f'{x:.2f}' for x in v['stop'])} against {', '.join(f'{x:.2f}' for x in v['end'])} at the end "
+            f"of 1e7 samples: d = {v['d']:+.3f} [{v['ci'][0]:.2f}, {v['ci'][1]:.2f}], {len(v['seeds'])} seeds, "
+            f"exact p = {v['p']:.2g}: {v['verdict']}")
+
+
+def table2_by_task() -> str:
+    """Tab. 2 one line per task: the paper's fixed rule (with how much of D it still has) and our median rule."""
+    c, fixed, median = claims(), "naive SPL (fixed rule, the paper's)", "naive SPL (median rule, ours)"
+    left = dict(x.split(" ") for x in table2_left().split("; ")) if table2_left() != "no runs" else {}
+    out = ["| task | fixed rule: score [95%] | D left | near random | SMILE at its samples: d [95%] | median rule: score "
+           "[95%] | near random | SMILE beats it | paper (of its SMILE) |", "|---|---|---|---|---|---|---|---|---|"]
+    for env in TASKS:
+        row = lambda claim: c.get(claim) or c.get(claim + " (second draw)")  # noqa: E731
+        f_near, f_beat = row(f"Tab. 2: {fixed} collapses to near random on {env}"), row(f"Tab. 2: SMILE beats {fixed} on {env}")
+        m_near, m_beat = row(f"Tab. 2: {median} collapses to near random on {env}"), row(f"Tab. 2: SMILE beats {median} on {env}")
+        draw = " (second draw)" if c.get(f"Tab. 2: {fixed} collapses to near random on {env} (second draw)") else ""
+        cell = lambda r, f: "-" if r is None else f(r)  # noqa: E731
+        out.append(f"| {env}{draw} | {cell(f_near, score)} | {left.get(env.removesuffix('-v4'), '-')} | "
+                   f"{cell(f_near, lambda r: r['verdict'])} | {cell(f_beat, lambda r: score(r) + ': ' + r['verdict'])} | "
+                   f"{cell(m_near, score)} | {cell(m_near, lambda r: r['verdict'])} | "
+                   f"{cell(m_beat, lambda r: r['verdict'])} | {cell(m_near, lambda r: r['paper'].removesuffix(' of SMILE'))} |")
+    return "\n".join(out)
+
+
+def secondary() -> str:
+    """Fig. 2's other claims in a sentence each."""
+    c = claims()
+    ileed = {v: where("^Fig. 2: ILEED falls short of the expert on {t}$", v) for v in ("holds", "does not hold", "inconclusive")}
+    coil = where("^Fig. 2: COIL falls short of the expert on {t}$", "holds")
+    stable = {v: where("^Fig. 2: SMILE is more stable than RIL-Co on {t}$", v) for v in ("holds", "does not hold", "inconclusive")}
+    over = {f"{a} beats {b}": c.get(f"Fig. 2: {a} beats {b} over 6 tasks") for a in ("ILEED", "COIL") for b in ("BC", "GAIL")}
+    return "\n".join([
+        f"- *ILEED and COIL struggle to reach the expert*: COIL falls short on {listing(coil)}; ILEED falls short on "
+        f"{listing(ileed['holds'])}, does not on {listing(ileed['does not hold'])} (inconclusive on "
+        f"{listing(ileed['inconclusive'])}).",
+        "- *ILEED and COIL outperform BC and GAIL* (over the six tasks): "
+        + "; ".join(f"{k}: {r['verdict']}, {score(r)}" for k, r in over.items() if r) + ".",
+        f"- *RIL-Co reaches the expert on Humanoid*: {c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4']['verdict']} "
+        f"({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}); *it fails on HalfCheetah*: falls short "
+        f"{c['Fig. 2: RIL-Co falls short of the expert on HalfCheetah-v4']['verdict']} "
+        f"({score(c['Fig. 2: RIL-Co falls short of the expert on HalfCheetah-v4'])}).",
+        f"- *SMILE fluctuates less than RIL-Co* (the spread of its second-half evaluations): holds on "
+        f"{listing(stable['holds'])}, does not hold on {listing(stable['does not hold'])}, inconclusive on "
+        f"{listing(stable['inconclusive'])}."])
+
+
+def filter_summary() -> str:
+    """Fig. 3 and Table 1 in a sentence each."""
+    pat = {"drops": "^Fig. 3: the filter drops noisier demonstrations than it keeps on {t}$",
+           "clean": "^Fig. 3: the noise-free demonstrations are still in D at the end on {t}$",
+           "grow": "^Table 1: predicted steps grow with the demonstration's return on {t}$",
+           "shrink": "^Table 1: predicted steps shrink as the policy improves on {t}$"}
+    v = {k: {x: where(p, x) for x in ("holds", "does not hold", "inconclusive")} for k, p in pat.items()}
+    return "\n".join([
+        f"- It drops noisier demonstrations than it keeps: holds on {listing(v['drops']['holds'])}.",
+        f"- The noise-free demonstrations are still in D at the end: holds on {listing(v['clean']['holds'])}; does "
+        f"not hold on {listing(v['clean']['does not hold'])}.",
+        f"- t(tau) grows with the demonstration's return (Table 1): holds on {listing(v['grow']['holds'])}; "
+        f"inconclusive on {listing(v['grow']['inconclusive'])}.",
+        f"- t(tau) shrinks as the policy improves: holds on {listing(v['shrink']['holds'])}; inconclusive on "
+        f"{listing(v['shrink']['inconclusive'])}."])
+
+
+def power_summary() -> str:
+    """How many rows are inconclusive, and what their cells could have decided."""
+    rows = [r for r in claims().values() if r["verdict"] == "inconclusive" and r["power"]]
+    diff = sorted(float(r["power"].lstrip("±")) for r in rows if r["power"].startswith("±"))
+    one = sorted(float(r["power"].split("± ")[1]) for r in rows if not r["power"].startswith("±"))
+    pees = [float(r["holm"]) for r in claims().values() if r["holm"]]
+    return (f"{len(rows)} rows are inconclusive. Of them, {len(diff)} are differences whose cells decide a true d "
+            f"beyond ±{np.median(diff):.2f} (median; from ±{diff[0]:.2f} to ±{diff[-1]:.2f}) with 80% power, and "
+            f"{len(one)} are one method against a threshold, decided beyond ±{np.median(one):.2f} of it (median). "
+            f"{len(pees)} rows have a permutation p; after Holm's correction the smallest is {min(pees):.3f}."
+            if diff and one and pees else "no inconclusive row")
+
+
+BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget, "seeds": seeds,
+          "reaches": reaches, "over-tasks": over_tasks, "table2": table2, "table2-left": table2_left,
+          "fig2-secondary": fig2_secondary, "filter": filter_rows, "other-figures": other_figures,
+          "inconclusive": inconclusive, "checkpoints": checkpoints, "table2-by-task": table2_by_task, "secondary": secondary,
+          "filter-summary": filter_summary, "power": power_summary, "reference": reference, "holdout": holdout}
+
+
+def rendered(text: str) -> str:
+    """The document with every block rewritten from the results; a block named in no BLOCKS entry is an error."""
+    def fill(m):
+        if m.group(2) not in BLOCKS:
+            raise KeyError(f"no block named {m.group(2)!r} (reproduction/render_docs.py BLOCKS)")
+        return m.group(1) + BLOCKS[m.group(2)]().rstrip("\n") + "\n" + m.group(4)
+    return BLOCK.sub(fill, text)
+
+
+def render(check: bool = False, docs: list = DOCS) -> list:
+    """Rewrite (or with check, only compare) each document's blocks; returns [(document, block)] that differ."""
+    differ = []
+    for doc in docs:
+        text = doc.read_text()
+        new = rendered(text)
+        if new != text:
+            old_blocks = {m.group(2): m.group(3) for m in BLOCK.finditer(text)}
+            name = doc.relative_to(ROOT) if doc.is_relative_to(ROOT) else doc
+            differ += [(name, m.group(2)) for m in BLOCK.finditer(new) if old_blocks.get(m.group(2)) != m.group(3)]
+            if not check:
+                doc.write_text(new)
+    return differ
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="only compare; exit 1 when a block differs")
+    a = ap.parse_args(argv)
+    differ = render(check=a.check)
+    for doc, block in differ:
+        print(f"{doc}: block {block!r} {'differs from its rendering' if a.check else 'rewritten'}")
+    return 1 if a.check and differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
