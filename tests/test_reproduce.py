@@ -73,14 +73,24 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
     main5 = ex.plan("main5")  # the verdicts at five seeds and equal budgets: every run at its method's default budget
     assert len({r.out for r in main5}) == len(main5) and {r.seed for r in main5} == {0, 1, 2, 3, 4}
-    assert {r.group for r in main5} == {"main", "checkpoints", "fraction0.05", "fraction0.14"}
+    assert {r.group for r in main5} == {"main", "checkpoints", "fraction0.05", "fraction0.14", "reverse", "table2"}
     assert {r.env for r in main5} == set(ex.TASKS)
     fraction = [r for r in main5 if r.group.startswith("fraction")]  # Fig. 7: 3 seeds, SMILE and RIL-Co, 2 tasks
     assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco") for s in (0, 1, 2)}
     assert {ex.budget_of(r) for r in fraction if r.method == "smile"} == {2e7}
-    assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5 if r.method != "naive_spl")
-    assert {ex.budget_of(r) for r in main5 if r.method == "naive_spl"} == {2e6} and len(
-        [r for r in main5 if r.method == "naive_spl"]) == 30  # Tab. 2's fixed rule: 5 seeds, six tasks, at 2e6
+    short = [r for r in main5 if r.method == "naive_spl" or r.group in ("reverse", "table2")]  # Tab. 2 and Fig. 4
+    assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5 if r not in short)
+    assert {ex.budget_of(r) for r in short} == {2e6} and len([r for r in main5 if r.method == "naive_spl"]) == 45
+    # Tab. 2's second draw: SMILE and naive SPL (fixed rule) on the tasks whose main draw needs another machine, each
+    # comparison within one data set; Fig. 4's naive reverse on Hopper (main draw) and HalfCheetah (second draw)
+    table2 = [r for r in main5 if r.group == "table2"]
+    assert {r.dataset for r in table2} == {str(ex.ROOT / "data" / "table2" / e / "noise.npz") for e in ex.PROFILES["main5"].table2}
+    assert {(r.env, r.method) for r in table2 if r.seed == 4} == {(e, m) for e, ms in ex.PROFILES["main5"].table2.items() for m in ms}
+    assert {(r.env, r.method) for r in main5 if r.group == "reverse"} == {("Hopper-v4", "naive_reverse")}
+    made = {str(path): cmd for path, cmd in ex.datasets("main5")}  # the second draw is made by the same command
+    cmd = made[str(ex.ROOT / "data" / "table2" / "Humanoid-v4" / "noise.npz")]
+    assert cmd[cmd.index("--out") + 1] == str(ex.ROOT / "data" / "table2" / "Humanoid-v4" / "noise.npz")
+    assert cmd[:cmd.index("--out")] == made[str(ex.ROOT / "data" / "Humanoid-v4" / "noise.npz")][:cmd.index("--out")]
     shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main5
     arms = {r.method: r.argv[r.argv.index("--out") + 2:] for r in shortfall}
     assert arms == {"smile": [], **ex.SHORTFALL_ARMS} and {r.env for r in shortfall} == {"Humanoid-v4", "Ant-v4", "Reacher-v4"}
