@@ -64,6 +64,11 @@ def where(pattern: str, verdict: str) -> list:
     return [t.removesuffix("-v4") for t, r in rows.items() if r["verdict"] == verdict]
 
 
+def by_verdict(pattern: str) -> dict:
+    """{verdict: the tasks of the rows matching pattern with that verdict} for the four verdicts."""
+    return {v: where(pattern, v) for v in ("holds", "level", "inconclusive", "does not hold")}
+
+
 def listing(tasks: list) -> str:
     return "none" if not tasks else ", ".join(tasks)
 
@@ -175,8 +180,7 @@ def checkpoints() -> str:
     """The checkpoint setup's comparisons, a sentence per baseline: on which tasks each verdict."""
     out = []
     for m in ("SMILE w/o filtering", "BC", "ILEED", "COIL"):
-        v = {x: where(f"^Checkpoint setup: SMILE beats {re.escape(m)} on {{t}}$", x)
-             for x in ("holds", "level", "inconclusive", "does not hold")}
+        v = by_verdict(f"^Checkpoint setup: SMILE beats {re.escape(m)} on {{t}}$")
         out.append(f"SMILE beats {m}: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in v.items() if ts) + ".")
     return " ".join(out)
 
@@ -231,9 +235,9 @@ def table2_by_task() -> str:
 def secondary() -> str:
     """Fig. 2's other claims in a sentence each."""
     c = claims()
-    ileed = {v: where("^Fig. 2: ILEED falls short of the expert on {t}$", v) for v in ("holds", "does not hold", "inconclusive")}
+    ileed = by_verdict("^Fig. 2: ILEED falls short of the expert on {t}$")
     coil = where("^Fig. 2: COIL falls short of the expert on {t}$", "holds")
-    stable = {v: where("^Fig. 2: SMILE is more stable than RIL-Co on {t}$", v) for v in ("holds", "does not hold", "inconclusive")}
+    stable = by_verdict("^Fig. 2: SMILE is more stable than RIL-Co on {t}$")
     over = {f"{a} beats {b}": c.get(f"Fig. 2: {a} beats {b} over 6 tasks") for a in ("ILEED", "COIL") for b in ("BC", "GAIL")}
     return "\n".join([
         f"- *ILEED and COIL struggle to reach the expert*: COIL falls short on {listing(coil)}; ILEED falls short on "
@@ -256,7 +260,7 @@ def filter_summary() -> str:
            "clean": "^Fig. 3: the noise-free demonstrations are still in D at the end on {t}$",
            "grow": "^Table 1: predicted steps grow with the demonstration's return on {t}$",
            "shrink": "^Table 1: predicted steps shrink as the policy improves on {t}$"}
-    v = {k: {x: where(p, x) for x in ("holds", "does not hold", "inconclusive")} for k, p in pat.items()}
+    v = {k: by_verdict(p) for k, p in pat.items()}
     return "\n".join([
         f"- It drops noisier demonstrations than it keeps: holds on {listing(v['drops']['holds'])}.",
         f"- The noise-free demonstrations are still in D at the end: holds on {listing(v['clean']['holds'])}; does "

@@ -11,7 +11,11 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
                        [-MARGIN, +MARGIN], "does not hold" when it lies below -MARGIN (B beats A by the same rule),
                        else "inconclusive". MARGIN = 0.02 of the expert-random gap: the difference a reader of the
                        paper's curves could not see, and about the seed-to-seed spread of a converged task here.
-    "reaches the expert"  the 95% one-sample t interval of the mean normalised score against 1 - TOLERANCE
+    "reaches the expert"  the 95% interval of the mean normalised score against 1 - TOLERANCE, carrying the
+                       reference's own standard error (ratio_interval: the delta method on the ratio); Tab. 2's
+                       "falls short" is its mirror, "near random" the same interval against NEAR_RANDOM
+    power              beside each interval, the smallest true effect its cell decides with 80% power at its seeds
+                       and spreads (detectable: the noncentral t)
     p-values           an exact two-sided permutation test of d = 0 (every split of the pooled seeds) beside each
                        interval, and Holm's step-down correction over every p-value of one claims table
     over tasks         d averaged over tasks, its interval from a bootstrap that resamples tasks, then seeds within
