@@ -70,7 +70,7 @@ def by_verdict(pattern: str) -> dict:
 
 
 def listing(tasks: list) -> str:
-    return "none" if not tasks else ", ".join(tasks)
+    return "no task" if not tasks else ", ".join(tasks)
 
 
 # === The blocks =================================================================================
@@ -94,9 +94,9 @@ def findings() -> str:
         f"{listing(where('^SMILE reaches the expert on {t}$', 'inconclusive'))} "
         f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
         f"- **Tab. 2, the paper's fixed rule** (2e6 samples, SMILE scored at the same samples): naive SPL collapses to "
-        f"near random on {listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'holds'))}, not on "
-        f"{listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'does not hold'))}; SMILE beats it "
-        f"on {listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}. With our median rule at 2e7 it "
+        f"near random on {listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'holds'))}; it stays "
+        f"well above on {listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'does not hold'))}; SMILE "
+        f"beats it on {listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}. Our median rule (2e7) "
         f"collapses on {listing(where('^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}', 'holds'))}.",
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
         f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
@@ -137,7 +137,7 @@ def seeds() -> str:
             second = len(list((MAIN / "runs" / "table2" / env).glob(f"{m}_seed*.json")))
             rev = len(list((MAIN / "runs" / "reverse" / env).glob(f"{m}_seed*.json")))
             n = main or rev
-            cells.append("-" if not (n or second) else f"{n}" if not second else f"{second} (second draw)")
+            cells.append(" + ".join([f"{n}"] * bool(n) + [f"{second} (second draw)"] * bool(second)) or "-")
         out.append(f"| {env} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
