@@ -93,11 +93,8 @@ def findings() -> str:
         f"{listing(where('^SMILE reaches the expert on {t}$', 'does not hold'))}; inconclusive on "
         f"{listing(where('^SMILE reaches the expert on {t}$', 'inconclusive'))} "
         f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
-        f"- **Tab. 2, the paper's fixed rule** (2e6 samples, SMILE scored at the same samples): naive SPL collapses to "
-        f"near random on {listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'holds'))}; it stays "
-        f"well above on {listing(where(f'^Tab. 2: {fixed} collapses to near random on {{t}}', 'does not hold'))}; SMILE "
-        f"beats it on {listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}. Our median rule (2e7) "
-        f"collapses on {listing(where('^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}', 'holds'))}.",
+        f"- **Tab. 2**: {table2_reading()} SMILE at the same samples beats the fixed rule on "
+        f"{listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}.",
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
         f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
         f"**RIL-Co does not reach it on Humanoid** ({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}).",
@@ -173,7 +170,19 @@ def filter_rows() -> str:
 
 
 def other_figures() -> str:
-    return compact(r"^Fig. [4567]|expert data: ")
+    return compact(r"^Fig. [456]: ")
+
+
+def fig7() -> str:
+    """Fig. 7 (5% and 14% expert data) in a sentence per fraction."""
+    out = []
+    for f in ("5%", "14%"):
+        beats = by_verdict(f"^{f} expert data: SMILE beats RIL-Co on {{t}}$")
+        stable = by_verdict(f"^Fig. 7: SMILE is more stable than RIL-Co, {f} expert data, {{t}}$")
+        out.append(f"with {f} expert data, SMILE beats RIL-Co: "
+                   + "; ".join(f"{x} on {listing(ts)}" for x, ts in beats.items() if ts)
+                   + "; SMILE is more stable: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in stable.items() if ts))
+    return "; ".join(out) + "."
 
 
 def checkpoints() -> str:
@@ -232,6 +241,21 @@ def table2_by_task() -> str:
     return "\n".join(out)
 
 
+def table2_reading() -> str:
+    """What Tab. 2's rows say together: where each rule is near random, and SMILE beside the fixed rule there."""
+    c, fixed = claims(), "naive SPL (fixed rule, the paper's)"
+    near = where(f"^Tab. 2: {re.escape(fixed)} collapses to near random on {{t}}", "holds")
+    smile_there = []
+    for t in near:
+        r = c.get(f"Tab. 2: SMILE beats {fixed} on {t}-v4") or c.get(f"Tab. 2: SMILE beats {fixed} on {t}-v4 (second draw)")
+        smile_there.append(f"{t}: SMILE at the same samples {r['ours'].split('(')[1].split(' vs')[0]}, "
+                           f"{score(r)}, {r['verdict']}")
+    median = where("^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}", "holds")
+    return (f"The fixed rule at 2e6 samples is near random on {listing(near)}"
+            + (f" ({'; '.join(smile_there)})" if smile_there else "")
+            + f"; our median rule at 2e7 is near random on {listing(median)}.")
+
+
 def secondary() -> str:
     """Fig. 2's other claims in a sentence each."""
     c = claims()
@@ -287,7 +311,7 @@ def power_summary() -> str:
 BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget, "seeds": seeds,
           "reaches": reaches, "over-tasks": over_tasks, "table2": table2, "table2-left": table2_left,
           "fig2-secondary": fig2_secondary, "filter": filter_rows, "other-figures": other_figures,
-          "inconclusive": inconclusive, "checkpoints": checkpoints, "table2-by-task": table2_by_task, "secondary": secondary,
+          "inconclusive": inconclusive, "checkpoints": checkpoints, "table2-reading": table2_reading, "fig7": fig7, "table2-by-task": table2_by_task, "secondary": secondary,
           "filter-summary": filter_summary, "power": power_summary, "reference": reference, "holdout": holdout}
 
 
