@@ -18,6 +18,7 @@ number or a date stands outside a block.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import sys
@@ -34,7 +35,13 @@ TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", 
 
 
 def claims(path: Path = MAIN / "claims.md") -> dict:
-    """{claim: {column: cell}} from a claims.md table (cells keep their markdown, `&#124;` for a pipe)."""
+    """{claim: {column: cell}} from a claims.md table (cells keep their markdown, `&#124;` for a pipe), parsed once
+    per version of the file: every block reads it, many times."""
+    return _claims(path, path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=4)
+def _claims(path: Path, mtime_ns: int) -> dict:
     rows = {}
     for line in path.read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -87,11 +94,10 @@ def headline() -> str:
 
 def findings() -> str:
     c = claims()
-    fixed = "naive SPL \\(fixed rule, the paper's\\)"
+    fixed, reach = "naive SPL \\(fixed rule, the paper's\\)", by_verdict("^SMILE reaches the expert on {t}$")
     lines = [
-        f"- **SMILE reaches the expert** on {listing(where('^SMILE reaches the expert on {t}$', 'holds'))}; not on "
-        f"{listing(where('^SMILE reaches the expert on {t}$', 'does not hold'))}; inconclusive on "
-        f"{listing(where('^SMILE reaches the expert on {t}$', 'inconclusive'))} "
+        f"- **SMILE reaches the expert** on {listing(reach['holds'])}; not on {listing(reach['does not hold'])}; "
+        f"inconclusive on {listing(reach['inconclusive'])} "
         f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
         f"- **Tab. 2**: {table2_reading()} SMILE at the same samples beats the fixed rule on "
         f"{listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}.",
@@ -148,25 +154,16 @@ def over_tasks() -> str:
     return table(rows, ["claim", "number", "tasks", "verdict"], ["claim", "ours [95% interval]", "tasks", "verdict"])
 
 
-def table2() -> str:
-    return compact(r"^Tab. 2: ")
+def d_left() -> dict:
+    """{task: share of D the fixed rule still trains on when its budget ends} (results/main5/table2_naive_spl.csv)."""
+    import csv
+
+    rows = csv.DictReader((MAIN / "table2_naive_spl.csv").read_text().splitlines())
+    return {r["task"]: float(r["d_left"]) for r in rows if r["rule"].startswith("fixed") and r["d_left"]}
 
 
 def table2_left() -> str:
-    """How much of D the fixed rule still trains on when its budget ends (results/main5/table2_naive_spl.csv)."""
-    import csv
-
-    rows = list(csv.DictReader((MAIN / "table2_naive_spl.csv").read_text().splitlines()))
-    fixed = [r for r in rows if r["rule"].startswith("fixed") and r["d_left"]]
-    return "; ".join(f"{r['task'].removesuffix('-v4')} {float(r['d_left']):.0%}" for r in fixed) or "no runs"
-
-
-def fig2_secondary() -> str:
-    return compact(r"^Fig. 2: ")
-
-
-def filter_rows() -> str:
-    return compact(r"^Fig. 3: |^Table 1: ")
+    return "; ".join(f"{t.removesuffix('-v4')} {x:.0%}" for t, x in d_left().items()) or "no runs"
 
 
 def other_figures() -> str:
@@ -194,12 +191,6 @@ def checkpoints() -> str:
     return " ".join(out)
 
 
-def inconclusive() -> str:
-    """Every inconclusive row of claims.md beside the smallest effect its cell could have decided."""
-    rows = [{**r, "number": score(r)} for r in claims().values() if r["verdict"] == "inconclusive"]
-    return table(rows, ["claim", "number", "power"], ["inconclusive claim", "ours [95% interval]", "80% power at"])
-
-
 def reference() -> str:
     """The experts' references: mean, spread, episodes and standard error on the scale (results/expert_returns.json)."""
     refs = json.loads((ROOT / "results" / "expert_returns.json").read_text())
@@ -225,7 +216,7 @@ def holdout() -> str:
 def table2_by_task() -> str:
     """Tab. 2 one line per task: the paper's fixed rule (with how much of D it still has) and our median rule."""
     c, fixed, median = claims(), "naive SPL (fixed rule, the paper's)", "naive SPL (median rule, ours)"
-    left = dict(x.split(" ") for x in table2_left().split("; ")) if table2_left() != "no runs" else {}
+    left = d_left()
     out = ["| task | fixed rule: score [95%] | D left | near random | SMILE at its samples: d [95%] | median rule: score "
            "[95%] | near random | SMILE beats it | paper (of its SMILE) |", "|---|---|---|---|---|---|---|---|---|"]
     for env in TASKS:
@@ -234,7 +225,7 @@ def table2_by_task() -> str:
         m_near, m_beat = row(f"Tab. 2: {median} collapses to near random on {env}"), row(f"Tab. 2: SMILE beats {median} on {env}")
         draw = " (second draw)" if c.get(f"Tab. 2: {fixed} collapses to near random on {env} (second draw)") else ""
         cell = lambda r, f: "-" if r is None else f(r)  # noqa: E731
-        out.append(f"| {env}{draw} | {cell(f_near, score)} | {left.get(env.removesuffix('-v4'), '-')} | "
+        out.append(f"| {env}{draw} | {cell(f_near, score)} | {format(left[env], '.0%') if env in left else '-'} | "
                    f"{cell(f_near, lambda r: r['verdict'])} | {cell(f_beat, lambda r: score(r) + ': ' + r['verdict'])} | "
                    f"{cell(m_near, score)} | {cell(m_near, lambda r: r['verdict'])} | "
                    f"{cell(m_beat, lambda r: r['verdict'])} | {cell(m_near, lambda r: r['paper'].removesuffix(' of SMILE'))} |")
@@ -308,11 +299,11 @@ def power_summary() -> str:
             if diff and one and pees else "no inconclusive row")
 
 
-BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget, "seeds": seeds,
-          "reaches": reaches, "over-tasks": over_tasks, "table2": table2, "table2-left": table2_left,
-          "fig2-secondary": fig2_secondary, "filter": filter_rows, "other-figures": other_figures,
-          "inconclusive": inconclusive, "checkpoints": checkpoints, "table2-reading": table2_reading, "fig7": fig7, "table2-by-task": table2_by_task, "secondary": secondary,
-          "filter-summary": filter_summary, "power": power_summary, "reference": reference, "holdout": holdout}
+BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget, "seeds": seeds, "reaches": reaches,
+          "over-tasks": over_tasks, "reference": reference, "secondary": secondary, "table2-left": table2_left,
+          "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
+          "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "power": power_summary,
+          "holdout": holdout}
 
 
 def rendered(text: str) -> str:
