@@ -16,25 +16,12 @@ This file alone needs torch, numpy, gymnasium[mujoco] and tqdm, and an .npz data
 collect_demos.py). Inside the repository it also reads Minari and HDF5 data sets, makes the default
 data set with the shipped expert, and writes TensorBoard events (plumbing/, collect_demos.py).
 
-Map of this file to the paper, top to bottom:
-    Args ........................ Appendix "Hyperparameters" (the flags)
-    diffusion_schedule, q_sample  Eq. 6-7  (beta_t, sigma_t = sqrt(sum_k<=t beta_k^2), a_t = a_0 + sigma_t eps)
-    Denoiser, denoiser_loss ..... Eq. 8    (eps_theta(s, a_t, t))
-    draw_t_eps .................. Alg. 1   (t ~ U{1..T}, eps ~ N(0, I))
-    Policy, one_shot_estimate,
-    posterior_mean, policy_loss . Eq. 9-10 (one-step generator pi_phi)
-    ema_step .................... Alg. 1   (EMA copies, used for evaluation and filtering)
-    conditioned_q ............... Eq. 13, Prop. 3.3-3.4
-    predicted_steps ............. Sec. 3.3 t(tau)
-    self_motivated_filter ....... Alg. 2   (keep t(tau) > 1; below the minimum of 10: stop)
-    naive_spl_filter ............ Appendix "Comparison to Naive Self-Paced Learning"
-    reverse_sample .............. Appendix "Comparison to Naive Reverse Process"
-    TrainState .................. everything Alg. 1 updates (runs resume from it exactly)
-    update_denoiser, update_policy  Alg. 1 (10 passes of Eq. 8 and one Adam step; one pass of Eq. 10)
-    self_motivated_step, naive_spl_step  one filter pass on D (Alg. 2, or the naive SPL ablation)
-    Hooks, train ................ Alg. 1   (the loop; evaluation and saving are hooks; the method does no I/O)
-Below the method, not in the paper: the data set, the task and its evaluation, the run folder, and
-main, which runs one command line top to bottom.
+Top to bottom, as the paper: Args (App. "Hyperparameters"); diffusion_schedule, q_sample (Eq. 6-7);
+Denoiser, denoiser_loss (Eq. 8); Policy, policy_loss (Eq. 9-10); ema_step (Alg. 1); conditioned_q,
+predicted_steps (Eq. 13, Sec. 3.3); self_motivated_filter (Alg. 2); naive_spl_filter, reverse_sample
+(the appendix's ablations); TrainState and train (Alg. 1; evaluation and saving are hooks: the method
+does no I/O). Then what the paper leaves out: the data set, the evaluation, the run folder, and main,
+which runs one command line top to bottom.
 """
 
 from __future__ import annotations
@@ -48,6 +35,7 @@ import io
 import json
 import math
 import os
+import random
 import re
 import signal
 import subprocess
@@ -624,9 +612,30 @@ OUT_OF_SCALE, TAIL = 1e4, 0.001  # see out_of_scale_rows
 FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
 
 
+def open_data(args, extra=()) -> tuple:
+    """Step 1 of a run: read the data set and make its task, both checked; resolves --env, --dataset and --out."""
+    if args.dataset is None:
+        args.env = args.env or ENVS[0]
+    env = make_env(args.env) if args.env else None  # a task that cannot be made: said before any data is made
+    if args.dataset is None:
+        args.dataset = str(default_dataset(args.env))
+    if not (str(args.dataset).startswith(MINARI) or Path(args.dataset).suffix in (".hdf5", ".h5")
+            or Path(args.dataset).exists()):
+        fail(f"no data set at {args.dataset}. Make one with:\n    python collect_demos.py --env {args.env or 'ENV'}"
+             f"   (or pass --dataset PATH)")
+    data = read_demonstrations(args.dataset)
+    data_env = recorded_env(data, args.dataset)
+    args.env = args.env or data_env
+    if args.env is None:
+        fail(f"--dataset {args.dataset} records no env id: pass --env", 2)
+    args.out = args.out or str(HERE / "runs" / args.env / args.variant / f"seed{args.seed}")
+    env = env or make_env(args.env)
+    return env, check_demonstrations(data, env, args.dataset, data_env, extra, args.allow_env_mismatch, args.strict)
+
+
 def default_dataset(env_id: str) -> Path:
-    """data/<env>/noise.npz; made with the shipped expert when it is missing, in the repository (collect_demos.py).
-    It is made before anything is seeded, so a first run gives the numbers of every later one."""
+    """data/<env>/noise.npz, made with the shipped expert when it is missing (collect_demos.py, in the repository)
+    before anything is seeded, so a first run gives the numbers of every later one."""
     path, script = HERE / "data" / env_id / "noise.npz", HERE / "collect_demos.py"
     if path.exists():
         return path
@@ -663,54 +672,24 @@ def read_demonstrations(source) -> dict:
 
 
 def recorded_env(data: dict, source) -> str | None:
-    """The task id a data set records (env_id), checked to be a plain id: one line, exit 1, otherwise."""
-    if "env_id" not in data:
-        return None
-    env_id = data["env_id"]
-    if not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
+    """The task id a data set records (env_id), checked to be a plain id (one line, exit 1, if not), or None."""
+    env_id = data.get("env_id")
+    if env_id is not None and not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
         fail(f"{source}: env_id must be one string, not {np.asarray(env_id).dtype} of shape {np.shape(env_id)}")
     try:
-        check_env_id(str(env_id), f"{source} records the env id")
+        check_env_id(None if env_id is None else str(env_id), f"{source} records the env id")
     except ValueError as e:
         fail(str(e))
-    return str(env_id)
-
-
-def open_data(args, extra=()) -> tuple:
-    """Step 1 of a run: read the data set and make its task, both checked; resolves --env, --dataset and --out."""
-    if args.dataset is None:
-        args.env = args.env or ENVS[0]
-    env = make_env(args.env) if args.env else None  # a task that cannot be made: said before any data is made
-    if args.dataset is None:
-        args.dataset = str(default_dataset(args.env))
-    if Path(args.dataset).suffix not in (".hdf5", ".h5") and not (str(args.dataset).startswith(MINARI)
-                                                                  or Path(args.dataset).exists()):
-        fail(f"no data set at {args.dataset}. Make one with:\n    python collect_demos.py --env {args.env or 'ENV'}"
-             f"   (or pass --dataset PATH)")
-    data = read_demonstrations(args.dataset)
-    data_env = recorded_env(data, args.dataset)
-    args.env = args.env or data_env
-    if args.env is None:
-        fail(f"--dataset {args.dataset} records no env id: pass --env", 2)
-    args.out = args.out or str(HERE / "runs" / args.env / args.variant / f"seed{args.seed}")
-    env = env or make_env(args.env)
-    return env, check_demonstrations(data, env, args.dataset, data_env, extra, args.allow_env_mismatch, args.strict)
-
-
-def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) -> dict:
-    """A data set read and checked against env's spaces (for code that has its env already: the probes)."""
-    data = read_demonstrations(source)
-    return check_demonstrations(data, env, source, recorded_env(data, source), extra, allow_env_mismatch, strict)
+    return None if env_id is None else str(env_id)
 
 
 def check_demonstrations(data, env, source, data_env=None, extra=(), allow_env_mismatch=False, strict=False) -> dict:
-    """The arrays checked against env's spaces; floats become float32. `extra` names per-trajectory keys a caller
-    needs (the baselines), None where absent. Every problem is one line and exit 1."""
-    missing = [k for k in DATA_KEYS if k not in data]
-    if missing:
+    """The arrays checked against env's spaces, floats as float32; `extra` names per-trajectory keys a caller needs
+    (the baselines), None where absent. A problem is one line and exit 1; doubtful data is a warning."""
+    if missing := [k for k in DATA_KEYS if k not in data]:
         fail(f"{source} lacks {missing}; expected the collect_demos.py format")
     env_id, (obs, act, lengths) = env.spec.id, (data[k] for k in ("observations", "actions", "traj_lengths"))
-    obs_dim, act_dim, N = env.observation_space.shape[0], env.action_space.shape[0], len(data["observations"])
+    obs_dim, act_dim, N = env.observation_space.shape[0], env.action_space.shape[0], len(obs)
     if obs.shape != (N, obs_dim) or act.shape != (N, act_dim):
         fail(f"{source} has observations {obs.shape} and actions {act.shape}, but {env_id} needs (N, {obs_dim}) "
              f"and (N, {act_dim})" + (f" (the file was made for {data_env})" if data_env else ""))
@@ -729,37 +708,34 @@ def check_demonstrations(data, env, source, data_env=None, extra=(), allow_env_m
             fail(f"{source}: {k} is not real-valued ({data[k].dtype})")
         with np.errstate(over="ignore"):
             data[k] = data[k].astype(np.float32, copy=False)  # what the networks see: checked after the cast
-        bad = int(np.size(data[k]) - np.isfinite(data[k]).sum())
-        if bad:
+        if bad := int(np.size(data[k]) - np.isfinite(data[k]).sum()):
             fail(f"{source}: {k} holds {bad} values that are not finite in float32 (NaN, inf, or beyond +-3.4e38)")
     if N < 2:
         fail(f"{source} holds {N} transition: the observations' standard deviation needs at least 2")
-    outliers = out_of_scale_rows(data["observations"])
-    if outliers:
+    for k in extra:
+        if k in data and data[k].shape != (len(lengths),):
+            fail(f"{source}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
+    expert = data.get("expert_return")
+    if expert is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
+        fail(f"{source}: expert_return must be one number, not {np.asarray(expert).dtype} of shape {np.shape(expert)}")
+    if data_env and data_env != env_id and not allow_env_mismatch:
+        fail(f"{source} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to "
+             f"train on it anyway")
+    warn = lambda line: print(f"warning: {line}", file=sys.stderr)  # noqa: E731  (doubtful data: the run goes on)
+    if outliers := out_of_scale_rows(data["observations"]):
         line = (f"{source}: {outliers[0]} of {N} rows hold observations far out of scale in column(s) {outliers[1]}: "
                 f"they set the standard deviation that standardises every row, squashing all other rows toward 0")
         if strict:
             fail(line + " (--strict)")
-        print(f"warning: {line}; check the data (--strict refuses it)", file=sys.stderr)
+        warn(f"{line}; check the data (--strict refuses it)")
     low, high = env.action_space.low, env.action_space.high
-    far = float(np.mean(np.abs(data["actions"] - (high + low) / 2) > FAR_OUTSIDE * (high - low) / 2))
-    if far > 0:
-        print(f"warning: {100 * far:.2f}% of the action entries in {source} lie more than {FAR_OUTSIDE:g}x the box's "
-              f"half-width outside {env_id}'s action box: check the data's action scale", file=sys.stderr)
-    for k in extra:
-        if k in data and data[k].shape != (len(lengths),):
-            fail(f"{source}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
+    if far := float(np.mean(np.abs(data["actions"] - (high + low) / 2) > FAR_OUTSIDE * (high - low) / 2)):
+        warn(f"{100 * far:.2f}% of the action entries in {source} lie more than {FAR_OUTSIDE:g}x the box's "
+             f"half-width outside {env_id}'s action box: check the data's action scale")
     if data_env and data_env != env_id:
-        if not allow_env_mismatch:
-            fail(f"{source} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to "
-                 f"train on it anyway")
-        print(f"warning: {source} was made for {data_env}, training on {env_id} (--allow-env-mismatch)", file=sys.stderr)
-    expert = data.get("expert_return")
-    if expert is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
-        fail(f"{source}: expert_return must be one number, not {np.asarray(expert).dtype} of shape {np.shape(expert)}")
-    expert = float(expert) if expert is not None and np.isfinite(expert) else None
-    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "expert_return": expert,
-            "out_of_scale": outliers}
+        warn(f"{source} was made for {data_env}, training on {env_id} (--allow-env-mismatch)")
+    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "out_of_scale": outliers,
+            "expert_return": float(expert) if expert is not None and np.isfinite(expert) else None}
 
 
 def out_of_scale_rows(obs: np.ndarray):
@@ -966,26 +942,10 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def lock_holder(out) -> int | None:
-    """The PID of the live process that holds `out`'s lock, or None (the kernel drops a dead process's lock)."""
-    try:
-        fd = os.open(Path(out) / LOCK, os.O_RDONLY)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return None
-    except BlockingIOError:
-        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
-        return int(text) if text.isdigit() else -1  # -1: locked, PID not written yet
-    finally:
-        os.close(fd)
-
-
 def take_lock(out) -> int:
     """One writer per run folder: an exclusive flock on out/.lock for the life of the descriptor; a second process
-    gets exit 2 with the live PID. Retried for half a second, so that another's look (lock_holder) is no writer."""
+    gets exit 2 with the live PID. Retried for half a second, so that the launcher's look (a shared lock taken and
+    given back at once) is no writer."""
     try:
         fd = os.open(Path(out) / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as e:
@@ -1166,8 +1126,6 @@ class StopSignals:
 
 def seed_everything(seed: int):
     """random, numpy and torch's global generators (torch's draws the initial weights)."""
-    import random
-
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -1329,29 +1287,6 @@ def summary_of(args: Args, saved: dict | None, status: str) -> dict:
     return summary(args, status, evals, saved["iteration"], saved["iteration"] * args.batch_size,
                    saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
                    kept_trajectories=kept, **({"spl_threshold": saved.get("spl_threshold")} if args.naive_spl else {}))
-
-
-def load_run(run_dir, device="cpu", allow_unfinished: bool = False, allow_unverified: bool = False) -> tuple:
-    """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`; no code in the file runs.
-    Refused: a run whose summary.json does not say it ended well (unless allow_unfinished: NaN weights if diverged,
-    or an earlier evaluation's), and a model.pt that checksums.json does not vouch for (unless allow_unverified)."""
-    status = (read_json(Path(run_dir) / "summary.json") or {}).get("status", "no summary.json")
-    if not (allow_unfinished or status.startswith(("finished", "stopped"))):
-        raise ValueError(f"{run_dir}: the run's status is {status!r}, not finished; load_run(..., allow_unfinished=True) "
-                         f"loads its last saved weights anyway")
-    problem = unverified(Path(run_dir) / "model.pt")
-    if problem and not allow_unverified:
-        raise ValueError(f"{run_dir}: {problem}: the file may be damaged (load_run(..., allow_unverified=True) loads it)")
-    w = torch.load(Path(run_dir) / "model.pt", map_location=device, weights_only=True)
-    names = {f.name for f in fields(Args)}
-    args = Args(**{k: v for k, v in ((RENAMED.get(k, k), v) for k, v in w["args"].items())
-                   if k in names and k != "device"})  # flags a newer version dropped are ignored
-    args.normalize_obs = "obs_mean" in w["policy"]  # from the weights: runs saved before the flag existed are raw
-    stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below
-    denoiser = Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats, args.activation)
-    policy = Policy(w["obs_dim"], w["act_dim"], args.hidden, stats)
-    denoiser.load_state_dict(w["denoiser"]), policy.load_state_dict(w["policy"])
-    return args, denoiser.to(device), policy.to(device)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 import smile
+from reproduction import replay
 from smile import HERE as ROOT
 
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -26,7 +27,7 @@ p.add_argument("--repeats", type=int, default=3, help="alternating repeats; the 
 a = p.parse_args()
 
 torch.set_num_threads(1)
-args, denoiser, policy = smile.load_run(a.run)
+args, denoiser, policy = replay.load_run(a.run)
 betas, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
 gen = torch.Generator().manual_seed(0)
 actors = {"one-step pi_phi": policy,

@@ -31,6 +31,7 @@ Profiles:
 from __future__ import annotations
 
 import argparse
+import fcntl
 import functools
 import json
 import os
@@ -635,6 +636,24 @@ def adopt(profile: str) -> int:
     return n
 
 
+def lock_holder(out) -> int | None:
+    """The PID of the live process that holds a run folder's lock (smile.take_lock), or None: the kernel drops a dead
+    process's lock. A look, not a writer: a shared lock taken and given back at once."""
+    try:
+        fd = os.open(Path(out) / smile.LOCK, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    except BlockingIOError:
+        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        return int(text) if text.isdigit() else -1  # -1: locked, PID not written yet
+    finally:
+        os.close(fd)
+
+
 def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: str | None = None,
                 gpus_per_run: float = 0.0, runs: list | None = None) -> dict:
     """Make the missing data sets, then run every unfinished run of the plan as a Ray task: `ray.init` on this
@@ -649,7 +668,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     adopt(profile)
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
     todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
-    holders = {r.name: smile.lock_holder(r.out) for r in todo}
+    holders = {r.name: lock_holder(r.out) for r in todo}
     status = {name: f"already running elsewhere (process {pid})" for name, pid in holders.items() if pid}
     todo = [r for r in todo if r.name not in status]  # another process writes its folder: never run it twice
     make_datasets(profile, todo)
@@ -771,14 +790,14 @@ def stop_runs(runs: list, timeout: float = 120.0) -> int:
     import signal
     import time
 
-    pids = {r.name: pid for r in runs if (pid := smile.lock_holder(r.out)) and pid > 0}
+    pids = {r.name: pid for r in runs if (pid := lock_holder(r.out)) and pid > 0}
     for pid in pids.values():
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
             pass
     deadline = time.time() + timeout
-    while time.time() < deadline and any(smile.lock_holder(r.out) for r in runs):
+    while time.time() < deadline and any(lock_holder(r.out) for r in runs):
         time.sleep(0.1)
     return len(pids)
 
@@ -934,7 +953,7 @@ def main(argv=None):
                 state = "aggregated"
             elif state != "finished" and other_draw(a.profile, r, known):
                 state = "other draw"  # this machine makes another draw of its data set: it runs on another kind
-            if state != "finished" and smile.lock_holder(r.out):
+            if state != "finished" and lock_holder(r.out):
                 state = "running"  # a live process holds its folder
             cmd = smile.recorded_argv(r.argv[1:])  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {shlex.join(cmd)}")  # pasted into a shell, runs what it says

@@ -1,11 +1,17 @@
 """SMILE set up in this process exactly as `python smile.py` sets it up, for the probes that look inside a run
 (filter_probe, holdout, conditioned_q --replay). smile.train() on the returned state then draws the same numbers as
-the command line with the same flags: the evaluations the probes leave out use their own generator."""
+the command line with the same flags: the evaluations the probes leave out use their own generator. Also the
+readers of a run folder and of a data set that the probes, the benchmarks and the tests share (smile.py itself
+needs neither)."""
+
+from dataclasses import fields
+from pathlib import Path
 
 import torch
 
 import smile
 from smile import seed_everything
+
 
 def prepare(args, select=None) -> tuple:
     """(env, data, training data, TrainState, (obs_all, act_all, traj_id)) in smile.main's order: data set and
@@ -21,3 +27,33 @@ def prepare(args, select=None) -> tuple:
     state = smile.TrainState(args, obs_all.shape[1], act_all.shape[1], len(train["traj_lengths"]), len(obs_all),
                              torch.device("cpu"), obs_stats)
     return env, data, train, state, tensors
+
+
+def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) -> dict:
+    """A data set read and checked against env's spaces, as smile.open_data checks it (for code that has its env)."""
+    data = smile.read_demonstrations(source)
+    return smile.check_demonstrations(data, env, source, smile.recorded_env(data, source), extra, allow_env_mismatch,
+                                      strict)
+
+
+def load_run(run_dir, device="cpu", allow_unfinished: bool = False, allow_unverified: bool = False) -> tuple:
+    """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`; no code in the file runs.
+    Refused: a run whose summary.json does not say it ended well (unless allow_unfinished: NaN weights if diverged,
+    or an earlier evaluation's), and a model.pt that checksums.json does not vouch for (unless allow_unverified)."""
+    status = (smile.read_json(Path(run_dir) / "summary.json") or {}).get("status", "no summary.json")
+    if not (allow_unfinished or status.startswith(("finished", "stopped"))):
+        raise ValueError(f"{run_dir}: the run's status is {status!r}, not finished; load_run(..., allow_unfinished=True) "
+                         f"loads its last saved weights anyway")
+    problem = smile.unverified(Path(run_dir) / "model.pt")
+    if problem and not allow_unverified:
+        raise ValueError(f"{run_dir}: {problem}: the file may be damaged (load_run(..., allow_unverified=True) loads it)")
+    w = torch.load(Path(run_dir) / "model.pt", map_location=device, weights_only=True)
+    names = {f.name for f in fields(smile.Args)}
+    args = smile.Args(**{k: v for k, v in ((smile.RENAMED.get(k, k), v) for k, v in w["args"].items())
+                         if k in names and k != "device"})  # flags a newer version dropped are ignored
+    args.normalize_obs = "obs_mean" in w["policy"]  # from the weights: runs saved before the flag existed are raw
+    stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below
+    denoiser = smile.Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats, args.activation)
+    policy = smile.Policy(w["obs_dim"], w["act_dim"], args.hidden, stats)
+    denoiser.load_state_dict(w["denoiser"]), policy.load_state_dict(w["policy"])
+    return args, denoiser.to(device), policy.to(device)

@@ -12,6 +12,7 @@ import torch
 
 import smile
 from conftest import ROOT, TINY, read_progress, run_cli
+from reproduction import replay
 
 torch.set_num_threads(1)
 
@@ -121,7 +122,7 @@ def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, t
     w = torch.load(out / "model.pt")
     torch.testing.assert_close(w["policy"]["obs_mean"], obs.mean(0))
     torch.testing.assert_close(w["denoiser"]["obs_std"], obs.std(0) + 1e-3)
-    args, den, pol = smile.load_run(out)
+    args, den, pol = replay.load_run(out)
     assert args.normalize_obs and torch.equal(pol.obs_mean, w["policy"]["obs_mean"])
     raw = tmp_path / "r"
     smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(raw), "--no-normalize-obs", *TINY]))
@@ -132,8 +133,8 @@ def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, t
     torch.save(w_raw, raw / "model.pt")
     (raw / "checksums.json").unlink()
     with pytest.raises(ValueError, match="cannot verify model.pt"):  # no checksums.json: not loaded unless told
-        smile.load_run(raw)
-    args, den, pol = smile.load_run(raw, allow_unverified=True)
+        replay.load_run(raw)
+    args, den, pol = replay.load_run(raw, allow_unverified=True)
     assert not args.normalize_obs and not hasattr(pol, "obs_mean")
     s = torch.as_tensor(obs[:5])
     torch.testing.assert_close(pol(s), pol.net(s))  # raw: the network sees s itself

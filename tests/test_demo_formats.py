@@ -10,6 +10,7 @@ import pytest
 
 from conftest import read_progress
 from plumbing import formats
+from reproduction import replay
 
 TINY = ["--iterations", "40", "--eval-every", "20", "--filter-every", "20", "--eval-episodes", "2",
         "--max-episode-steps", "15", "--ema-start", "5", "--min-trajectories", "2", "--batch-size", "32"]
@@ -131,9 +132,10 @@ def test_load_dataset_refuses_bad_input_with_one_line(store, tmp_path, monkeypat
         "no store": (f"minari:{DATASET_ID}", "HalfCheetah-v5", "in the local store"),
     }[case]
     with pytest.raises(SystemExit) as e:
-        smile.load_dataset(source, gym.make(env))
+        replay.load_dataset(source, gym.make(env))
     err = capsys.readouterr().err
-    assert e.value.code == 1 and message in err and len(err.strip().splitlines()) == 1, err
+    lines = [line for line in err.strip().splitlines() if not line.startswith("note:")]  # notes: once per process
+    assert e.value.code == 1 and message in err and len(lines) == 1, err
 
 
 def test_to_minari_round_trip_gives_the_same_arrays(tiny_dataset, tmp_path, monkeypatch):

@@ -9,6 +9,7 @@ import torch
 
 from conftest import TINY, run_cli
 from reproduction import filter_probe
+from reproduction import replay
 
 
 @pytest.fixture
@@ -140,7 +141,7 @@ def test_fig5_by_noise_level_restricts_pi0_to_each_levels_demonstrations(tiny_da
     kept = {lv: sum(x["kept"] == "1" and d["traj_noise"][int(x["traj_index"])] == float(lv) for x in rows
                     if int(x["iteration"]) == last) for lv in levels}
     assert {lv: x["kept_at_end"] for lv, x in levels.items()} == kept
-    args, den, _ = smile.load_run(tmp_path / "run")
+    args, den, _ = replay.load_run(tmp_path / "run")
     _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
     noisy = slice(50, 100)  # the rows of trajectories 2 and 3
     direct = conditioned_q.curves(den, torch.as_tensor(d["observations"][noisy]), torch.as_tensor(d["actions"][noisy]),

@@ -16,14 +16,14 @@ pytestmark = pytest.mark.skipif(DEVICE == "cuda" and not torch.cuda.is_available
 
 
 def test_smile_trains_on_cuda_and_reloads_on_the_cpu(tiny_dataset, tmp_path):
-    import smile
+    from reproduction import replay
 
     res = run_cli("--dataset", str(tiny_dataset), "--out", str(tmp_path), "--device", DEVICE, *TINY)
     assert res.returncode == 0, res.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["status"] == "finished" and summary["iterations"] == 40
     assert json.loads((tmp_path / "config.json").read_text())["device_used"].startswith(DEVICE)
-    _, denoiser, policy = smile.load_run(tmp_path, device="cpu")
+    _, denoiser, policy = replay.load_run(tmp_path, device="cpu")
     assert next(policy.parameters()).device.type == "cpu"
     assert torch.isfinite(policy(torch.zeros(1, 17))).all()
 

@@ -337,7 +337,7 @@ def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_da
     r.argv[r.argv.index("--out") + 1] = str(r.out)
     r.out.mkdir()
     fd = smile.take_lock(r.out)
-    monkeypatch.setattr(smile, "lock_holder", lambda out: None)  # as if the other process took it just after
+    monkeypatch.setattr(ex, "lock_holder", lambda out: None)  # as if the other process took it just after
     try:
         status = ex.run_profile("smoke", runs=[r])
     finally:

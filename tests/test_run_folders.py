@@ -17,6 +17,8 @@ import torch
 
 import smile
 from conftest import RESUMABLE, TINY, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
+from reproduction import experiments as ex
+from reproduction import replay
 
 torch.set_num_threads(1)
 
@@ -29,7 +31,7 @@ def test_one_writer_per_run_folder(tiny_dataset, tmp_path):
     proc = start("smile.py", *argv)
     try:
         wait_for(lambda: n_rows(out) >= 2)
-        assert smile.lock_holder(out) == proc.pid
+        assert ex.lock_holder(out) == proc.pid
         config = (out / "config.json").read_text()
         second = run_cli(*argv)
         assert second.returncode == 2 and "Traceback" not in second.stderr
@@ -41,7 +43,7 @@ def test_one_writer_per_run_folder(tiny_dataset, tmp_path):
     finally:
         proc.kill()
         proc.communicate(timeout=60)
-    assert smile.lock_holder(out) is None  # no stale lock: the next process takes the folder at once
+    assert ex.lock_holder(out) is None  # no stale lock: the next process takes the folder at once
     os.close(smile.take_lock(out))
 
 
@@ -185,7 +187,8 @@ def test_bad_data_is_one_clear_line_before_anything_is_written(tiny_dataset, tmp
     with pytest.raises(SystemExit) as e:
         smile.main(smile.parse_args(["--dataset", str(path), "--out", str(out), *TINY]))
     err = capsys.readouterr().err
-    assert e.value.code == 1 and message in err and len(err.strip().splitlines()) == 1, err
+    lines = [line for line in err.strip().splitlines() if not line.startswith("note:")]  # notes: once per process
+    assert e.value.code == 1 and message in err and len(lines) == 1, err
     assert not out.exists()
 
 
@@ -210,9 +213,9 @@ def test_observation_rows_far_out_of_scale_are_reported_or_refused(tiny_dataset,
     assert "warning: " in capsys.readouterr().err
     import gymnasium as gym
 
-    clean = smile.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
+    clean = replay.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
     assert "far out of scale" not in capsys.readouterr().err and "lower --lr" in smile.divergence_advice(clean)
-    huge = smile.load_dataset(tmp_path / "huge.npz", gym.make("HalfCheetah-v4"))
+    huge = replay.load_dataset(tmp_path / "huge.npz", gym.make("HalfCheetah-v4"))
     assert huge["out_of_scale"] == (2, [3]) and "check the data" in smile.divergence_advice(huge)  # not the lr
 
 
@@ -232,12 +235,12 @@ def test_float64_is_cast_and_far_outside_actions_are_reported(tiny_dataset, tmp_
     data = dict(np.load(tiny_dataset))
     env = gym.make("HalfCheetah-v4")
     np.savez(tmp_path / "f64.npz", **{k: v.astype(np.float64) if v.dtype == np.float32 else v for k, v in data.items()})
-    loaded = smile.load_dataset(tmp_path / "f64.npz", env)
+    loaded = replay.load_dataset(tmp_path / "f64.npz", env)
     assert loaded["observations"].dtype == loaded["actions"].dtype == np.float32
     assert "warning" not in capsys.readouterr().err  # the box's own actions: no warning
     data["actions"][:10] *= 100  # 10 of 100 rows far outside [-1, 1]
     np.savez(tmp_path / "far.npz", **data)
-    smile.load_dataset(tmp_path / "far.npz", env)
+    replay.load_dataset(tmp_path / "far.npz", env)
     err = capsys.readouterr().err
     share = 100 * np.mean(np.abs(data["actions"]) > 5)
     assert "warning" in err and f"{share:.2f}%" in err
@@ -309,8 +312,8 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
         smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
     assert e.value.code == 2
     with pytest.raises(ValueError, match="status is 'diverged'"):  # nor are its weights loaded unasked
-        smile.load_run(out)
-    _, _, policy = smile.load_run(out, allow_unfinished=True)
+        replay.load_run(out)
+    _, _, policy = replay.load_run(out, allow_unfinished=True)
     assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
@@ -361,12 +364,12 @@ def test_damaged_weights_or_state_are_never_used_silently(tiny_dataset, tmp_path
     smile.main(smile.parse_args([*argv, "--out", str(out)]))
     assert "state.pt does not match its SHA-256 in checksums.json; starting" in capsys.readouterr().err
     assert outcome(out) == outcome(tmp_path / "ref")
-    smile.load_run(out)
+    replay.load_run(out)
     raw = bytearray((out / "model.pt").read_bytes())
     raw[100] ^= 0xFF
     (out / "model.pt").write_bytes(bytes(raw))
     with pytest.raises(ValueError, match="damaged"):
-        smile.load_run(out)
+        replay.load_run(out)
 
 
 def test_strict_json_writes_null_for_nan():
@@ -405,7 +408,7 @@ def test_load_run_reads_weights_saved_on_cuda(tiny_dataset, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="CUDA"):
             torch.load(dst)  # what load_run did before map_location
-    args, den, pol = smile.load_run(dst.parent, allow_unfinished=True, allow_unverified=True)  # weights only
+    args, den, pol = replay.load_run(dst.parent, allow_unfinished=True, allow_unverified=True)  # weights only
     ref = torch.load(src)
     for k, v in pol.state_dict().items():
         torch.testing.assert_close(v, ref["policy"][k])

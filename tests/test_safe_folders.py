@@ -15,6 +15,8 @@ import torch
 
 import smile
 from conftest import ROOT, TINY, outcome, run_cli
+from reproduction import experiments as ex
+from reproduction import replay
 
 
 class Payload:
@@ -49,7 +51,7 @@ def test_a_pickle_in_state_pt_or_model_pt_never_runs(tiny_dataset, tmp_path, rec
     assert "starting" in res.stderr and "resuming" not in res.stderr  # reported, and not resumed
     plant(out / "model.pt", marker, record)
     with pytest.raises(Exception):
-        smile.load_run(out, allow_unverified=True)
+        replay.load_run(out, allow_unverified=True)
     assert not marker.exists()
 
 
@@ -79,7 +81,7 @@ def test_flipped_bytes_without_a_record_are_reported(tiny_dataset, tmp_path, sum
     else:
         (out / smile.CHECKSUMS).write_text((out / smile.CHECKSUMS).read_text()[:20])
     with pytest.raises(ValueError, match="cannot verify model.pt"):
-        smile.load_run(out, allow_unfinished=True)
+        replay.load_run(out, allow_unfinished=True)
     res = run_cli(*argv)
     assert "cannot verify state.pt" in res.stderr and "resuming" not in res.stderr, res.stderr[-1500:]
 
@@ -227,7 +229,7 @@ def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_d
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         wait_for(lambda: n_rows(out) >= 2 or launcher.poll() is not None, timeout=180)
-        child = smile.lock_holder(out)
+        child = ex.lock_holder(out)
         assert child and child > 0, launcher.communicate(timeout=60)
         launcher.send_signal(getattr(signal, sig))
         _, err = launcher.communicate(timeout=180)
@@ -237,7 +239,7 @@ def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_d
     assert "Traceback" not in err and len([line for line in err.splitlines() if line.startswith("interrupted")]) == 1
     assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
     time.sleep(0.5)
-    assert smile.lock_holder(out) is None and not smile.pid_alive(child)  # no orphan writes on
+    assert ex.lock_holder(out) is None and not smile.pid_alive(child)  # no orphan writes on
     saved = n_rows(out)
     rerun = subprocess.Popen([sys.executable, str(ROOT / "smile.py"), "--dataset", str(tiny_dataset), "--out", str(out),
                               *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
