@@ -20,8 +20,7 @@ import numpy as np
 import torch
 
 import smile
-from reproduction import replay
-from reproduction.replay import prepare
+from reproduction.replay import load_run, prepare
 from smile import HERE as ROOT
 from smile import read_demonstrations
 
@@ -51,7 +50,7 @@ def argmaxes(c: dict) -> dict:
 def conditioned_q_curves(run_dir: Path, steps=STEPS, seed: int = 0, noise_level: float | None = None) -> dict:
     """App. Fig. 5 from a finished run's model.pt, on the run's data set (`noise_level`: pi^0 is only the
     demonstrations of that noise level, in a data set with noise labels)."""
-    args, den, _ = replay.load_run(run_dir)
+    args, den, _ = load_run(run_dir)
     data = read_demonstrations(args.dataset)  # an .npz, minari:<id> or a D4RL .hdf5
     obs, act_0 = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
     if noise_level is not None:
@@ -69,7 +68,7 @@ def by_noise_level(run_dir: Path) -> dict:
     whole data set, does it hold on the part the filter kept, the part eps_theta was last trained on?"""
     import csv
 
-    args = replay.load_run(run_dir)[0]
+    args = load_run(run_dir)[0]
     data = read_demonstrations(args.dataset)
     noise = np.asarray(data["traj_noise"], float)
     with open(Path(run_dir) / "filter.csv") as f:
@@ -129,7 +128,7 @@ def main(argv=None):
     a, rest = ap.parse_known_args(argv)
     if a.by_noise_level is not None:
         try:
-            run_args = replay.load_run(a.by_noise_level)[0]
+            run_args = load_run(a.by_noise_level)[0]
             levels = by_noise_level(a.by_noise_level)
         except (OSError, ValueError, KeyError) as e:
             ap.error(f"--by-noise-level {a.by_noise_level}: {e}")
@@ -154,7 +153,7 @@ def main(argv=None):
     final, at, source = None, sorted(set(a.at)), {}
     if a.final_from is not None:
         try:
-            run_args = replay.load_run(a.final_from)[0]
+            run_args = load_run(a.final_from)[0]
         except (OSError, ValueError) as e:
             ap.error(f"--final-from {a.final_from}: {e}")
         if differ := same_run(run_args, args):
