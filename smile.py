@@ -673,14 +673,16 @@ def read_demonstrations(source) -> dict:
 
 def recorded_env(data: dict, source) -> str | None:
     """The task id a data set records (env_id), checked to be a plain id (one line, exit 1, if not), or None."""
-    env_id = data.get("env_id")
-    if env_id is not None and not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
+    if "env_id" not in data:
+        return None
+    env_id = data["env_id"]
+    if not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
         fail(f"{source}: env_id must be one string, not {np.asarray(env_id).dtype} of shape {np.shape(env_id)}")
     try:
-        check_env_id(None if env_id is None else str(env_id), f"{source} records the env id")
+        check_env_id(str(env_id), f"{source} records the env id")
     except ValueError as e:
         fail(str(e))
-    return None if env_id is None else str(env_id)
+    return str(env_id)
 
 
 def check_demonstrations(data, env, source, data_env=None, extra=(), allow_env_mismatch=False, strict=False) -> dict:
