@@ -3,7 +3,9 @@
 Run with `python -m pytest -q test_smile.py` (under a minute on one core; the command-line tests are in test_cli.py)."""
 
 import copy
+import dataclasses
 import hashlib
+import io
 import math
 import os
 import tempfile
@@ -447,6 +449,38 @@ def test_normalize_obs_standardises_what_both_networks_see():
         torch.testing.assert_close(net.obs_std, std)
 
 
+def test_policy_is_a_tanh_mlp_with_orthogonal_weights():
+    """pi_phi(s) = W3 tanh(W2 tanh(W1 s + b1) + b2) + b3 on the standardised s (the authors' mean network),
+    orthogonal weights with gains sqrt(2), sqrt(2), 1 and zero biases at the start."""
+    stats = (torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 1.0]))
+    policy = smile.Policy(3, 2, hidden=8, obs_stats=stats)
+    W = [m for m in policy.net if isinstance(m, torch.nn.Linear)]
+    s = torch.randn(5, 3)
+    h = torch.tanh(((s - stats[0]) / stats[1]) @ W[0].weight.T + W[0].bias)
+    h = torch.tanh(h @ W[1].weight.T + W[1].bias)
+    torch.testing.assert_close(policy(s), h @ W[2].weight.T + W[2].bias)
+    for layer, gain in zip(W, (math.sqrt(2), math.sqrt(2), 1.0)):
+        w = layer.weight
+        gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
+        torch.testing.assert_close(gram, gain**2 * torch.eye(min(w.shape)), atol=1e-5, rtol=0)
+        assert (layer.bias == 0).all()
+
+
+def test_both_networks_take_adam_steps_of_the_papers_learning_rate():
+    """App.: Adam with learning rate 1e-3 for eps_theta and pi_phi. Adam's first step is lr * g / |g| per weight,
+    so each weight with a clear gradient moves by 1e-3."""
+    obs, act, _ = tiny_problem()
+    state = smile.TrainState(smile.Args(hidden=16), OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    for net, update in ((state.denoiser, smile.update_denoiser), (state.policy, smile.update_policy)):
+        before = [p.detach().clone() for p in net.parameters()]
+        update(state, obs[:16], act[:16])
+        for p, b in zip(net.parameters(), before):
+            clear = p.grad.abs() > 1e-3
+            assert clear.any()
+            torch.testing.assert_close((p.detach() - b).abs()[clear], torch.full((int(clear.sum()),), 1e-3),
+                                       rtol=1e-3, atol=0)
+
+
 def test_ema_decay_0_every_iteration_is_the_live_networks(monkeypatch):
     """The no-EMA arm of the issue-12 ablation is --ema-decay 0 --ema-every 1: the EMA copies equal the live
     weights after every iteration."""
@@ -587,6 +621,10 @@ def test_filter_minimum_at_equality_and_t0_candidate():
     t_tau, keep, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
                                                  **filter_kw(min_trajectories=1))
     assert keep.tolist() == [False, False, True, False, True]
+    # a trajectory outside D stays out, also where every t(tau) of D passes (t'=0 left out, threshold 0)
+    _, keep, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
+                                             **filter_kw(min_trajectories=1, t0_candidate=False, filter_threshold=0))
+    assert keep.tolist() == part.tolist()
 
 
 def test_naive_spl_filter_drops_the_samples_the_policy_fits():
@@ -674,6 +712,36 @@ def test_the_loop_samples_only_from_the_current_data_set(monkeypatch):
     assert before == {0, 1, 2, 3} and after == {0, 2}
 
 
+def test_naive_spl_batches_come_only_from_the_samples_it_keeps(monkeypatch):
+    """Naive SPL's D is a set of samples: once a pass has dropped some, no batch holds one of them."""
+    obs, *_ = tiny_problem()
+    row_of = {tuple(o.tolist()): i for i, o in enumerate(obs)}  # the observations are distinct
+    seen = []  # (D's samples, the batch's rows) at every iteration
+
+    def record(st, o):
+        seen.append((st.kept_rows.clone(), [row_of[tuple(x.tolist())] for x in o]))
+    state, _ = run_train(monkeypatch, record, iterations=30, filter_every=10, naive_spl=True, spl_threshold=0.8)
+    assert 0 < int(state.kept_rows.sum()) < len(obs)
+    assert all(kept[rows].all() for kept, rows in seen)
+
+
+def test_both_networks_train_on_whole_demonstrated_pairs(monkeypatch):
+    """Alg. 1's (s, a) ~ D: every row eps_theta and pi_phi train on is one demonstrated pair (s_i, a_i), never an s
+    with another row's a."""
+    obs, act, _ = tiny_problem()
+    row_of = {tuple(o.tolist()): i for i, o in enumerate(obs)}  # the observations are distinct
+    pairs = []
+    for name in ("update_denoiser", "update_policy"):
+        def spy(state, o, a, *rest, real=getattr(smile, name)):
+            pairs.append((o.clone(), a.clone()))
+            return real(state, o, a, *rest)
+        monkeypatch.setattr(smile, name, spy)
+    run_train(monkeypatch, iterations=20, filtering=False)
+    assert len(pairs) == 40
+    for o, a in pairs:
+        assert torch.equal(a, act[[row_of[tuple(x.tolist())] for x in o]])
+
+
 @pytest.mark.parametrize("freeze", [True, False])
 def test_eps_theta_is_frozen_when_filtering_stops(monkeypatch, freeze):
     """min_trajectories above the data set's size: the first pass (iteration 10) stops filtering, which
@@ -683,11 +751,14 @@ def test_eps_theta_is_frozen_when_filtering_stops(monkeypatch, freeze):
     def record(st, o):
         if st.iteration in (10, 29):
             snap[st.iteration] = [p.detach().clone() for p in (*st.denoiser.parameters(), *st.ema_denoiser.parameters())]
+            snap["policy", st.iteration] = [p.clone() for p in st.ema_policy.parameters()]
     state, _ = run_train(monkeypatch, record, iterations=30, filter_every=10, min_trajectories=5, ema_start=0,
                          freeze_denoiser=freeze)
     assert not state.filter_active and state.train_denoiser == (not freeze)
     same = all(torch.equal(a, b) for a, b in zip(snap[10], snap[29]))
     assert same == freeze
+    # the EMA policy, which acts, goes on following pi_phi (its EMA steps at iterations 10 and 20)
+    assert not any(torch.equal(a, b) for a, b in zip(snap["policy", 10], snap["policy", 29]))
 
 
 def test_filtering_happens_every_filter_every_iterations_and_not_at_the_end(monkeypatch):
@@ -771,6 +842,45 @@ def test_train_logs_the_losses_every_100_iterations_and_counts_its_time(monkeypa
     assert state.losses == [] and 0 < state.train_s <= wall
     assert train_with(iterations=99, filtering=False)[0].progress[-1][7] == "nan"  # none before the 100th iteration
     assert train_with(iterations=100, filtering=False)[0].progress[-1][7] == f"{100:.5f}"  # at 100 exactly
+
+
+@pytest.mark.parametrize("variant", [{}, {"naive_spl": True, "spl_threshold": 0.8}])
+def test_a_state_saved_and_loaded_mid_run_ends_as_the_uninterrupted_run(variant):
+    """Exact resume: 15 iterations, state_dict through torch.save / torch.load(weights_only), a new TrainState, 15
+    more, gives the 30-iteration run's weights, EMA copies, optimisers, generators, D and logs, bit for bit. SMILE
+    stops filtering at iteration 10 (a flag and eps_theta frozen); naive SPL has dropped 49 of 120 rows by 15."""
+    obs, act, traj_id = tiny_problem()
+    args = smile.Args(batch_size=16, hidden=16, eval_every=5, filter_every=10, min_trajectories=2, ema_start=0,
+                      ema_every=3, iterations=30, **variant)
+
+    def fresh():
+        torch.manual_seed(0)
+        return smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    whole = fresh()
+    smile.train(args, whole, obs, act, traj_id)
+    part = fresh()
+    smile.train(dataclasses.replace(args, iterations=15), part, obs, act, traj_id)
+    buf = io.BytesIO()
+    torch.save(part.state_dict(), buf)
+    torch.manual_seed(1)  # a resume seeds nothing: every generator comes from the file
+    resumed = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    resumed.load_state_dict(torch.load(io.BytesIO(buf.getvalue()), weights_only=True))
+    smile.train(args, resumed, obs, act, traj_id)
+    a, b = whole.state_dict(), resumed.state_dict()
+    assert a.keys() == b.keys() and whole.filter_log == resumed.filter_log and len(whole.filter_log) > 0
+    def same(x, y):
+        if isinstance(x, torch.Tensor):
+            return isinstance(y, torch.Tensor) and x.dtype == y.dtype and (torch.equal(x, y) or (
+                x.is_floating_point() and torch.equal(x.isnan(), y.isnan())  # the NaN returns of the default hooks
+                and torch.equal(x.nan_to_num(), y.nan_to_num())))
+        if isinstance(x, dict):
+            return isinstance(y, dict) and x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+        if isinstance(x, (list, tuple)):
+            return type(x) is type(y) and len(x) == len(y) and all(map(same, x, y))
+        return x == y or (x != x and y != y)  # NaN losses before the first logged ones
+    assert all(same(a[k], b[k]) for k in a if k not in ("wall_s", "train_s", "progress")), \
+        [k for k in a if k not in ("wall_s", "train_s", "progress") and not same(a[k], b[k])]
+    assert [row[:-1] for row in whole.progress] == [row[:-1] for row in resumed.progress]  # but wall_s
 
 
 def test_wall_time_counts_every_segment_of_a_resumed_run():

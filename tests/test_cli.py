@@ -49,6 +49,10 @@ def test_cli_end_to_end_writes_every_output(tiny_dataset, tmp_path):
     weights = torch.load(out / "model.pt")
     assert set(weights) >= {"denoiser", "policy"}
     assert "git_commit" in json.loads((out / "config.json").read_text())
+    obs = np.load(tiny_dataset)["observations"]  # both networks standardise with D's mean and std + 1e-3
+    for net in ("denoiser", "policy"):
+        torch.testing.assert_close(weights[net]["obs_mean"].numpy(), obs.mean(0), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(weights[net]["obs_std"].numpy(), obs.std(0, ddof=1) + 1e-3, rtol=1e-5, atol=1e-6)
 
 
 def read_filter(out):
@@ -176,6 +180,28 @@ def test_help_lists_every_flag_with_its_default():
     for f in smile.fields(smile.Args):
         help_ = entries["--" + smile.flag_of(f)]
         assert f"(default: {f.default})" in help_, (f.name, help_)
+
+
+def test_evaluation_gives_sb3_evaluate_policys_numbers():
+    """smile.evaluate, one deterministic episode per env from env seed 100000 + k with the actions clipped to the
+    box, gives what SB3's evaluate_policy gives on a Monitor-wrapped make_vec_env of the same seed: the same returns
+    in the same order (that of the episodes' ends)."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    torch.manual_seed(0)
+    net = smile.Policy(11, 3, 16)
+    policy = lambda obs: 4 * net(obs)  # noqa: E731  actions well outside the box [-1, 1]
+    ours = smile.evaluate(policy, smile.make_eval_envs("Hopper-v4", 4, 60), torch.device("cpu"))
+    venv = make_vec_env("Hopper-v4", n_envs=4, seed=smile.EVAL_SEED, env_kwargs={"max_episode_steps": 60})
+
+    class Model:  # what an SB3 policy's predict does: the deterministic action, clipped to the box
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            with torch.no_grad():
+                act = policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            return np.clip(act, venv.action_space.low, venv.action_space.high), None
+    sb3, _ = evaluate_policy(Model(), venv, n_eval_episodes=4, deterministic=True, return_episode_rewards=True)
+    assert len(set(ours.tolist())) == 4 and ours.tolist() == sb3  # four different episodes, the same numbers
 
 
 def test_evaluation_keeps_the_task_time_limit():
