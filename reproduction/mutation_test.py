@@ -26,6 +26,11 @@ METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss
           "x_update_policy", "x_acting_policy", "x_train",
           # the loop's steps that were inside train() before it was split: the same code, counted as before
           "x_samples_of_d", "x_update_emas", "x_self_motivated_step", "x_naive_spl_step", "x_record_evaluation"]
+# the networks' and the training state's construction and the small steps beside them, mutated since; counted apart
+# ("counts_state") so that "counts" stays comparable with the earlier records
+STATE = ["xǁPolicyǁ__init__", "xǁPolicyǁforward", "xǁDenoiserǁ__init__", "x_add_obs_stats", "x_standardise",
+         "x_spl_loss", "x_step_if_finite", "xǁTrainStateǁ__init__", "xǁTrainStateǁstate_dict",
+         "xǁTrainStateǁload_state_dict"]
 
 
 def results() -> dict:
@@ -33,7 +38,7 @@ def results() -> dict:
     status = {}
     for line in out.splitlines():
         m = re.match(r"\s*(smile\.\S+)__mutmut_(\d+): (.+)", line)
-        if m and any(m.group(1) == f"smile.{f}" for f in METHOD):
+        if m and any(m.group(1) == f"smile.{f}" for f in METHOD + STATE):
             status[f"{m.group(1)}__mutmut_{m.group(2)}"] = m.group(3).strip()
     return status
 
@@ -44,18 +49,21 @@ if __name__ == "__main__":
     a = p.parse_args()
     commit = smile.git_commit()  # the code mutmut copies now
     if not a.report:
-        subprocess.run(["mutmut", "run", "--max-children", "1", *[f"smile.{f}__mutmut_*" for f in METHOD]], cwd=ROOT,
-                       check=False)  # one mutant at a time: the other core stays free
+        subprocess.run(["mutmut", "run", "--max-children", "1", *[f"smile.{f}__mutmut_*" for f in METHOD + STATE]],
+                       cwd=ROOT, check=False)  # one mutant at a time: the other core stays free
     status = results()
     by_function = collections.defaultdict(collections.Counter)
     for name, s in status.items():
         by_function[name.split("__mutmut_")[0].removeprefix("smile.")][s] += 1
-    total = collections.Counter(status.values())
-    for f in METHOD:
-        print(f"{f:28s} " + "  ".join(f"{k} {v}" for k, v in sorted(by_function[f].items())))
-    print("total:", dict(total))
+
+    def total(group):
+        return dict(sum((by_function[f] for f in group), collections.Counter()))
+    for f in METHOD + STATE:
+        print(f"{f:32s} " + "  ".join(f"{k} {v}" for k, v in sorted(by_function[f].items())))
+    print("total (METHOD):", total(METHOD), " STATE:", total(STATE))
     survivors = sorted(k for k, s in status.items() if s == "survived")
     out = {"command": "python -m reproduction.mutation_test", "git_commit": commit, "tests": "test_smile.py",
-           "counts": dict(total), "by_function": {k: dict(v) for k, v in by_function.items()}, "survived": survivors}
+           "counts": total(METHOD), "counts_state": total(STATE),
+           "by_function": {k: dict(v) for k, v in by_function.items()}, "survived": survivors}
     Path(ROOT / "results" / "mutation_smile.json").write_text(json.dumps(out, indent=1) + "\n")
     print(f"{len(survivors)} survivors: `mutmut show NAME` prints each diff")
