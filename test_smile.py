@@ -466,19 +466,45 @@ def test_policy_is_a_tanh_mlp_with_orthogonal_weights():
         assert (layer.bias == 0).all()
 
 
-def test_both_networks_take_adam_steps_of_the_papers_learning_rate():
-    """App.: Adam with learning rate 1e-3 for eps_theta and pi_phi. Adam's first step is lr * g / |g| per weight,
-    so each weight with a clear gradient moves by 1e-3."""
+def test_the_denoisers_time_embedding_is_the_authors_sinusoid():
+    """t -> [sin(t w_k), cos(t w_k)] with w_k = 10000^(-k / (half - 1)), k < half = (obs_dim + act_dim) // 2 (the
+    authors' SinusoidalPosEmb), one row per t = 0..T."""
+    w = [10000 ** (-k / 4) for k in range(5)]  # half = (7 + 3) // 2 = 5
+    expected = torch.tensor([[math.sin(t * wk) for wk in w] + [math.cos(t * wk) for wk in w] for t in range(11)])
+    torch.testing.assert_close(smile.Denoiser(7, 3, T=10, hidden=16).t_sinusoid, expected.float(), rtol=0, atol=2e-6)
+
+
+def test_the_training_state_is_built_from_args():
+    """TrainState's schedule, networks and optimisers follow Args; a fresh state is at iteration 0 and 0 s, holds all
+    of D, and its EMA copies need no gradient; a state of another version is refused, naming the keys."""
+    args = smile.Args(T=6, beta_start=0.1, beta_end=0.4, authors_betas=True, hidden=24, activation="tanh", lr=3e-4)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
+    betas, sigmas = smile.diffusion_schedule(6, 0.1, 0.4, authors_betas=True)
+    assert torch.equal(state.betas, betas) and torch.equal(state.sigmas, sigmas) and len(sigmas) == 7
+    assert isinstance(state.denoiser.act, torch.nn.Tanh) and isinstance(state.ema_denoiser.act, torch.nn.Tanh)
+    assert state.denoiser.linears[0].out_features == state.policy.net[0].out_features == 24
+    assert [g["lr"] for opt in (state.opt_denoiser, state.opt_policy) for g in opt.param_groups] == [3e-4, 3e-4]
+    assert state.iteration == 0 and state.wall_s == 0 and state.train_s == 0 and state.filter_active
+    assert state.kept_traj.tolist() == [True] * 4 and state.kept_rows.tolist() == [True] * 120
+    assert not any(p.requires_grad for net in (state.ema_denoiser, state.ema_policy) for p in net.parameters())
+    assert smile.Policy(3, 2).net[0].out_features == smile.Denoiser(3, 2, 10).linears[0].out_features == 128
+    with pytest.raises(ValueError, match=r"keys differ: \['spl_threshold'\]"):
+        state.load_state_dict({k: v for k, v in state.state_dict().items() if k != "spl_threshold"})
+
+
+def test_both_networks_take_adam_steps_of_their_learning_rate():
+    """App.: Adam for eps_theta and pi_phi at --lr. Adam's first step is lr * g / |g| per weight, so each weight with a
+    clear gradient moves by lr (3e-4 here: not torch's default 1e-3)."""
     obs, act, _ = tiny_problem()
-    state = smile.TrainState(smile.Args(hidden=16), OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
+    state = smile.TrainState(smile.Args(hidden=16, lr=3e-4), OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
     for net, update in ((state.denoiser, smile.update_denoiser), (state.policy, smile.update_policy)):
         before = [p.detach().clone() for p in net.parameters()]
         update(state, obs[:16], act[:16])
         for p, b in zip(net.parameters(), before):
             clear = p.grad.abs() > 1e-3
             assert clear.any()
-            torch.testing.assert_close((p.detach() - b).abs()[clear], torch.full((int(clear.sum()),), 1e-3),
-                                       rtol=1e-3, atol=0)
+            torch.testing.assert_close((p.detach() - b).abs()[clear], torch.full((int(clear.sum()),), 3e-4),
+                                       rtol=3e-3, atol=0)
 
 
 def test_ema_decay_0_every_iteration_is_the_live_networks(monkeypatch):
@@ -848,7 +874,7 @@ def test_train_logs_the_losses_every_100_iterations_and_counts_its_time(monkeypa
 def test_a_state_saved_and_loaded_mid_run_ends_as_the_uninterrupted_run(variant):
     """Exact resume: 15 iterations, state_dict through torch.save / torch.load(weights_only), a new TrainState, 15
     more, gives the 30-iteration run's weights, EMA copies, optimisers, generators, D and logs, bit for bit. SMILE
-    stops filtering at iteration 10 (a flag and eps_theta frozen); naive SPL has dropped 49 of 120 rows by 15."""
+    stops filtering at iteration 10 (a flag and eps_theta frozen); naive SPL has dropped about 40% of the rows by 15."""
     obs, act, traj_id = tiny_problem()
     args = smile.Args(batch_size=16, hidden=16, eval_every=5, filter_every=10, min_trajectories=2, ema_start=0,
                       ema_every=3, iterations=30, **variant)
