@@ -466,12 +466,15 @@ def test_policy_is_a_tanh_mlp_with_orthogonal_weights():
         assert (layer.bias == 0).all()
 
 
-def test_the_denoisers_time_embedding_is_the_authors_sinusoid():
+@pytest.mark.parametrize("obs_dim,act_dim", [(7, 3), (3, 1)])
+def test_the_denoisers_time_embedding_is_the_authors_sinusoid(obs_dim, act_dim):
     """t -> [sin(t w_k), cos(t w_k)] with w_k = 10000^(-k / (half - 1)), k < half = (obs_dim + act_dim) // 2 (the
     authors' SinusoidalPosEmb), one row per t = 0..T."""
-    w = [10000 ** (-k / 4) for k in range(5)]  # half = (7 + 3) // 2 = 5
+    half = (obs_dim + act_dim) // 2
+    w = [10000 ** (-k / (half - 1)) for k in range(half)]
     expected = torch.tensor([[math.sin(t * wk) for wk in w] + [math.cos(t * wk) for wk in w] for t in range(11)])
-    torch.testing.assert_close(smile.Denoiser(7, 3, T=10, hidden=16).t_sinusoid, expected.float(), rtol=0, atol=2e-6)
+    torch.testing.assert_close(smile.Denoiser(obs_dim, act_dim, T=10, hidden=16).t_sinusoid, expected.float(),
+                               rtol=0, atol=2e-6)
 
 
 def test_the_training_state_is_built_from_args():
@@ -488,6 +491,8 @@ def test_the_training_state_is_built_from_args():
     assert state.kept_traj.tolist() == [True] * 4 and state.kept_rows.tolist() == [True] * 120
     assert not any(p.requires_grad for net in (state.ema_denoiser, state.ema_policy) for p in net.parameters())
     assert smile.Policy(3, 2).net[0].out_features == smile.Denoiser(3, 2, 10).linears[0].out_features == 128
+    default = smile.TrainState(smile.Args(hidden=8), OBS_DIM, ACT_DIM, 4, 120, torch.device("cpu"))
+    assert isinstance(default.denoiser.act, torch.nn.GELU)  # the authors' paper-era activation
     with pytest.raises(ValueError, match=r"keys differ: \['spl_threshold'\]"):
         state.load_state_dict({k: v for k, v in state.state_dict().items() if k != "spl_threshold"})
 
@@ -894,6 +899,7 @@ def test_a_state_saved_and_loaded_mid_run_ends_as_the_uninterrupted_run(variant)
     smile.train(args, resumed, obs, act, traj_id)
     a, b = whole.state_dict(), resumed.state_dict()
     assert a.keys() == b.keys() and whole.filter_log == resumed.filter_log and len(whole.filter_log) > 0
+
     def same(x, y):
         if isinstance(x, torch.Tensor):
             return isinstance(y, torch.Tensor) and x.dtype == y.dtype and (torch.equal(x, y) or (
