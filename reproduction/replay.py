@@ -55,5 +55,6 @@ def load_run(run_dir, device="cpu", allow_unfinished: bool = False, allow_unveri
     stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below
     denoiser = smile.Denoiser(w["obs_dim"], w["act_dim"], args.T, args.hidden, stats, args.activation)
     policy = smile.Policy(w["obs_dim"], w["act_dim"], args.hidden, stats)
-    denoiser.load_state_dict(w["denoiser"]), policy.load_state_dict(w["policy"])
+    denoiser.load_state_dict(w["denoiser"])
+    policy.load_state_dict(w["policy"])
     return args, denoiser.to(device), policy.to(device)
