@@ -172,7 +172,8 @@ PROFILES = {
     # BC, ILEED, COIL and naive SPL (median rule) at 2e7 samples on six tasks, the checkpoint setup (mixtures of
     # real SAC policies, no added noise) at 2e7 on Hopper, HalfCheetah and Walker2d, GAIL and RIL-Co at their
     # default 1e6 env steps; Fig. 7 (5% and 14% expert data, SMILE at 2e7 against RIL-Co at 1e6, for "beats and is
-    # more stable than RIL-Co") on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
+    # more stable than RIL-Co", and against BC and w/o filtering at 2e7, where near-expert data are scarce so that
+    # "SMILE beats BC" can fail) on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
     # draw of its data set, with its SHA-256: main3's clean runs at the same commands are adopted where main5 made none
     # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours. Naive SPL with the paper's fixed
     # rule (Tab. 2 as the paper states it) runs at 2e6 samples; SMILE is scored against it at the same samples (its
@@ -185,8 +186,8 @@ PROFILES = {
         online=["gail", "rilco"], online_tasks=TASKS, online_seeds=[0, 1, 2, 3, 4], reverse_tasks=["Hopper-v4"],
         ckpt_tasks=["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
         ckpt_methods=["smile", "smile_no_filter", "bc", "ileed", "coil"],
-        fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco"], fraction_seeds=[0, 1, 2],
-        long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
+        fraction_tasks=["HalfCheetah-v4", "Walker2d-v4"], fraction_methods=["smile", "rilco", "bc", "smile_no_filter"],
+        fraction_seeds=[0, 1, 2], long_runs=[], fig5_task="Hopper-v4", smile_budget=[], baseline_budget=[], online_budget=[],
         fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3",
         reduced={k: ["--num-samples", "2e6"] for k in ("naive_spl", "reverse", "table2")},
         table2={"HalfCheetah-v4": ["smile", "naive_spl", "naive_reverse"], "Walker2d-v4": ["smile", "naive_spl"],

@@ -75,9 +75,10 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert len({r.out for r in main5}) == len(main5) and {r.seed for r in main5} == {0, 1, 2, 3, 4}
     assert {r.group for r in main5} == {"main", "checkpoints", "fraction0.05", "fraction0.14", "reverse", "table2"}
     assert {r.env for r in main5} == set(ex.TASKS)
-    fraction = [r for r in main5 if r.group.startswith("fraction")]  # Fig. 7: 3 seeds, SMILE and RIL-Co, 2 tasks
-    assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco") for s in (0, 1, 2)}
-    assert {ex.budget_of(r) for r in fraction if r.method == "smile"} == {2e7}
+    fraction = [r for r in main5 if r.group.startswith("fraction")]  # Fig. 7: 3 seeds, SMILE, RIL-Co, BC, w/o filtering
+    assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco", "bc", "smile_no_filter")
+                                                      for s in (0, 1, 2)}
+    assert {ex.budget_of(r) for r in fraction if r.method != "rilco"} == {2e7}
     short = [r for r in main5 if r.method == "naive_spl" or r.group in ("reverse", "table2")]  # Tab. 2 and Fig. 4
     assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5 if r not in short)
     assert {ex.budget_of(r) for r in short} == {2e6} and len([r for r in main5 if r.method == "naive_spl"]) == 45
