@@ -48,7 +48,9 @@ from pathlib import Path
 import numpy as np
 
 import smile
-from smile import ENVS, HERE, arg
+from plumbing import record
+from plumbing.record import ROOT as HERE
+from smile import ENVS, arg
 
 NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0)  # the authors' list
 DEMO_SEED_BASE = 10_000
@@ -133,7 +135,7 @@ def carry_over(args: Args) -> None:
             "made_by": f"python collect_demos.py --env {args.env} --carry-over-from {args.carry_over_from}"}
     (out_dir / "card.json").write_text(json.dumps(card, indent=1) + "\n")
     print(f"{args.env}: the {args.carry_over_from} expert returns {mean:.1f} +- {std:.1f} here ({src_mean:.1f} +- "
-          f"{src_std:.1f} on {args.carry_over_from}); wrote {smile.repo_path(out_dir / 'card.json')}")
+          f"{src_std:.1f} on {args.carry_over_from}); wrote {record.repo_path(out_dir / 'card.json')}")
 
 
 def load_actor(path: Path, env):
@@ -266,11 +268,11 @@ def train_expert(args: Args) -> None:
             self.bar.update(1)
             n = self.model.num_timesteps
             if n % every == 0:
-                smile.atomic_write(ckpt_dir / f"actor_{n}.pt", lambda p: export(self.model).save(str(p)))
-                smile.atomic_write(train_dir / "model.zip", lambda p: self.model.save(p))
-                smile.atomic_write(train_dir / "replay_buffer.pkl", lambda p: self.model.save_replay_buffer(p))
+                record.atomic_write(ckpt_dir / f"actor_{n}.pt", lambda p: export(self.model).save(str(p)))
+                record.atomic_write(train_dir / "model.zip", lambda p: self.model.save(p))
+                record.atomic_write(train_dir / "replay_buffer.pkl", lambda p: self.model.save_replay_buffer(p))
                 state["wall_s"] = wall_before + time.time() - t_start
-                smile.atomic_write(state_file, lambda p: p.write_text(json.dumps(state)))
+                record.atomic_write(state_file, lambda p: p.write_text(json.dumps(state)))
                 ep = [e["r"] for e in self.model.ep_info_buffer][-5:]
                 self.bar.write(f"checkpoint {n}: recent training return {np.mean(ep) if ep else float('nan'):.0f}")
             return True
@@ -288,7 +290,7 @@ def train_expert(args: Args) -> None:
           f"({args.eval_episodes} deterministic episodes)")
     actor.save(str(out_dir / "expert.pt"))
     state["steps_done"] = int(model.num_timesteps)
-    smile.atomic_write(state_file, lambda p: p.write_text(json.dumps(state)))
+    record.atomic_write(state_file, lambda p: p.write_text(json.dumps(state)))
     made_by, algorithm = recipe(args.env, state)
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=state["seed"], wall_s=wall,
                mean=mean, std=std, episodes=args.eval_episodes, source=made_by, algorithm=algorithm)
@@ -519,7 +521,7 @@ def collect(args: Args) -> Path:
     torch.set_num_threads(1)
     env = smile.make_env(args.env)
     name = args.setup if args.expert_fraction is None else f"{args.setup}_expert{args.expert_fraction:g}"
-    out = Path(args.out) if args.out else HERE / "data" / args.env / f"{name}.npz"
+    out = Path(args.out) if args.out else Path("data") / args.env / f"{name}.npz"  # under the working directory, as smile.py reads it
     if out.exists() and not args.force:
         raise SystemExit(f"error: {out} exists; pass --force to overwrite it or --out for another path")
     try:  # fail now, not after the rollouts
@@ -570,9 +572,9 @@ def collect(args: Args) -> Path:
     if ckpt_label is not None:
         data["traj_checkpoint"] = ckpt_label.astype(np.int64)
     out.parent.mkdir(parents=True, exist_ok=True)
-    smile.atomic_write(out, lambda p: np.savez_compressed(p, **data))  # a failed write (a full disk) leaves no file
+    record.atomic_write(out, lambda p: np.savez_compressed(p, **data))  # a failed write (a full disk) leaves no file
     groups = noise if ckpt_label is None else ckpt_label
-    print(f"wrote {smile.repo_path(out)}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
+    print(f"wrote {record.repo_path(out)}: {len(lengths)} trajectories, {lengths.sum()} transitions in {time.time() - t0:.0f}s")
     for g in np.unique(groups):
         m = groups == g
         label = f"noise {g:.2f}" if ckpt_label is None else f"checkpoint {int(g)}"
@@ -590,9 +592,9 @@ def to_minari(args: Args) -> None:
     from minari.data_collector import EpisodeBuffer
 
 
-    src = Path(args.from_npz or HERE / "data" / args.env / f"{args.setup}.npz")
+    src = Path(args.from_npz or Path("data") / args.env / f"{args.setup}.npz")
     if not src.exists():
-        raise SystemExit(f"error: no data set at {smile.repo_path(src)} (make it first: python collect_demos.py --env {args.env})")
+        raise SystemExit(f"error: no data set at {record.repo_path(src)} (make it first: python collect_demos.py --env {args.env})")
     with np.load(src) as f:
         data = {k: f[k] for k in f.files}
     ends = np.cumsum(data["traj_lengths"])
@@ -608,12 +610,12 @@ def to_minari(args: Args) -> None:
     try:
         minari.create_dataset_from_buffers(
             args.to_minari, buffers, env=env_id, algorithm_name="collect_demos.py",
-            description=f"{smile.repo_path(src)} of the SMILE reference implementation: {len(buffers)} trajectories "
+            description=f"{record.repo_path(src)} of the SMILE reference implementation: {len(buffers)} trajectories "
                         f"(labels in the step infos: {', '.join(k for k in smile.LABELS if k in data)}); each episode's last "
                         f"observation is stored twice (the .npz keeps no state after the last step)")
     except ValueError as e:  # a malformed id, or one the store already holds
         raise SystemExit(f"error: --to-minari {args.to_minari}: {e}")
-    print(f"wrote Minari data set {args.to_minari} ({len(buffers)} episodes) from {smile.repo_path(src)}; train on it with: "
+    print(f"wrote Minari data set {args.to_minari} ({len(buffers)} episodes) from {record.repo_path(src)}; train on it with: "
           f"python smile.py --dataset minari:{args.to_minari}")
 
 

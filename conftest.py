@@ -101,6 +101,4 @@ def outcome(out):
 
 
 def no_temporary_files(out):
-    import smile
-
-    return not [p for p in Path(out).iterdir() if p.name.startswith(smile.TMP_PREFIX)]
+    return not [p for p in Path(out).iterdir() if p.name.startswith(".tmp-")]

@@ -8,20 +8,15 @@ iterations the diffusion model tells, per demonstration, how many diffusion step
 the current policy, and the demonstrations that are not better than the policy are dropped
 (Sec. 3.3). No labels of expertise are used.
 
-    python smile.py --env HalfCheetah-v4 --dataset d.npz   # SMILE, paper defaults (Alg. 1)
-    python smile.py --env HalfCheetah-v4 --no-filter       # ablation: SMILE w/o filtering
-    python smile.py --env Hopper-v4 --naive-spl --seed 1   # ablation: naive self-paced learning
+    python smile.py --dataset d.npz                  # SMILE, the paper's defaults (Alg. 1)
+    python smile.py --dataset d.npz --no-filter      # ablation: SMILE w/o filtering
+    python smile.py --dataset d.npz --naive-spl      # ablation: naive self-paced learning (Tab. 2)
 
-This file alone needs torch, numpy, gymnasium[mujoco] and tqdm, and an .npz data set (the format of
-collect_demos.py). Inside the repository it also reads Minari and HDF5 data sets, makes the default
-data set with the shipped expert, and writes TensorBoard events (plumbing/, collect_demos.py).
-
-Top to bottom, as the paper: Args (App. "Hyperparameters"); diffusion_schedule, q_sample (Eq. 6-7);
-Denoiser, denoiser_loss (Eq. 8); Policy, policy_loss (Eq. 9-10); ema_step (Alg. 1); conditioned_q,
-predicted_steps (Eq. 13, Sec. 3.3); self_motivated_filter (Alg. 2); naive_spl_filter, reverse_sample
-(the appendix's ablations); TrainState and train (Alg. 1; evaluation and saving are hooks: the method
-does no I/O). Then what the paper leaves out: the data set, the evaluation, the run folder, and main,
-which runs one command line top to bottom.
+Needs torch, numpy, gymnasium[mujoco] and tqdm, and an .npz of demonstrations (collect_demos.py's format).
+Top to bottom: the hyperparameters (Args); the schedule and q_sample (Eq. 6-7); eps_theta and its loss
+(Eq. 8); pi_phi and its loss (Eq. 9-10); the conditioned Q-function, t(tau) and the filter (Eq. 13,
+Alg. 2); the appendix's ablations; TrainState and train (Alg. 1). Then what the paper leaves out: the
+command line, the data set, the evaluation, the run folder, and main, a run top to bottom.
 """
 
 from __future__ import annotations
@@ -29,6 +24,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import errno
 import fcntl
 import hashlib
 import io
@@ -37,14 +33,15 @@ import math
 import os
 import random
 import re
+import shutil
 import signal
+import stat
 import subprocess
 import sys
 import time
 import warnings
 import zipfile
 import zlib
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
@@ -55,162 +52,94 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
-HERE = Path(__file__).resolve().parent  # the repository (or the folder this file was copied to): data/, runs/
 ENVS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4")  # the paper's tasks
-EVAL_SEED = 100_000  # evaluation episode k starts from env seed 100_000 + k; demonstrations use 10_000+ (collect_demos.py)
+EVAL_SEED = 100_000  # evaluation episode k starts from env seed 100_000 + k (collect_demos.py's demonstrations: 10_000+)
 
 
-# === The command line: one flag per dataclass field =================================================
-def arg(default, help, valid=None, choices=None, flag=None, aliases=()):
-    """A dataclass field that is also a flag (--name, or --flag); `valid` is its range, a key of RANGES."""
-    return field(default=default, metadata={"help": help, "valid": valid, "choices": choices, "flag": flag,
-                                            "aliases": aliases})
+# --- Hyperparameters: the paper's defaults, each citing its source --------------------------------
+def arg(default, help, valid=None, choices=None, group="paper", hidden_aliases=()):
+    """A field of Args that is also a flag --name: `valid` names its range (RANGES), `group` its --help section."""
+    return field(default=default, metadata={"help": help, "valid": valid, "choices": choices, "group": group,
+                                            "hidden_aliases": hidden_aliases})
 
 
-RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf,
-          ">=1": lambda v: v >= 1, "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1,
-          "seed": lambda v: 0 <= v < 2**32}
-
-
-def check_ranges(obj):
-    """ValueError (a usage error) for the first field outside its declared range."""
-    for f in fields(obj):
-        v, valid = getattr(obj, f.name), f.metadata.get("valid")
-        if valid and v is not None and not RANGES[valid](v):
-            raise ValueError(f"--{flag_of(f)} must be {'in [0, 2^32)' if valid == 'seed' else valid} (got {v})")
-
-
-def flag_of(f) -> str:
-    return f.metadata.get("flag") or f.name.replace("_", "-")
-
-
-def parse_args(argv=None, cls=None, description=None):
-    """argparse built from the dataclass `cls` (default Args): one flag per field, booleans as --flag/--no-flag.
-    A ValueError from cls.__post_init__ (a value out of range) is a usage error: exit 2."""
-    cls = cls or Args
-    parser = argparse.ArgumentParser(description=description or __doc__.split("\n\n")[1],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in fields(cls):
-        names = [f"--{flag_of(f)}", *(f"--{a}" for a in f.metadata.get("aliases", ()))]
-        kw = {"help": f.metadata["help"].replace("%", "%%"), "default": f.default, "dest": f.name}
-        if f.type == "bool":
-            parser.add_argument(*names, action=argparse.BooleanOptionalAction, **kw)
-        elif f.type == "tuple":
-            parser.add_argument(*names, type=float, nargs="+", **kw)
-        else:
-            typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
-            parser.add_argument(*names, type=typ, choices=f.metadata.get("choices"), **kw)
-    try:
-        return cls(**vars(parser.parse_args(argv)))
-    except ValueError as e:
-        parser.error(str(e))
-
-
-def fail(message: str, code: int = 1):
-    """One line on stderr and exit `code` (1: bad input, 2: usage), no traceback; a progress bar is cleared first."""
-    with tqdm.external_write_mode(file=sys.stderr):
-        print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-# === Hyperparameters (the paper's defaults; every field cites its source) ===========================
 @dataclass
 class Args:
-    env: str | None = arg(None, "gymnasium MuJoCo task id, -v4 (the paper's) or -v5 (default: the one the data set "
-                          "records, else HalfCheetah-v4)")
-    dataset: str | None = arg(None, "demonstrations: an .npz (default data/<env>/noise.npz, made if missing), "
-                              "minari:<dataset_id> (local Minari store) or a D4RL-layout .hdf5")
-    seed: int = arg(0, "seed of the initial weights and of the batches, t and eps (torch), and of naive reverse's "
-                    "a_T (seed + 100000); the evaluation's start states are the same for every seed", "seed")
-    out: str | None = arg(None, "run folder (default runs/<env>/<variant>/seed<k>)")
-    force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
-    device: str = arg("auto", "'auto' (cuda if available, else cpu), 'cpu' or 'cuda'")
-    threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1")
-    allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env")
-    strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)")
-    tensorboard: str | None = arg(None, "also write progress.csv's scalars (return, losses, trajectories left) as "
-                                  "TensorBoard events to this folder")
-    # variants (the paper's ablations)
-    filtering: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)",
-                          flag="filter")
-    naive_reverse: bool = arg(False, "act by T-step denoising with eps_theta instead of pi_phi (App., Fig. 4)")
-    naive_spl: bool = arg(False, "naive self-paced learning: drop samples with loss below --spl-threshold (Tab. 2)")
-    spl_threshold: float = arg(0.01, "naive SPL: per-dimension MSE ||pi(s)-a||^2/|A| under which a sample is dropped (ours)", ">=0")
-    spl_rule: str = arg("fixed", "naive SPL's threshold: 'fixed' (--spl-threshold) or 'median': the median per-sample "
-                        "loss over D at the first pass, then fixed (ours; the paper gives no value)", choices=("fixed", "median"))
-    # policy-wise diffusion (Sec. 3.1, Appendix "Hyperparameters")
+    # policy-wise diffusion (Sec. 3.1, App. "Hyperparameters")
     T: int = arg(10, "T, number of diffusion steps (App.: 10)", ">=1")
     beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)", ">0")
     beta_end: float = arg(0.6, "beta_T (App.: to 0.6)", ">0")
-    authors_betas: bool = arg(False, "use the authors' arange(0.05, 0.6, 0.055), which stops at beta_T = 0.545")
-    denoiser_loss: str = arg("l1", "'l1' (App.: 'l1-norm performs better') or 'l2' (Eq. 8)", choices=("l1", "l2"))
-    hidden: int = arg(128, "hidden width of eps_theta and pi_phi (authors' code)", ">=1")
-    activation: str = arg("gelu", "eps_theta's activation between blocks: 'gelu' (the authors' paper-era code) or 'tanh' "
-                          "(ours, for the shortfall ablation)", choices=("gelu", "tanh"))
-    # one-step generator (Sec. 3.2)
-    posterior_weight: bool = arg(False, "Eq. 10 as written: distance of the posterior means, i.e. weight (beta_t^2/sigma_t^2)^2")
-    policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of a_0) or "
-                             "'action' (the demonstrated a_0 of the kept data, as BC does; ours, for the SMILE-vs-BC "
-                             "ablation)", choices=("one-shot", "action"))
-    normalize_obs: bool = arg(True, "standardise observations with the data set's mean and std inside both networks, "
-                              "as the BC baseline does (ours: the paper does not say; the authors' code feeds raw "
-                              "observations, --no-normalize-obs)")
+    denoiser_loss: str = arg("l1", "'l1': mean |.| over the action dimensions (App.: 'l1-norm performs better'), or "
+                             "'l2': the sum of squares of Eq. 8", choices=("l1", "l2"))
+    hidden: int = arg(128, "hidden width of eps_theta and pi_phi (the authors' code)", ">=1")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
     lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)", ">0")
-    denoiser_passes: int = arg(10, "loss passes of eps_theta per iteration, accumulated then one step (App., Alg. 1)", ">=1")
-    ema_decay: float = arg(0.995, "EMA decay of both networks (App.; authors' 0.995)", "[0,1)")
-    ema_every: int = arg(10, "iterations between EMA updates (Alg. 1, update_ema_every; authors' 10)", ">=1")
-    ema_start: int = arg(1000, "before this iteration the EMA copy is reset to the live weights (authors)", ">=0")
-    num_samples: float = arg(2e7, "budget in samples = iterations x batch_size (Alg. 1: 2e7)", ">0")
-    iterations: int | None = arg(None, "iterations (overrides --num-samples)", ">=1")
+    denoiser_passes: int = arg(10, "loss passes of eps_theta per iteration, accumulated, then one step (App., Alg. 1)",
+                               ">=1")
+    ema_decay: float = arg(0.995, "EMA decay of both networks (the authors' code; the paper gives none)", "[0,1)")
+    ema_every: int = arg(10, "iterations between EMA updates (Alg. 1's update_ema_every; the authors' 10)", ">=1")
+    ema_start: int = arg(1000, "before this iteration the EMA copy is reset to the live weights (the authors' code)",
+                         ">=0")
+    num_samples: float = arg(2e7, "budget in samples = iterations x batch size (Alg. 1: 2e7, i.e. 156,250 iterations "
+                             "of 128; about 20 min (HalfCheetah) to 85 min (Humanoid) of one CPU core)", ">0")
+    iterations: int | None = arg(None, "iterations, in place of --num-samples", ">=1")
     # self-motivated filtering (Sec. 3.3, Alg. 2)
-    filter_every: int = arg(2500, "iterations between filter passes (Sec. 4.3: 2500)", ">=1")
+    filter_every: int = arg(2500, "iterations between filter passes, the first at 2500 (Sec. 4.3: 2500)", ">=1")
     filter_threshold: int = arg(1, "drop a trajectory when its predicted step t(tau) <= this (App.: 1)", ">=0")
-    t0_candidate: bool = arg(True, "let t(tau) be 0: add the candidate t'=0, sigma_0 = 0 (Sec. 3.3)", aliases=("zero-sigma",))
+    t0_candidate: bool = arg(True, "let t(tau) be 0: the candidate t' = 0, sigma_0 = 0 (Sec. 3.3)",
+                             hidden_aliases=("zero-sigma",))
     min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)", ">=1")
-    freeze_denoiser: bool = arg(True, "stop training eps_theta once filtering stops (authors' paper-era code)")
+    freeze_denoiser: bool = arg(True, "stop training eps_theta once filtering stops (the authors' code)")
     # evaluation
-    eval_every: int = arg(2500, "iterations between evaluations, each followed by a save of the training state (authors: 2500)", ">=1")
-    eval_episodes: int = arg(10, "deterministic episodes per evaluation, run in parallel", ">=1")
-    max_episode_steps: int = arg(1000, "episode length limit of evaluation (capped by the task's own limit)", ">=1")
+    eval_every: int = arg(2500, "iterations between evaluations, each followed by a save (the authors' 2500)", ">=1")
+    eval_episodes: int = arg(10, "deterministic episodes per evaluation, run side by side", ">=1")
+    max_episode_steps: int = arg(1000, "episode length limit of an evaluation (capped by the task's own)", ">=1")
+    # the paper's ablations, and choices the paper leaves open
+    filtering: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)",
+                          group="ablations", hidden_aliases=("filter",))
+    naive_reverse: bool = arg(False, "act by T steps of denoising with eps_theta instead of pi_phi (App., Fig. 4)",
+                              group="ablations")
+    naive_spl: bool = arg(False, "naive self-paced learning: drop the samples whose loss is below the threshold "
+                          "(App., Tab. 2)", group="ablations")
+    spl_threshold: float = arg(0.01, "naive SPL: the per-dimension squared error ||pi(s) - a||^2 / |A| under which a "
+                               "sample is dropped (ours: the paper gives no value)", ">=0", group="ablations")
+    spl_rule: str = arg("fixed", "naive SPL's threshold: 'fixed' (--spl-threshold) or 'median', the median loss over "
+                        "D at the first pass, then fixed (ours)", choices=("fixed", "median"), group="ablations")
+    authors_betas: bool = arg(False, "the authors' arange(0.05, 0.6, 0.055), whose beta_T is 0.545",
+                              group="ablations")
+    activation: str = arg("gelu", "eps_theta's activation between its blocks: 'gelu' (the authors' code) or 'tanh' "
+                          "(ours)", choices=("gelu", "tanh"), group="ablations")
+    posterior_weight: bool = arg(False, "Eq. 10 as printed: the distance of the posterior means, i.e. the weight "
+                                 "(beta_t^2 / sigma_t^2)^2", group="ablations")
+    policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of "
+                             "a_0) or 'action' (the demonstrated a_0, as BC does; ours)", choices=("one-shot", "action"),
+                             group="ablations")
+    normalize_obs: bool = arg(True, "standardise s with the data set's mean and std inside both networks (ours: the "
+                              "paper does not say; the authors' code feeds raw s, --no-normalize-obs)", group="ablations")
+    # data and run
+    dataset: str | None = arg(None, "the demonstrations: an .npz in collect_demos.py's format (unset: "
+                              "data/<env>/noise.npz)", group="run")
+    env: str | None = arg(None, "gymnasium MuJoCo task id, -v4 as in the paper's tables or -v5 (unset: the id "
+                          "the data set records)", group="run")
+    seed: int = arg(0, "seed of the initial weights, of the batches, t and eps, and of naive reverse's a_T; the "
+                    "evaluation's start states are the same for every seed", "seed", group="run")
+    out: str | None = arg(None, "run folder (unset: runs/<env>/<method>/seed<k>, and _<iterations>it when the "
+                          "budget is not the default one)", group="run")
+    force: bool = arg(False, "start --out over, also a finished run or one of another configuration", group="run")
+    device: str = arg("auto", "'auto' (cuda if there is one), 'cpu' or 'cuda'", group="run")
+    threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1", group="run")
+    tensorboard: str | None = arg(None, "also write progress.csv's scalars as TensorBoard events to this folder "
+                                  "(the tensorboard package)", group="run")
 
     def __post_init__(self):
-        check_ranges(self)
-        if sum([not self.filtering, self.naive_reverse, self.naive_spl]) > 1:
-            raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
-        if not (self.beta_start <= self.beta_end and self.filter_threshold <= self.T):
-            raise ValueError(f"need --beta-start <= --beta-end and --filter-threshold <= T (= {self.T})")
-        check_env_id(self.env)
-        check_device(self.device)
+        check_args(self)  # ranges and combinations (the command line, below)
         self.variant = ("smile_no_filter" if not self.filtering else "naive_reverse" if self.naive_reverse
                         else "naive_spl" if self.naive_spl else "smile")
         self.iterations = self.iterations or int(math.ceil(self.num_samples / self.batch_size))  # Alg. 1: step*B < 2e7
 
 
-RENAMED = {"filter": "filtering", "zero_sigma": "t0_candidate"}  # fields as older runs' config.json and model.pt name them
-
-
-def check_env_id(env_id: str | None, what: str = "--env"):
-    """A plain task id Name-vN (never 'module:Name', which would make gymnasium import the module); pre-v4 MuJoCo
-    ids are refused before gymnasium's own (confusing) error about gymnasium-robotics."""
-    if env_id is None:
-        return
-    if not re.fullmatch(r"[A-Za-z][\w.\-/]*-v\d+", env_id):
-        raise ValueError(f"{what} {env_id!r} is not a task id of the form Name-vN (e.g. {ENVS[0]})")
-    m = re.fullmatch(r"(.+)-v([0-3])", env_id)
-    if m and m.group(1) in {e.split("-")[0] for e in ENVS}:
-        raise ValueError(f"{what} {env_id}: this implementation uses the MuJoCo -v4 tasks (try {m.group(1)}-v4)")
-
-
-def check_device(device: str):
-    if device not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", device):
-        raise ValueError(f"--device must be 'auto', 'cpu' or 'cuda', not {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
-
-
-# === Policy-wise diffusion (Sec. 3.1) ===============================================================
+# --- Policy-wise diffusion (Sec. 3.1) --------------------------------------------------------------
 def diffusion_schedule(T: int, beta_start: float, beta_end: float, authors_betas: bool = False):
     """beta_1..beta_T linear (App.), sigma_t = sqrt(sum_{k<=t} beta_k^2) (Eq. 7), index 0 is sigma_0 = 0."""
     if authors_betas:  # NOTE: the authors' arange excludes the end point: beta_T = 0.545, not 0.6
@@ -227,12 +156,12 @@ def q_sample(act_0, sigma_t, eps):
     return act_0 + sigma_t * eps  # Eq. 7
 
 
-# === Models: denoiser eps_theta(s, a_t, t) (Eq. 8) and one-step generator pi_phi(a|s) (Sec. 3.2) ====
+# --- Models: the denoiser eps_theta(s, a_t, t) (Eq. 8) and the one-step generator pi_phi(a|s) (Sec. 3.2)
 class Denoiser(nn.Module):
-    """eps_theta(s, a_t, t): MLP on [s, a_t] with a sinusoidal embedding of t added before each
-    block, LayerNorm in blocks 1-2, GELU (the authors' paper-era architecture).
-    The time path depends on t alone, and t takes T+1 values: it is computed once per forward for
-    the whole table of steps and indexed, instead of once per row."""
+    """eps_theta(s, a_t, t): three linear layers on [s, a_t], a sinusoidal embedding of t projected and added
+    before each, LayerNorm before the second and third, --activation (GELU) between them (the authors'
+    architecture). The time path depends on t alone, and t takes T+1 values: it is computed once per forward
+    for the whole table of steps and indexed, instead of once per row."""
 
     def __init__(self, obs_dim: int, act_dim: int, T: int, hidden: int = 128, obs_stats=None, activation: str = "gelu"):
         super().__init__()
@@ -246,23 +175,23 @@ class Denoiser(nn.Module):
         self.time_proj = nn.ModuleList(nn.Sequential(nn.GELU(), nn.Linear(in_dim, d)) for d in dims[:-1])
         self.norms = nn.ModuleList([nn.Identity()] + [nn.LayerNorm(d) for d in dims[1:-1]])
         self.linears = nn.ModuleList(nn.Linear(d_in, d_out) for d_in, d_out in zip(dims[:-1], dims[1:]))
-        self.act = nn.GELU() if activation == "gelu" else nn.Tanh()  # between the blocks
+        self.act = nn.GELU() if activation == "gelu" else nn.Tanh()  # between the layers
 
     def forward(self, obs, act_t, t):
         """(B, obs_dim), (B, act_dim), (B,) long -> predicted noise (B, act_dim)."""
         t_emb = self.time_mlp(self.t_sinusoid)  # (T+1, in_dim), indexed by t below
         h = torch.cat([standardise(self, obs), act_t], -1)  # (B, in_dim)
         for i, (proj, norm, linear) in enumerate(zip(self.time_proj, self.norms, self.linears)):
-            h = linear(norm(h + proj(t_emb).index_select(0, t)))  # (B, dims[i+1]); index_select: [t], 3-9x faster
+            h = linear(norm(h + proj(t_emb).index_select(0, t)))  # (B, dims[i+1])
             if i < len(self.linears) - 1:
                 h = self.act(h)
         return h
 
 
 class Policy(nn.Module):
-    """pi_phi(a|s): deterministic MLP obs -> 128 -> 128 -> act with Tanh, orthogonal init.
-    NOTE: the authors' policy has a Gaussian head whose log-std never gets a gradient and whose mean
-    is always used (in training, evaluation and filtering), so we keep the mean network only."""
+    """pi_phi(a|s): a deterministic MLP s -> hidden -> hidden -> a, Tanh between the layers, a linear output,
+    orthogonal init. NOTE: the authors' policy has a Gaussian head whose log-std never gets a gradient and
+    whose mean is always used (in training, evaluation and filtering), so we keep the mean network only."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 128, obs_stats=None):
         super().__init__()
@@ -289,7 +218,7 @@ def standardise(net: nn.Module, obs):
     return (obs - net.obs_mean) / net.obs_std if hasattr(net, "obs_mean") else obs
 
 
-# === Losses (Eq. 8, Eq. 10) =========================================================================
+# --- Losses (Eq. 8, Eq. 10) ------------------------------------------------------------------------
 def draw_t_eps(B: int, act_dim: int, T: int, gen, device):
     """t ~ U{1..T}, eps ~ N(0, I) for B rows (t = 0 is never drawn: sigma_0 = 0 has no noise to learn)."""
     return (torch.randint(1, T + 1, (B,), generator=gen, device=device),  # t
@@ -297,7 +226,8 @@ def draw_t_eps(B: int, act_dim: int, T: int, gen, device):
 
 
 def denoiser_loss(denoiser, obs, act_0, t, eps, sigmas, norm="l1"):
-    """Eq. 8: E ||eps - eps_theta(s, a_t, t)||, a_t = a_0 + sigma_t eps (Eq. 7). L1 by default (App.).
+    """Eq. 8: E ||eps - eps_theta(s, a_t, t)||, a_t = a_0 + sigma_t eps (Eq. 7). 'l1' (App.): the mean of |.| over the
+    rows and the action dimensions; 'l2': the squared norm (a sum over dimensions), averaged over the rows.
     Rows may hold several passes over the same batch: the mean over passes*B rows equals the average
     of the per-pass means, so one fused pass has the gradient of the accumulated passes (Alg. 1)."""
     act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7, (B, act_dim)
@@ -319,9 +249,9 @@ def posterior_mean(act_t, act_0, t, betas, sigmas):
 def policy_loss(policy, denoiser, obs, act_0, t, eps, betas, sigmas, posterior_weight=False, target="one-shot"):
     """Eq. 10: || mu_t(a_t, pi_phi(s)) - mu_t(a_t, a_t - sigma_t sg[eps_theta(s, a_t, t)]) ||^2.
     mu_t is linear in a_0, so this is (beta_t^2/sigma_t^2)^2 || pi_phi(s) - hat a_0 ||^2.
-    NOTE: like the authors we drop that weight by default (an L_simple-style MSE onto hat a_0);
-    --posterior-weight computes Eq. 10 as written. --policy-target action puts the demonstrated a_0
-    in place of hat a_0 (ours: BC's target inside SMILE, for the SMILE-vs-BC ablation)."""
+    NOTE: like the authors we drop that weight by default (an L_simple-style squared error onto hat a_0,
+    summed over the action dimensions); --posterior-weight computes Eq. 10 as printed. --policy-target action
+    puts the demonstrated a_0 in place of hat a_0 (ours: BC's target inside SMILE)."""
     act_t = q_sample(act_0, sigmas[t, None], eps)  # Eq. 7
     with torch.no_grad():  # stop-gradient on eps_theta (Sec. 3.2)
         act_0_hat = one_shot_estimate(denoiser, obs, act_t, t, sigmas) if target == "one-shot" else act_0  # (B, act_dim)
@@ -339,13 +269,14 @@ def ema_step(ema: nn.Module, model: nn.Module, iteration: int, start: int, decay
             ema.load_state_dict(model.state_dict())  # warm-up: follow the live weights
             return
         for p_ema, p in zip(ema.parameters(), model.parameters()):
-            p_ema.lerp_(p, 1 - decay)  # Alg. 1: theta_ema <- decay * theta_ema + (1 - decay) * theta
+            p_ema.lerp_(p, 1 - decay)  # theta_ema <- decay * theta_ema + (1 - decay) * theta
 
 
-# === Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2) ============================================
+# --- Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2) --------------------------------------------
 def conditioned_q(denoiser, obs, act, act_tilde, sigmas, chunk=8192):
-    """Eq. 13: Q_{t'}(a | a~, s) = -|| a - (a~ - sigma_t' eps_theta(s, a~, t')) ||^2 for t' = 0..T.
-    How well a~ denoised by t' steps lands on a. Returns (N, T+1); column 0 uses sigma_0 = 0."""
+    """Q_{t'}(a | a~, s) = -|| a - (a~ - sigma_t' eps_theta(s, a~, t')) ||^2 for t' = 0..T: how well a~ denoised
+    by t' steps lands on a. NOTE: this is the form the text gives after Eq. 13 (eps_theta rescaled by sigma_t'
+    into the one-shot estimate of a_0), not Eq. 13 as printed. Returns (N, T+1); column 0 uses sigma_0 = 0."""
     with torch.no_grad():
         N, T = len(obs), len(sigmas) - 1
         Q = torch.empty(N, T + 1, device=obs.device)
@@ -386,6 +317,7 @@ def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas
     return t_tau, (kept_traj if stop else keep), stop
 
 
+# --- The appendix's ablations: naive self-paced learning (Tab. 2) and naive reverse (Fig. 4) ----------
 def spl_loss(policy, obs, act):
     """Naive SPL's per-sample loss ||pi(s)-a||^2/|A| (N,); the EMA policy needs no gradient."""
     return (policy(obs) - act).pow(2).mean(-1)
@@ -410,7 +342,7 @@ def reverse_sample(denoiser, obs, betas, sigmas, gen=None):
         return act
 
 
-# === Training state (everything Alg. 1 changes) =====================================================
+# --- Training state: everything Alg. 1 changes ----------------------------------------------------
 class TrainState:
     """Everything Alg. 1 changes: networks, EMA copies, optimisers, random generators, the iteration,
     the current data set D (trajectories, and samples for naive SPL), the filter and freeze flags,
@@ -471,7 +403,7 @@ def acting_policy(state: TrainState, naive_reverse: bool = False):
     return state.ema_policy
 
 
-# === Alg. 1's steps =================================================================================
+# --- Alg. 1's steps --------------------------------------------------------------------------------
 def step_if_finite(opt, loss):
     """Backward and one Adam step, unless the loss is NaN/inf (the run then stops as diverged)."""
     if torch.isfinite(loss):
@@ -500,7 +432,7 @@ def update_policy(state: TrainState, obs, act_0, posterior_weight: bool = False,
 
 def update_emas(state: TrainState, start: int, decay: float):
     """Alg. 1's step_ema on both EMA copies. NOTE: once eps_theta is frozen its EMA copy stays as it is (the
-    authors' paper-era code), so the filter's and naive reverse's eps_theta stops changing with it."""
+    authors' code), so the filter's and naive reverse's eps_theta stops changing with it."""
     if state.train_denoiser:
         ema_step(state.ema_denoiser, state.denoiser, state.iteration, start, decay)
     ema_step(state.ema_policy, state.policy, state.iteration, start, decay)
@@ -508,7 +440,7 @@ def update_emas(state: TrainState, start: int, decay: float):
 
 def self_motivated_step(state: TrainState, actor, obs_all, act_all, traj_id, args: Args):
     """One filter pass of SMILE (Alg. 2) on D, logged per trajectory of D. When it stops filtering (Sec. 4.3),
-    eps_theta and its EMA copy freeze (the authors' paper-era code; --no-freeze-denoiser keeps them training)."""
+    eps_theta and its EMA copy freeze (the authors' code; --no-freeze-denoiser keeps them training)."""
     before = torch.nonzero(state.kept_traj).flatten().tolist()
     t_tau, kept, stop = self_motivated_filter(state.ema_denoiser, actor, obs_all, act_all, traj_id, state.kept_traj,
                                               state.sigmas, args.filter_threshold, args.min_trajectories, args.t0_candidate)
@@ -531,7 +463,7 @@ def naive_spl_step(state: TrainState, actor, obs_all, act_all, traj_id, args: Ar
     state.filter_active = bool(state.kept_rows.any())
 
 
-# === Alg. 1: the loop ===============================================================================
+# --- Alg. 1: the loop ------------------------------------------------------------------------------
 @dataclass
 class Hooks:
     """What train() calls out to. Each may read the TrainState; none changes it.
@@ -555,7 +487,7 @@ def record_evaluation(state: TrainState, hooks: Hooks, actor, args: Args, traj_i
     if state.losses:
         state.loss_mean, state.losses = tuple(map(float, np.mean(state.losses, 0))), []
     state.progress.append(progress_row(it, it * args.batch_size, returns, int(state.kept_traj.sum()),
-                                              len(samples_of_d(state, traj_id)), *state.loss_mean, state.wall_s))
+                                       len(samples_of_d(state, traj_id)), *state.loss_mean, state.wall_s))
 
 
 def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks = Hooks()) -> str:
@@ -594,7 +526,8 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
         evaluated = it % args.eval_every == 0 or it == args.iterations
         if evaluated:
             record_evaluation(state, hooks, actor, args, traj_id, clock)
-        if state.filter_active and it % args.filter_every == 0 and it < args.iterations:  # Alg. 1: filter every 2500
+        # Alg. 1 filters every 2500 iterations; as in the authors' code, not at step 0 and not after the last step
+        if state.filter_active and it % args.filter_every == 0 and it < args.iterations:
             filter_step(state, actor, obs_all, act_all, traj_id, args)  # Alg. 2
             rows_of_d = samples_of_d(state, traj_id)
         if evaluated:
@@ -602,61 +535,139 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
     return "finished"
 
 
+# --- The command line: one flag per field of Args, in groups ------------------------------------------
+GROUPS = {"paper": "the paper's hyperparameters", "ablations": "the paper's ablations and our options",
+          "run": "data and run"}
+RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf,
+          ">=1": lambda v: v >= 1, "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1,
+          "seed": lambda v: 0 <= v < 2**32}
 
 
-# === The data set: the .npz of collect_demos.py, checked before anything is written =================
+def check_ranges(obj):
+    """ValueError (a usage error) for the first field outside its declared range."""
+    for f in fields(obj):
+        v, valid = getattr(obj, f.name), f.metadata.get("valid")
+        if valid and v is not None and not RANGES[valid](v):
+            raise ValueError(f"--{f.name.replace('_', '-')} must be {'in [0, 2^32)' if valid == 'seed' else valid} "
+                             f"(got {v})")
+
+
+def check_args(args: Args):
+    """Ranges, one variant at a time, the schedule's order, a plain task id and a device that exists."""
+    check_ranges(args)
+    if sum([not args.filtering, args.naive_reverse, args.naive_spl]) > 1:
+        raise ValueError("choose at most one of --no-filter, --naive-reverse, --naive-spl")
+    if not (args.beta_start <= args.beta_end and args.filter_threshold <= args.T):
+        raise ValueError(f"need --beta-start <= --beta-end and --filter-threshold <= T (= {args.T})")
+    check_env_id(args.env)
+    check_device(args.device)
+
+
+def check_env_id(env_id: str | None, what: str = "--env"):
+    """A plain task id Name-vN (never 'module:Name', which would make gymnasium import the module); pre-v4 MuJoCo
+    ids are refused before gymnasium's own (confusing) error about gymnasium-robotics."""
+    if env_id is None:
+        return
+    if not re.fullmatch(r"[A-Za-z][\w.\-/]*-v\d+", env_id):
+        raise ValueError(f"{what} {env_id!r} is not a task id of the form Name-vN (e.g. {ENVS[0]})")
+    m = re.fullmatch(r"(.+)-v([0-3])", env_id)
+    if m and m.group(1) in {e.split("-")[0] for e in ENVS}:
+        raise ValueError(f"{what} {env_id}: this implementation uses the MuJoCo -v4 tasks (try {m.group(1)}-v4)")
+
+
+def check_device(device: str):
+    if device not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", device):
+        raise ValueError(f"--device must be 'auto', 'cpu' or 'cuda', not {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
+
+
+def parse_args(argv=None, cls=None, description=None, groups=GROUPS):
+    """argparse built from the dataclass `cls` (default Args), one flag per field in its group's section: a boolean
+    on by default is --flag/--no-flag, one off by default is --flag. A ValueError from cls.__post_init__ (a value
+    out of range) is a usage error: exit 2."""
+    cls = cls or Args
+    parser = argparse.ArgumentParser(description=description or __doc__.split("\n\n")[1].replace("\n", " "),
+                                     usage="%(prog)s [--dataset D.npz] [--env ENV] [options]")
+    sections = {key: parser.add_argument_group(title) for key, title in groups.items()}
+    for f in fields(cls):
+        flag, hidden = f"--{f.name.replace('_', '-')}", [f"--{a}" for a in f.metadata.get("hidden_aliases", ())]
+        group, kw = sections[f.metadata.get("group", "paper")], {"default": f.default, "dest": f.name}
+        shown = f.metadata["help"].replace("%", "%%") + ("" if f.default in (None, False) else f" (default: {f.default:g})"
+                                                          if isinstance(f.default, float) else f" (default: {f.default})")
+        if f.type == "bool" and f.default:
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=shown, **kw)
+            for alias in hidden:  # an older spelling, accepted but not listed
+                parser.add_argument(alias, f"--no-{alias[2:]}", action=argparse.BooleanOptionalAction,
+                                    dest=f.name, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        elif f.type == "bool":
+            group.add_argument(flag, *hidden, action="store_true", help=shown, **kw)
+        elif f.type == "tuple":
+            group.add_argument(flag, *hidden, type=float, nargs="+", help=shown, **kw)
+        else:
+            typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
+            group.add_argument(flag, *hidden, type=typ, choices=f.metadata.get("choices"), help=shown, **kw)
+    try:
+        return cls(**vars(parser.parse_args(argv)))
+    except ValueError as e:
+        parser.error(str(e))
+
+
+def fail(message: str, code: int = 1):
+    """One line on stderr and exit `code` (1: bad input or a failed save, 2: usage), no traceback."""
+    with tqdm.external_write_mode(file=sys.stderr):
+        print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def say(line: str):
+    """A line on stdout; when stdout is closed (`| head`), one note on stderr and the run goes on without it."""
+    try:
+        print(line, flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more reaches the closed pipe
+        print("note: stdout is closed; the run goes on (its progress is in its folder's progress.csv)",
+              file=sys.stderr)
+
+
+# --- The data set: collect_demos.py's .npz, checked before anything is written ------------------------
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
 LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")  # per trajectory, if a data set has them: SMILE reads none
-MINARI = "minari:"
-OUT_OF_SCALE, TAIL = 1e4, 0.001  # see out_of_scale_rows
-FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
 
 
 def open_data(args, extra=()) -> tuple:
-    """Step 1 of a run: read the data set and make its task, both checked; resolves --env, --dataset and --out."""
+    """Step 1 of a run: the data set and its task, both checked; resolves --env, --dataset and --out."""
     if args.dataset is None:
-        args.env = args.env or ENVS[0]
-    env = make_env(args.env) if args.env else None  # a task that cannot be made: said before any data is made
-    if args.dataset is None:
-        args.dataset = str(default_dataset(args.env))
-    if not (str(args.dataset).startswith(MINARI) or Path(args.dataset).suffix in (".hdf5", ".h5")
-            or Path(args.dataset).exists()):
-        fail(f"no data set at {args.dataset}. Make one with:\n    python collect_demos.py --env {args.env or 'ENV'}"
-             f"   (or pass --dataset PATH)")
+        if args.env is None:
+            fail("pass --dataset D.npz (made by: python collect_demos.py --env ENV), or --env ENV to read "
+                 "data/ENV/noise.npz", 2)
+        args.dataset = str(Path("data") / args.env / "noise.npz")
+    env = make_env(args.env) if args.env else None  # a task that cannot be made: said before the data is read
+    if not (str(args.dataset).startswith("minari:") or Path(args.dataset).suffix in (".hdf5", ".h5")
+            or Path(args.dataset).is_file()):
+        fail(f"no data set at {args.dataset}: make one with python collect_demos.py --env {args.env or 'ENV'}, or "
+             f"pass --dataset PATH")
     data = read_demonstrations(args.dataset)
     data_env = recorded_env(data, args.dataset)
     args.env = args.env or data_env
     if args.env is None:
         fail(f"--dataset {args.dataset} records no env id: pass --env", 2)
-    args.out = args.out or str(HERE / "runs" / args.env / args.variant / f"seed{args.seed}")
+    default_budget = args.iterations == math.ceil(type(args).num_samples / args.batch_size)
+    args.out = args.out or str(Path("runs") / args.env / args.variant /
+                               f"seed{args.seed}{'' if default_budget else f'_{args.iterations}it'}")
     env = env or make_env(args.env)
-    return env, check_demonstrations(data, env, args.dataset, data_env, extra, args.allow_env_mismatch, args.strict)
-
-
-def default_dataset(env_id: str) -> Path:
-    """data/<env>/noise.npz, made with the shipped expert when it is missing (collect_demos.py, in the repository)
-    before anything is seeded, so a first run gives the numbers of every later one."""
-    path, script = HERE / "data" / env_id / "noise.npz", HERE / "collect_demos.py"
-    if path.exists():
-        return path
-    if not (script.exists() and (HERE / "experts" / env_id).is_dir()):
-        fail(f"no data set at {repo_path(path)}: pass --dataset PATH (an .npz); making the default one needs "
-             f"collect_demos.py and experts/{env_id}/ of the repository (python collect_demos.py --env {env_id})", 2)
-    print(f"{repo_path(path)} is missing: making it with the shipped expert (python collect_demos.py --env {env_id})")
-    if subprocess.run([sys.executable, str(script), "--env", env_id]).returncode != 0 or not path.exists():
-        fail(f"collect_demos.py could not make {repo_path(path)} (its error is above)")
-    return path
+    return env, check_demonstrations(data, env, args.dataset, data_env, extra)
 
 
 def read_demonstrations(source) -> dict:
-    """The arrays of a data set: an .npz here; minari:<id> and D4RL-layout .hdf5 files through the repository's
-    plumbing/formats.py (imported only for them). Any problem: one line, exit 1."""
-    if str(source).startswith(MINARI) or Path(source).suffix in (".hdf5", ".h5"):
+    """The arrays of an .npz data set (no pickles); a Minari id or a D4RL .hdf5 through the repository's
+    plumbing/formats.py, imported only for them. Any problem: one line, exit 1."""
+    if str(source).startswith("minari:") or Path(source).suffix in (".hdf5", ".h5"):
         try:
             from plumbing import formats
         except ImportError:
-            fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/formats.py of the repository "
-                 f"(and minari, h5py); this file alone reads the .npz of collect_demos.py", 2)
+            fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/formats.py of the repository; "
+                 f"this file alone reads .npz files", 2)
         try:
             return formats.read(source, LABELS)
         except ValueError as e:
@@ -685,9 +696,9 @@ def recorded_env(data: dict, source) -> str | None:
     return str(env_id)
 
 
-def check_demonstrations(data, env, source, data_env=None, extra=(), allow_env_mismatch=False, strict=False) -> dict:
+def check_demonstrations(data, env, source, data_env=None, extra=()) -> dict:
     """The arrays checked against env's spaces, floats as float32; `extra` names per-trajectory keys a caller needs
-    (the baselines), None where absent. A problem is one line and exit 1; doubtful data is a warning."""
+    (the baselines), None where absent. A problem is one line and exit 1."""
     if missing := [k for k in DATA_KEYS if k not in data]:
         fail(f"{source} lacks {missing}; expected the collect_demos.py format")
     env_id, (obs, act, lengths) = env.spec.id, (data[k] for k in ("observations", "actions", "traj_lengths"))
@@ -702,9 +713,10 @@ def check_demonstrations(data, env, source, data_env=None, extra=(), allow_env_m
         fail(f"{source} holds no trajectory (traj_lengths has shape {lengths.shape})")
     if not np.issubdtype(lengths.dtype, np.number) or not np.all(np.isfinite(lengths)) or np.any(lengths != np.round(lengths)):
         fail(f"{source}: traj_lengths must be whole numbers")
-    lengths = data["traj_lengths"] = lengths.astype(np.int64)
-    if (lengths < 1).any() or lengths.sum() != N:
-        fail(f"{source}: traj_lengths sum to {lengths.sum()} (min {lengths.min()}), not N = {N} transitions of >= 1 step")
+    whole = [int(n) for n in lengths.tolist()]  # Python ints: a sum that cannot overflow
+    if min(whole) < 1 or sum(whole) != N:
+        fail(f"{source}: traj_lengths sum to {sum(whole)} (min {min(whole)}), not N = {N} transitions of >= 1 step")
+    data["traj_lengths"] = np.array(whole, dtype=np.int64)
     for k in ("observations", "actions", "rewards"):
         if not (np.issubdtype(data[k].dtype, np.integer) or np.issubdtype(data[k].dtype, np.floating)):
             fail(f"{source}: {k} is not real-valued ({data[k].dtype})")
@@ -715,56 +727,13 @@ def check_demonstrations(data, env, source, data_env=None, extra=(), allow_env_m
     if N < 2:
         fail(f"{source} holds {N} transition: the observations' standard deviation needs at least 2")
     for k in extra:
-        if k in data and data[k].shape != (len(lengths),):
-            fail(f"{source}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(lengths)},)")
+        if k in data and data[k].shape != (len(whole),):
+            fail(f"{source}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(whole)},)")
     expert = data.get("expert_return")
     if expert is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
         fail(f"{source}: expert_return must be one number, not {np.asarray(expert).dtype} of shape {np.shape(expert)}")
-    if data_env and data_env != env_id and not allow_env_mismatch:
-        fail(f"{source} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to "
-             f"train on it anyway")
-    warn = lambda line: print(f"warning: {line}", file=sys.stderr)  # noqa: E731  (doubtful data: the run goes on)
-    if outliers := out_of_scale_rows(data["observations"]):
-        line = (f"{source}: {outliers[0]} of {N} rows hold observations far out of scale in column(s) {outliers[1]}: "
-                f"they set the standard deviation that standardises every row, squashing all other rows toward 0")
-        if strict:
-            fail(line + " (--strict)")
-        warn(f"{line}; check the data (--strict refuses it)")
-    low, high = env.action_space.low, env.action_space.high
-    if far := float(np.mean(np.abs(data["actions"] - (high + low) / 2) > FAR_OUTSIDE * (high - low) / 2)):
-        warn(f"{100 * far:.2f}% of the action entries in {source} lie more than {FAR_OUTSIDE:g}x the box's "
-             f"half-width outside {env_id}'s action box: check the data's action scale")
-    if data_env and data_env != env_id:
-        warn(f"{source} was made for {data_env}, training on {env_id} (--allow-env-mismatch)")
-    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "out_of_scale": outliers,
+    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "env_id": data_env,
             "expert_return": float(expert) if expert is not None and np.isfinite(expert) else None}
-
-
-def out_of_scale_rows(obs: np.ndarray):
-    """(rows, columns) where a few rows dominate a column's spread, else None: a column whose std is more than
-    OUT_OF_SCALE times its std without its TAIL (0.1%) most extreme rows, that one not 0 (a column constant but for
-    a few contacts is data). The shipped experts' data sets reach 621 (Humanoid's contact forces); a glitch of 1e6
-    in 5 of 4132 rows of a unit column gives 3.5e4. The rows counted lie over 100 robust deviations out."""
-    N = len(obs)
-    k = max(1, int(np.ceil(TAIL * N)))
-    if N <= k + 1:
-        return None
-    with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():  # near float32's limit: inf
-        warnings.simplefilter("ignore", RuntimeWarning)  # a constant column has no rows left for the robust std
-        dev = np.abs(obs - np.median(obs, axis=0))  # (N, obs_dim)
-        cutoff = np.partition(dev, N - k, axis=0)[N - k]  # per column: the k-th largest deviation
-        robust = np.nanstd(np.where(dev < cutoff, obs, np.nan), axis=0)
-        trips = (robust > 0) & (obs.std(axis=0) > OUT_OF_SCALE * robust)
-    if not trips.any():
-        return None
-    return int((dev[:, trips] > 100 * robust[trips]).any(axis=1).sum()), np.flatnonzero(trips).tolist()
-
-
-def divergence_advice(data: dict) -> str:
-    """What to try after a non-finite loss: the data when it has rows far out of scale, else the step size."""
-    if data.get("out_of_scale"):
-        return "the data set has observation rows far out of scale (the warning at the start): check the data"
-    return "the last finite weights are kept; try a lower --lr"
 
 
 def as_tensors(data: dict, device):
@@ -774,17 +743,15 @@ def as_tensors(data: dict, device):
     return torch.as_tensor(data["observations"], device=device), torch.as_tensor(data["actions"], device=device), traj_id
 
 
-# === The task and its evaluation: deterministic episodes, the same start states at every evaluation ===
+# --- The task and its evaluation: deterministic episodes, the same start states at every evaluation ------
 def make_env(env_id: str, **kwargs):
-    """gym.make of a flat continuous (Box) task, or one line and exit 2. -v4 (the paper's tables) gets one note
-    instead of gymnasium's deprecation warning, MuJoCo's XML warning ('settotalmass') one note instead of one per env."""
+    """gym.make of a flat continuous (Box) task, or one line and exit 2. MuJoCo's warnings about a task's XML
+    ('settotalmass') become one note instead of one per env."""
     warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
     import mujoco  # gymnasium[mujoco]
 
     mujoco.set_mju_user_warning(lambda message: note(f"MuJoCo: {message.split(':')[0]} (harmless here: it concerns how "
                                                      "the task's XML is written, the compiled model is the task's own)"))
-    if env_id.endswith("-v4"):
-        note(f"{env_id} is the task version of the paper's tables (gymnasium would suggest -v5)")
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:
@@ -837,12 +804,11 @@ def evaluate(policy, envs: list, device, seed: int = EVAL_SEED) -> np.ndarray:
     return np.array(returns)
 
 
-# === The run folder: one writer, whole files after any kill, exact resume ===========================
+# --- The run folder: one writer, state.pt its one commit point -------------------------------------------
 PROGRESS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
             "denoiser_loss", "policy_loss", "wall_s"]  # one row per evaluation, every method
 FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]  # one row per trajectory per filter pass
-TMP_PREFIX, CHECKSUMS, LOCK = ".tmp-", "checksums.json", ".lock"
-IN_USE = "is in use by process"  # the refusal's words, which the launcher looks for
+FULL = {errno.ENOSPC: "the disk is full", errno.EDQUOT: "the disk quota is used up", errno.EFBIG: "a file is too large"}
 
 
 def progress_row(iteration, samples, returns, n_traj, n_trans, d_loss, p_loss, wall_s) -> list:
@@ -850,32 +816,10 @@ def progress_row(iteration, samples, returns, n_traj, n_trans, d_loss, p_loss, w
             f"{p_loss:.5f}", f"{wall_s:.1f}"]
 
 
-def repo_path(path) -> str:
-    """A path as runs record it: relative to the repository where it lies inside it (also behind a link)."""
-    for p in (Path(os.path.abspath(path)), Path(path).resolve()):
-        if p.is_relative_to(HERE):
-            return str(p.relative_to(HERE))
-    return str(path)
-
-
-def recorded_argv(argv) -> list:
-    """A command line as runs record it: paths repo-relative, a package's module (baselines/__main__.py) as -m."""
-    argv = list(argv)
-    if argv and argv[0].endswith(".py"):
-        script = Path(repo_path(argv[0]))
-        if not script.is_absolute() and len(script.parts) > 1:
-            argv = ["-m", ".".join(script.with_suffix("").parts).removesuffix(".__main__"), *argv[1:]]
-    return [repo_path(a) if os.path.isabs(a) else a for a in argv]
-
-
-def git_commit() -> str:
-    """HEAD of the repository this file lies in, "-dirty" with uncommitted changes; "unknown" outside one."""
-    try:
-        git = lambda *a: subprocess.run(["git", *a], cwd=HERE, capture_output=True, text=True, timeout=5)  # noqa: E731
-        head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no").stdout.strip()
-        return head.stdout.strip() + ("-dirty" if dirty else "") if head.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+def csv_text(header, rows) -> str:
+    buf = io.StringIO(newline="")
+    csv.writer(buf).writerows([header, *rows])
+    return buf.getvalue()
 
 
 def strict_json(obj) -> str:
@@ -888,198 +832,189 @@ def strict_json(obj) -> str:
     return json.dumps(clean(obj), indent=1, allow_nan=False) + "\n"
 
 
-def read_json(path):
-    """The parsed file, or None if it is missing, truncated or not JSON."""
+def torch_bytes(obj) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def npz_bytes(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def load_torch(raw: bytes, name: str):
+    """A torch file's contents, trusted by what it carries: a zip whose every record matches its CRC-32, loaded with
+    weights_only (tensors, numbers, strings, lists and dicts: no code runs). ValueError names what is wrong."""
     try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def file_sha256(path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
-
-
-def dataset_sha256(source) -> str:
-    """SHA-256 of a data set: its file, or for minari:<id> its files in the store (plumbing/formats.py)."""
-    if str(source).startswith(MINARI):
-        from plumbing import formats  # read_demonstrations has imported it already
-
-        return formats.source_sha256(source)
-    return file_sha256(source)
-
-
-def atomic_write(path, write):
-    """write(tmp) then rename: after a kill at any moment `path` is the old file or the new one, whole. The temporary
-    name carries the writer's PID, so the next writer removes one left by a SIGKILL."""
-    path = Path(path)
-    tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
+        with zipfile.ZipFile(io.BytesIO(raw)) as z:
+            damaged = z.testzip()
+    except Exception as e:  # noqa: BLE001  (a damaged directory fails in many ways: BadZipFile, UnicodeDecodeError...)
+        raise ValueError(f"{name} is not a whole torch file ({type(e).__name__})") from None
+    if damaged is not None:
+        raise ValueError(f"{name} is damaged (its record {damaged} fails its CRC-32)")
     try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_text(path, text: str):
-    atomic_write(path, lambda p: p.write_text(text))
-
-
-def unverified(path) -> str | None:
-    """Why a run file's bytes cannot be trusted (no record in checksums.json, or another SHA-256), or None."""
-    recorded = (read_json(Path(path).parent / CHECKSUMS) or {}).get(Path(path).name)
-    if not isinstance(recorded, list):
-        return f"cannot verify {Path(path).name}: no SHA-256 recorded for it in {CHECKSUMS} (missing or unreadable)"
-    return None if file_sha256(path) in recorded else f"{Path(path).name} does not match its SHA-256 in {CHECKSUMS}"
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # alive, another user's
-    return True
-
-
-def take_lock(out) -> int:
-    """One writer per run folder: an exclusive flock on out/.lock for the life of the descriptor; a second process
-    gets exit 2 with the live PID. Retried for half a second, so that the launcher's look (a shared lock taken and
-    given back at once) is no writer."""
-    try:
-        fd = os.open(Path(out) / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as e:
-        fail(f"cannot use --out {repo_path(out)}: {e.strerror or e}", 2)
-    for _ in range(10):
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            break
-        except BlockingIOError:
-            time.sleep(0.05)
-    else:
-        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
-        os.close(fd)
-        fail(f"{repo_path(out)} {IN_USE} {text or '(starting)'}: another run writes there; wait for it to end, "
-             f"or choose another --out", 2)
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    return fd
+        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (weights_only refuses a pickle of code with one of many errors)
+        raise ValueError(f"{name} does not load as weights ({type(e).__name__}: {str(e)[:120].splitlines()[0]})") from None
 
 
 class RunFolder:
-    """One run's folder, with one writer (the lock, until close). A finished run is never overwritten without
+    """One run's folder, opened once: every file is read and written through the folder's descriptor, so a rename
+    or a replaced path never sends a write elsewhere; one writer, by an exclusive flock on that descriptor (no lock
+    file to remove or to replace by a link); each file whole, by a temporary and os.replace. state.pt is the run:
+    written last at every save, the other files are rendered from it. A finished run is never overwritten without
     --force, nor an unfinished run of another configuration; an unfinished run of the same one is resumed."""
 
-    FILES = ("config.json", "progress.csv", "filter.csv", "summary.json", "eval.npz", "model.pt", "state.pt",
-             "model.zip", "vecnormalize.pkl", CHECKSUMS)
-    IGNORED = {"out", "device", "threads", "force", "allow_env_mismatch", "strict", "tensorboard"}  # keys that do
-    # not change what a run computes
+    FILES = ("config.json", "progress.csv", "filter.csv", "eval.npz", "model.pt", "state.pt", "summary.json",
+             "checksums.json")  # checksums.json: the record of earlier versions, ignored and cleared with --force
+    IGNORED = {"out", "device", "threads", "force", "tensorboard"}  # config keys that do not change the computation
 
-    def __init__(self, out, config: dict, force: bool = False):
-        self.out, self.resume = Path(out), False
+    def __init__(self, out, config: dict, force: bool = False, extra_files=()):
+        self.out, self.resume, self.files = Path(out), False, (*self.FILES, *extra_files)
+        made = not self.out.exists()
         try:
             self.out.mkdir(parents=True, exist_ok=True)
+            self.fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as e:
-            fail(f"cannot use --out {repo_path(self.out)}: {e.strerror or e}", 2)
-        self.lock = take_lock(self.out)  # before anything is read or written
+            fail(f"cannot use --out {out}: {e.strerror or e}", 2)
         try:
+            self.lock()
             self.open(config, force)
         except BaseException:
             self.close()
+            if made:
+                shutil.rmtree(self.out, ignore_errors=True)  # a folder this start made and could not use
             raise
 
+    def lock(self):
+        """The exclusive flock, retried for half a second (the launcher's look, a shared lock given back at once)."""
+        for _ in range(10):
+            try:
+                return fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                time.sleep(0.05)
+            except OSError as e:  # ENOLCK: a file system without locks
+                fail(f"cannot lock {self.out} ({e.strerror}): one writer cannot be ensured there; use a local --out", 2)
+        fail(f"{self.out} is in use by another run: wait for it to end, or choose another --out", 2)
+
     def open(self, config: dict, force: bool):
-        for tmp in self.out.glob(f"{TMP_PREFIX}*"):  # left by a SIGKILL mid-write; a live writer's stay
-            pid = tmp.name[len(TMP_PREFIX):].split("-", 1)[0]
-            if not (pid.isdigit() and pid_alive(int(pid))):
-                tmp.unlink(missing_ok=True)
-        exists = any((self.out / f).exists() for f in self.FILES)
-        if exists and force:
-            for f in self.FILES:
-                (self.out / f).unlink(missing_ok=True)
-        elif exists:
-            status = (read_json(self.out / "summary.json") or {}).get("status")
-            if status is not None and status != "interrupted":
-                fail(f"{self.out} holds a run that ended with status {status!r}; pass --force to overwrite it "
+        names = [f for f in self.files if self.kind(f) is not None]
+        if names and force:
+            for f in (*names, *(f".tmp-{n}" for n in self.files)):
+                self.remove(f)
+        elif names:
+            summary = self.read_json("summary.json")
+            status = summary.get("status") if isinstance(summary, dict) else None
+            if isinstance(status, str) and status != "interrupted":
+                fail(f"{self.out} holds a run that ended with status {status!r}; pass --force to start it over "
                      f"or choose another --out", 2)
-            diff = self.differences(read_json(self.out / "config.json"), config)
-            if diff:
+            if diff := self.differences(self.read_json("config.json"), config):
                 fail(f"{self.out} holds an unfinished run of another configuration (differs in: {', '.join(diff)}); "
                      f"pass --force to start it over or choose another --out", 2)
-            self.resume = (self.out / "state.pt").exists()
+            self.resume = self.kind("state.pt") is not None
         if not self.resume:
-            write_text(self.out / "config.json", strict_json(config))
+            self.write("config.json", strict_json(config))
 
     def close(self):
-        """Give up the folder's lock: another process may write there now."""
-        if self.lock is not None:
-            os.close(self.lock)  # closing the descriptor drops the flock
-        self.lock = None
+        """Give up the folder: closing its descriptor drops the lock, and another process may write there."""
+        if getattr(self, "fd", None) is not None:
+            os.close(self.fd)
+        self.fd = None
 
     @classmethod
     def differences(cls, old, new) -> list:
-        if old is None:
+        if not isinstance(old, dict):
             return ["config.json (missing or unreadable)"]
-        old = {RENAMED.get(k, k): v for k, v in old.items()}
         # the data set is the same when its SHA-256 is: the path it was spelled with (../d.npz) does not count
         keys = (set(old) | set(new)) - cls.IGNORED - {"argv", "git_commit", "device_used", "versions", "dataset"}
         return sorted(k for k in keys if json.dumps(old.get(k)) != json.dumps(new.get(k)))
 
-    def save_torch(self, name, obj):
-        """torch.save, atomically, once its SHA-256 is in checksums.json beside the hash of the file on disk now: the
-        record always holds the file on disk, whatever kill comes between the two renames."""
-        buf = io.BytesIO()
-        torch.save(obj, buf)
-        data, path = buf.getvalue(), self.out / name
-        sums = read_json(self.out / CHECKSUMS) or {}
-        sums[name] = [hashlib.sha256(data).hexdigest(), *([file_sha256(path)] if path.exists() else [])]
-        write_text(self.out / CHECKSUMS, strict_json(sums))
-        atomic_write(path, lambda p: p.write_bytes(data))
+    def kind(self, name) -> str | None:
+        """'file', 'other' (a link, a folder, a device...) or None (absent), never following a link."""
+        try:
+            mode = os.stat(name, dir_fd=self.fd, follow_symlinks=False).st_mode
+        except FileNotFoundError:
+            return None
+        return "file" if stat.S_ISREG(mode) else "other"
+
+    def remove(self, name):
+        if self.kind(name) is None:
+            return
+        try:
+            os.unlink(name, dir_fd=self.fd)
+        except IsADirectoryError:
+            shutil.rmtree(name, dir_fd=self.fd)
+        except PermissionError:  # Linux says EPERM for unlink of a directory
+            shutil.rmtree(name, dir_fd=self.fd)
+
+    def read(self, name) -> bytes:
+        """A regular file's bytes (no link followed, no wait on a pipe or a device); ValueError otherwise."""
+        try:
+            fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=self.fd)
+        except OSError as e:
+            raise ValueError(f"{name} cannot be read ({e.strerror})") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise ValueError(f"{name} is not a regular file")
+        with os.fdopen(fd, "rb") as f:
+            return f.read()
+
+    def read_json(self, name):
+        """The parsed file, or None if it is missing, not a regular file, truncated or not JSON."""
+        try:
+            return json.loads(self.read(name))
+        except ValueError:
+            return None
+
+    def write(self, name, data: bytes | str):
+        """data into `name`, whole: a temporary in the folder, then os.replace. A full disk, a used-up quota or a file
+        too large: one line, exit 1, the files as the last whole save left them."""
+        tmp, raw = f".tmp-{name}", data.encode() if isinstance(data, str) else data
+        try:
+            self.remove(tmp)  # one writer: a temporary here is a leftover of a killed one, or something planted
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644, dir_fd=self.fd)
+            with os.fdopen(fd, "wb") as f:
+                f.write(raw)
+            if self.kind(name) == "other":
+                self.remove(name)  # a folder or a link where the run keeps its file: the run's file replaces it
+            os.replace(tmp, name, src_dir_fd=self.fd, dst_dir_fd=self.fd)
+        except BaseException as e:
+            try:
+                os.unlink(tmp, dir_fd=self.fd)
+            except OSError:
+                pass
+            if isinstance(e, OSError) and e.errno in FULL:
+                fail(f"{FULL[e.errno]} while saving {name} in {self.out}; the last save is whole: make room and rerun "
+                     f"the same command to resume")
+            raise
 
     def load_state(self):
-        """The saved training state (tensors, numbers, strings, lists and dicts only: no code runs), or None with a
-        warning when state.pt is unreadable, unverifiable or damaged: the run then starts over."""
-        path = self.out / "state.pt"
+        """The saved training state, or None with one line when state.pt is unusable: the run then starts over."""
         try:
-            problem = unverified(path)
-            if problem is None:
-                return torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001 - any unreadable state: start over
-            problem = f"{path.name} is unreadable ({type(e).__name__}: {str(e)[:120].splitlines()[0]})"
-        print(f"warning: {problem}; starting {repo_path(self.out)} over", file=sys.stderr)
-        return None
+            return load_torch(self.read("state.pt"), "state.pt")
+        except ValueError as e:
+            print(f"warning: {e}; starting {self.out} over", file=sys.stderr)
+            return None
 
-    def save(self, progress, returns: dict, model=None, state=None, filter_log=None, key="iterations"):
-        """One evaluation's files, each whole: progress.csv, filter.csv, eval.npz ({key: returns}), model.pt (the
-        weights to use) and, last, state.pt (what a resume needs). A full disk: one line, exit 1; the last save
-        stays whole, so the rerun resumes from there."""
-        try:
-            write_text(self.out / "progress.csv", csv_text(PROGRESS, progress))
-            if filter_log is not None:
-                write_text(self.out / "filter.csv", csv_text(FILTER_LOG, filter_log))
-            keys = sorted(returns)
-            atomic_write(self.out / "eval.npz", lambda p: np.savez(p, **{key: np.array(keys, dtype=np.int64),
-                                                                        "returns": np.stack([returns[k] for k in keys])}))
-            if model is not None:
-                self.save_torch("model.pt", model)
-            if state is not None:
-                self.save_torch("state.pt", state)
-        except OSError as e:
-            if e.errno != 28:  # ENOSPC
-                raise
-            fail(f"disk full while saving in {repo_path(self.out)}; the last save is whole: free space and rerun the "
-                 f"same command to resume", 1)
-
-    def write_json(self, name, obj):
-        write_text(self.out / name, strict_json(obj))
+    def save(self, files: dict, state=None):
+        """One save: each of `files` ({name: bytes or text}) whole, then state.pt (a dict), the commit point."""
+        for name, data in files.items():
+            self.write(name, data)
+        if state is not None:
+            self.write("state.pt", torch_bytes(state))
 
 
-def csv_text(header, rows) -> str:
-    buf = io.StringIO(newline="")
-    csv.writer(buf).writerows([header, *rows])
-    return buf.getvalue()
+def rendered_files(saved: dict, args: Args, obs_dim: int, act_dim: int) -> dict:
+    """progress.csv, filter.csv, eval.npz and model.pt (the EMA weights to use), rendered from a TrainState's
+    state_dict: what a save writes before state.pt, and what a resume and an interruption write again."""
+    its = sorted(saved["evals"])
+    return {"progress.csv": csv_text(PROGRESS, saved["progress"]), "filter.csv": csv_text(FILTER_LOG, saved["filter_log"]),
+            "eval.npz": npz_bytes(iterations=np.array(its, dtype=np.int64),
+                                  returns=np.stack([np.asarray(saved["evals"][i]) for i in its])),
+            "model.pt": torch_bytes({"denoiser": saved["ema_denoiser"], "policy": saved["ema_policy"],
+                                     "obs_dim": obs_dim, "act_dim": act_dim, "args": asdict(args)})}
 
 
 class Interrupted(BaseException):
@@ -1090,40 +1025,18 @@ class Interrupted(BaseException):
         self.signum, self.exit_code = signum, 128 + signum
 
 
-class StopSignals:
-    """SIGINT and SIGTERM stop a run cleanly (exit 130 / 143), never inside `held()` (a save): there they wait."""
+def stop_on_signals() -> dict:
+    """From now on SIGINT and SIGTERM raise Interrupted, once: the stop that follows is not interrupted again.
+    Returns the handlers it replaced, which main puts back at its end (a notebook keeps its Ctrl-C)."""
+    def interrupt(signum, frame):
+        ignore_signals()
+        raise Interrupted(signum)
+    return {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def __init__(self):
-        self.pending, self.depth, self.old, self.stopping = None, 0, {}, False
 
-    def _handler(self, signum, frame):
-        if self.stopping:
-            return  # a second signal while the first one's stop is under way
-        if self.depth:
-            self.pending = signum  # raised when the save in progress is complete
-        else:
-            self.stopping = True
-            raise Interrupted(signum)
-
-    def __enter__(self):
-        for s in (signal.SIGINT, signal.SIGTERM):
-            self.old[s] = signal.signal(s, self._handler)
-        return self
-
-    def __exit__(self, *exc):
-        for s, h in self.old.items():
-            signal.signal(s, h)
-
-    @contextmanager
-    def held(self):
-        self.depth += 1
-        try:
-            yield
-        finally:
-            self.depth -= 1
-            if not self.depth and self.pending is not None and not self.stopping:
-                signum, self.pending, self.stopping = self.pending, None, True
-                raise Interrupted(signum)
+def ignore_signals():
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
 
 
 def seed_everything(seed: int):
@@ -1137,13 +1050,33 @@ def pick_device(device: str):
     return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
 
 
+def git_commit() -> str:
+    """HEAD of the git checkout this file lies in, "-dirty" with uncommitted changes; "unknown" outside one."""
+    try:
+        git = lambda *a: subprocess.run(["git", *a], cwd=Path(__file__).resolve().parent, capture_output=True,  # noqa: E731
+                                        text=True, timeout=5)
+        head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no").stdout.strip()
+        return head.stdout.strip() + ("-dirty" if dirty else "") if head.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def file_sha256(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
 def run_config(args, device, **extra) -> dict:
-    """config.json: every argument (paths repo-relative), the data set's SHA-256, argv, commit, versions."""
-    sha = dataset_sha256(args.dataset)
+    """config.json: every argument, the data set's SHA-256, the command line, the code's commit, the versions."""
+    if str(args.dataset).startswith("minari:"):
+        from plumbing import formats  # read_demonstrations has imported it already
+
+        sha = formats.source_sha256(args.dataset)
+    else:
+        sha = file_sha256(args.dataset)
     versions = {"torch": torch.__version__, "gymnasium": gym.__version__, "numpy": np.__version__}
-    return {**asdict(args), "dataset": repo_path(args.dataset), "out": repo_path(args.out), "dataset_sha256": sha,
-            "variant": args.variant, "argv": recorded_argv(sys.argv), "git_commit": git_commit(),
-            "device_used": str(device), "versions": versions, **extra}
+    return {**asdict(args), "dataset_sha256": sha, "variant": args.variant, "argv": sys.argv,
+            "git_commit": git_commit(), "device_used": str(device), "versions": versions, **extra}
 
 
 def summary(args, status: str, evals: dict, iteration: int, samples: int, wall_s: float, train_s: float, **extra):
@@ -1159,128 +1092,6 @@ def summary(args, status: str, evals: dict, iteration: int, samples: int, wall_s
             "train_iterations_per_s": iteration / train_s if train_s > 0 else None, **extra}
 
 
-def closing_line(summary: dict, n_traj: int, expert_return: float | None, out) -> str:
-    """How the run ended: final and best return, the expert's, the normalised score (final - random) / (expert -
-    random) where results/random_returns.json is there, what is left of D, and where."""
-    if summary.get("final_return_mean") is None:
-        return f"{summary['status']} before the first evaluation; wrote {repo_path(out)}"
-    final, best = summary["final_return_mean"], summary["best_return_mean"]
-    random = ((read_json(HERE / "results" / "random_returns.json") or {}).get(summary["env"]) or {}).get("mean")
-    line = (f"{summary['status']} at iteration {summary['iterations']} ({summary['samples']:.2e} samples): final return "
-            f"{final:.1f} +- {summary['final_return_std']:.1f}, best {best:.1f} (iteration {summary['best_iteration']})")
-    if expert_return is not None:
-        line += f"; expert {expert_return:.1f}"
-        if random is not None and expert_return != random:
-            line += f", normalised {(final - random) / (expert_return - random):.3f}"
-    left = summary.get("n_trajectories_final")
-    return line + (f"; {left} of {n_traj} trajectories left" if left is not None else "") + f"; wrote {repo_path(out)}"
-
-
-def open_tensorboard(logdir, resume: bool):
-    """--tensorboard DIR: the repository's plumbing/tensorboard.py, imported only for the flag."""
-    try:
-        from plumbing.tensorboard import TensorBoard
-    except ImportError:
-        fail("--tensorboard needs plumbing/tensorboard.py of the repository (and the tensorboard package)", 2)
-    try:
-        return TensorBoard(logdir, PROGRESS, resume)
-    except ImportError:
-        fail("--tensorboard needs the tensorboard package (pip install -r requirements.txt)", 2)
-    except (OSError, ValueError) as e:
-        fail(f"--tensorboard {logdir}: {e}", 2)
-
-
-# === One run of the command line, top to bottom =====================================================
-def main(args: Args) -> dict:
-    """Train and evaluate one run; write config.json, progress.csv, filter.csv, eval.npz, model.pt, state.pt (all
-    atomically, at every evaluation) and summary.json. Resumes an unfinished run in --out. Exit 1 on divergence,
-    130 / 143 on SIGINT / SIGTERM (the summary then tells the last save)."""
-    env, data = open_data(args)  # 1. the data set and its task, checked before anything is written
-    torch.set_num_threads(args.threads)
-    seed_everything(args.seed)  # 2. seed: the initial weights below come from it
-    device = pick_device(args.device)
-    obs_all, act_all, traj_id = as_tensors(data, device)  # (N, obs_dim), (N, act_dim), (N,)
-    obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None  # as the BC baseline
-    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device, obs_stats)
-    config = run_config(args, device)
-    if args.tensorboard and Path(args.tensorboard).exists() and not Path(args.tensorboard).is_dir():
-        fail(f"--tensorboard {args.tensorboard} is a file: it needs a folder (made if missing)", 2)
-    with StopSignals() as signals:
-        with signals.held():
-            folder = RunFolder(args.out, config, args.force)
-        try:
-            try:
-                if folder.resume and (saved := folder.load_state()) is not None:  # 3. or resume it
-                    try:
-                        state.load_state_dict(saved)
-                    except (ValueError, KeyError, RuntimeError) as e:
-                        fail(f"{repo_path(folder.out)}/state.pt: {str(e).splitlines()[0]}; pass --force to start over")
-                    print(f"resuming {repo_path(folder.out)} from iteration {state.iteration}", file=sys.stderr)
-                board = open_tensorboard(args.tensorboard, folder.resume) if args.tensorboard else None
-                status = train_with_hooks(args, state, (obs_all, act_all, traj_id), data, folder, signals, board, device)
-                code = int(status == "diverged")
-            except Interrupted as stop:
-                status, code = "interrupted", stop.exit_code
-            if status == "interrupted":
-                saved = folder.load_state() if (folder.out / "state.pt").exists() else None  # what is on disk
-                print(f"\ninterrupted ({signal.Signals(code - 128).name}) at iteration {saved['iteration'] if saved else 0}"
-                      f" (the last save): rerun the same command to resume; progress so far is in {folder.out}",
-                      file=sys.stderr)
-            else:
-                saved = state.state_dict()
-            with signals.held():  # 4. the summary
-                result = {**summary_of(args, saved, status), "git_commit": config["git_commit"]}
-                folder.write_json("summary.json", result)
-        finally:
-            folder.close()
-    if status != "interrupted":
-        print(closing_line(result, len(data["traj_lengths"]), data["expert_return"], folder.out))
-    if code:
-        raise SystemExit(code)
-    return result
-
-
-def train_with_hooks(args, state, tensors, data, folder, signals, board, device) -> str:
-    """train() with a progress bar, evaluation episodes and saves as its hooks; its status."""
-    eval_envs, bar = [], None
-
-    def evaluate_and_print(state, policy):
-        returns = evaluate(policy, eval_envs, device)
-        n_traj, it = int(state.kept_traj.sum()), state.iteration
-        bar.set_postfix(ret=f"{returns.mean():.0f}", trajs=n_traj, refresh=False)
-        bar.write(f"iter {it:7d}  samples {it * args.batch_size:.2e}  return {returns.mean():8.1f} +- "
-                  f"{returns.std():6.1f}  trajectories {n_traj}")
-        return returns
-
-    def save(state, with_state=True):
-        model = {"denoiser": state.ema_denoiser.state_dict(), "policy": state.ema_policy.state_dict(),
-                 "obs_dim": tensors[0].shape[1], "act_dim": tensors[1].shape[1], "args": asdict(args)}
-        with signals.held():  # a signal now waits until every file is whole
-            folder.save(state.progress, state.evals, model, state.state_dict() if with_state else None, state.filter_log)
-            if board is not None:
-                board.write(state.progress)
-
-    advice = divergence_advice(data)  # the loop's one line is divergence: say what to try
-    hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
-                  log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr))
-    try:
-        with signals.held():  # a signal waits: raised in MuJoCo's compiler callback it would abort the process
-            bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
-                       mininterval=2, smoothing=0.02)
-            eval_envs += make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)
-        status = train(args, state, *tensors, hooks)
-        if status == "diverged":
-            save(state, with_state=False)  # the last finite weights and the log so far
-        return status
-    finally:
-        if bar is not None:
-            bar.close()
-        for env in eval_envs:
-            env.close()
-        if board is not None:
-            board.close()
-
-
 def summary_of(args: Args, saved: dict | None, status: str) -> dict:
     """summary.json from a TrainState.state_dict() (None: nothing was saved yet)."""
     saved = saved or {"evals": {}, "iteration": 0, "wall_s": 0.0, "train_s": 0.0, "kept_traj": None}
@@ -1289,6 +1100,117 @@ def summary_of(args: Args, saved: dict | None, status: str) -> dict:
     return summary(args, status, evals, saved["iteration"], saved["iteration"] * args.batch_size,
                    saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
                    kept_trajectories=kept, **({"spl_threshold": saved.get("spl_threshold")} if args.naive_spl else {}))
+
+
+def closing_line(result: dict, n_traj: int, expert_return: float | None, out) -> str:
+    """How the run ended: final and best return, the expert's (if the data set records it), what is left of D, where."""
+    if result.get("final_return_mean") is None:
+        return f"{result['status']} before the first evaluation; wrote {out}"
+    line = (f"{result['status']} at iteration {result['iterations']} ({result['samples']:.2e} samples): final return "
+            f"{result['final_return_mean']:.1f} +- {result['final_return_std']:.1f}, best "
+            f"{result['best_return_mean']:.1f} (iteration {result['best_iteration']})")
+    if expert_return is not None:
+        line += f"; expert {expert_return:.1f}"
+    left = result.get("n_trajectories_final")
+    return line + (f"; {left} of {n_traj} trajectories left" if left is not None else "") + f"; wrote {out}"
+
+
+# --- One run of the command line, top to bottom ---------------------------------------------------------
+def main(args: Args) -> dict:
+    """Train and evaluate one run in --out: config.json, then at every evaluation progress.csv, filter.csv, eval.npz,
+    model.pt and, last, state.pt; at the end summary.json. An unfinished run there is resumed from its state.pt.
+    Exit 1 on divergence, 130 / 143 on SIGINT / SIGTERM (then the files are those of the last save)."""
+    env, data = open_data(args)  # 1. the data set and its task, checked before anything is written
+    torch.set_num_threads(args.threads)
+    seed_everything(args.seed)  # 2. seed: the initial weights below come from it
+    device = pick_device(args.device)
+    obs_all, act_all, traj_id = as_tensors(data, device)  # (N, obs_dim), (N, act_dim), (N,)
+    obs_stats = (obs_all.mean(0), obs_all.std(0) + 1e-3) if args.normalize_obs else None  # as the BC baseline
+    state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device, obs_stats)
+    dims = (obs_all.shape[1], act_all.shape[1])
+    eval_envs = make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)  # 3. the evaluation's episodes
+    if args.tensorboard and Path(args.tensorboard).exists() and not Path(args.tensorboard).is_dir():
+        fail(f"--tensorboard {args.tensorboard} is a file: it needs a folder (made if missing)", 2)
+    if args.tensorboard:  # an extra of the repository, imported only for its flag
+        try:
+            from plumbing.tensorboard import TensorBoard
+        except ImportError:
+            fail("--tensorboard needs plumbing/tensorboard.py of the repository and the tensorboard package", 2)
+    config = run_config(args, device)
+    folder, status, code, bar, board = None, "interrupted", 0, None, None
+    handlers = stop_on_signals()  # from here on (MuJoCo has compiled its models) a signal ends the run at once
+    try:
+        folder = RunFolder(args.out, config, args.force)  # 4. the run folder: its lock, a resume or a start
+        if folder.resume and (saved := folder.load_state()) is not None:
+            try:
+                state.load_state_dict(saved)
+            except (ValueError, KeyError, RuntimeError, TypeError) as e:
+                fail(f"{folder.out}/state.pt: {str(e).splitlines()[0]}; pass --force to start over")
+            print(f"resuming {folder.out} from iteration {state.iteration}", file=sys.stderr)
+            folder.save(rendered_files(saved, args, *dims))  # the other files, as the state has them
+        if args.tensorboard:
+            board = TensorBoard(args.tensorboard, PROGRESS, folder.resume)
+
+        def evaluate_and_print(state, policy):
+            returns = evaluate(policy, eval_envs, device)
+            with tqdm.external_write_mode():
+                say(f"iter {state.iteration:7d}  samples {state.iteration * args.batch_size:.2e}  return "
+                    f"{returns.mean():8.1f} +- {returns.std():6.1f}  trajectories {int(state.kept_traj.sum())}")
+            return returns
+
+        def save(state):
+            saved = state.state_dict()
+            folder.save(rendered_files(saved, args, *dims), saved)
+            if board is not None:
+                board.write(state.progress)
+
+        bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
+                   mininterval=2, smoothing=0.02)
+        advice = "the last finite weights are kept; check the data's scale or try a lower --lr"
+        hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
+                      log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr))
+        status = train(args, state, obs_all, act_all, traj_id, hooks)  # 5. Alg. 1
+        ignore_signals()  # the run is over: what is left is its summary
+        if status == "diverged":
+            save(state)  # the last finite weights and the log so far
+        code = int(status == "diverged")
+        saved = state.state_dict()
+    except Interrupted as stop:
+        code = stop.exit_code
+        saved = None if folder is None or folder.kind("state.pt") is None else folder.load_state()  # the last save
+        if saved is not None:
+            folder.save(rendered_files(saved, args, *dims))  # every file as the last save has it
+        if bar is not None:
+            bar.close()
+        print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): rerun the "
+              f"same command to resume{f'; progress so far is in {folder.out}' if folder else ''}", file=sys.stderr)
+    except BaseException:  # a one-line error (SystemExit) or a bug: the folder is given up as the last save left it
+        if folder is not None:
+            folder.close()
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        for e in eval_envs:
+            e.close()
+        if board is not None:
+            board.close()
+    try:
+        if folder is None:
+            raise SystemExit(code)
+        result = {**summary_of(args, saved, status), "git_commit": config["git_commit"]}
+        folder.write("summary.json", strict_json(result))  # 6. the summary, rendered from the state
+        folder.close()
+    finally:
+        for s, handler in handlers.items():  # the caller's handlers again
+            signal.signal(s, handler)
+    if status != "interrupted":
+        say(closing_line(result, len(data["traj_lengths"]), data["expert_return"], folder.out))
+    if code:
+        raise SystemExit(code)
+    return result
 
 
 if __name__ == "__main__":

@@ -19,11 +19,13 @@ its paper or official code: docs/baselines.md.
 from __future__ import annotations
 
 import copy
+import io
 import math
+import pickle
+import signal
 import sys
 import time
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field, fields, make_dataclass
 
 import numpy as np
 import torch
@@ -32,6 +34,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import smile
+from plumbing import record
 from smile import arg
 
 ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
@@ -41,21 +44,10 @@ ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 # Hyperparameters
 # ---------------------------------------------------------------------------------------------
 @dataclass
-class Args:
+class Hyperparameters:
     algo: str = arg("bc", f"one of {', '.join(ALGOS)}")
-    env: str | None = arg(None, "gymnasium MuJoCo task id, -v4 or -v5 (default: the one the data set records, else "
-                          "HalfCheetah-v4)")
-    dataset: str | None = arg(None, "demonstrations: an .npz (default data/<env>/noise.npz), minari:<dataset_id> or a "
-                              "D4RL-layout .hdf5")
-    seed: int = arg(0, "random seed", "seed")
-    out: str | None = arg(None, "run folder (default runs/<env>/<algo>/seed<k>)")
-    force: bool = arg(False, "overwrite a finished run, or an unfinished one of another configuration, in --out")
-    device: str = arg("auto", "'auto', 'cpu' or 'cuda'")
-    threads: int = arg(1, "torch CPU threads", ">=1")
-    allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env")
-    strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)")
-    tensorboard: str | None = arg(None, "also write progress.csv's scalars (return, losses, trajectories left) as "
-                                  "TensorBoard events to this folder")
+    allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env", group="run")
+    strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)", group="run")
     eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)", ">=1")
     eval_episodes: int = arg(10, "deterministic evaluation episodes", ">=1")
     max_episode_steps: int = arg(1000, "evaluation episode limit", ">=1")
@@ -104,8 +96,14 @@ class Args:
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))
 
 
+# the data and run flags are smile.py's own (--dataset, --env, --seed, --out, --force, --device, --threads, --tensorboard)
+Args = make_dataclass("Args", [(f.name, f.type, field(default=f.default, metadata=f.metadata))
+                               for f in fields(smile.Args) if f.metadata["group"] == "run"], bases=(Hyperparameters,))
+
+
 def parse_args(argv=None) -> Args:
-    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0])
+    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0],
+                            groups={"paper": "the baselines' hyperparameters (docs/baselines.md)", "run": "data and run"})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -115,25 +113,35 @@ class RunLog:
     """smile.py's files, columns and summary for every method, in a smile.RunFolder; progress.csv,
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
 
-    def __init__(self, args: Args, env, act_fn, device, signals, data):
+    def __init__(self, args: Args, env, act_fn, device, data, model_of=None):
         config = smile.run_config(args, device, samples_are="environment steps" if args.algo in (
             "gail", "rilco") else "updates x batch size")
-        self.args, self.signals, self.commit, self.act_fn, self.device = args, signals, config["git_commit"], act_fn, device
-        with signals.held():
-            self.folder = smile.RunFolder(args.out, config, args.force)
-        self.board = smile.open_tensorboard(args.tensorboard, self.folder.resume) if args.tensorboard else None
+        self.args, self.commit, self.act_fn, self.device = args, config["git_commit"], act_fn, device
+        self.model_of = model_of  # the weights for model.pt from a saved training state (offline methods)
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
         self.eval_envs = smile.make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)
         self.n_traj, self.expert_return = len(data["traj_lengths"]), data["expert_return"]
+        smile.stop_on_signals()  # from here on (the tasks' models are compiled) a signal stops the run at once
+        self.folder = smile.RunFolder(args.out, config, args.force, extra_files=("model.zip", "vecnormalize.pkl"))
+        self.board = None
+        if args.tensorboard:
+            from plumbing.tensorboard import TensorBoard
+
+            self.board = TensorBoard(args.tensorboard, smile.PROGRESS, self.folder.resume)
 
     def resume_state(self):
-        """The saved training state of an unfinished run of this configuration, or None."""
+        """The saved training state of an unfinished run of this configuration, or None; the other files are
+        written again from it."""
         saved = self.folder.load_state() if self.folder.resume else None
         if saved is not None:
-            self.rows, self.wall_before = saved["log_rows"], saved["log_wall_s"]
-            self.evals = {int(k): (it, np.asarray(r)) for k, (it, r) in saved["log_evals"].items()}
+            self.restore_log(saved)
             print(f"resuming {self.folder.out} at {saved['log_rows'][-1][1]} samples", file=sys.stderr)
         return saved
+
+    def restore_log(self, saved):
+        self.rows, self.wall_before = saved["log_rows"], saved["log_wall_s"]
+        self.evals = {int(k): (it, np.asarray(r)) for k, (it, r) in saved["log_evals"].items()}
+        self.folder.save(self.files(self.model_of(saved) if self.model_of else None))
 
     def wall_s(self):
         return self.wall_before + time.time() - self.t_start
@@ -147,15 +155,31 @@ class RunLog:
               f"  trajectories {n_traj}")
         return returns
 
+    def files(self, model=None) -> dict:
+        """progress.csv, eval.npz ({samples, returns}) and the policy (model: a dict for torch.save)."""
+        keys = sorted(self.evals)
+        files = {"progress.csv": smile.csv_text(smile.PROGRESS, self.rows),
+                 "eval.npz": smile.npz_bytes(samples=np.array(keys, dtype=np.int64),
+                                             returns=np.stack([self.evals[k][1] for k in keys]))}
+        return {**files, **({"model.pt": smile.torch_bytes(model)} if model is not None else {})}
+
     def save(self, model=None, state=None):
-        """progress.csv, eval.npz, the policy (model: a dict for torch.save) and the training state, each whole."""
-        with self.signals.held():
-            self.folder.save(self.rows, {k: r for k, (_, r) in self.evals.items()}, model,
-                             None if state is None else {**state, "log_rows": self.rows, "log_wall_s": self.wall_s(),
-                                                         "log_evals": {k: (it, torch.from_numpy(r)) for k, (it, r)
-                                                                       in self.evals.items()}}, key="samples")
-            if self.board is not None:
-                self.board.write(self.rows)
+        """progress.csv, eval.npz, the policy and, last, the training state with the log, each whole."""
+        self.folder.save(self.files(model), None if state is None else {
+            **state, "log_rows": self.rows, "log_wall_s": self.wall_s(),
+            "log_evals": {k: (it, torch.from_numpy(r)) for k, (it, r) in self.evals.items()}})
+        if self.board is not None:
+            self.board.write(self.rows)
+
+    def interrupted(self, stop, n_traj_final, train_s, iterations):
+        """SIGINT or SIGTERM: every file as the last save has it, the summary "interrupted", exit 130 / 143."""
+        saved = self.folder.load_state() if self.folder.kind("state.pt") else None
+        if saved is not None:
+            self.restore_log(saved)
+        print(f"\ninterrupted ({stop}): rerun the same command to resume from the last save; progress so far is in "
+              f"{self.folder.out}", file=sys.stderr)
+        self.finish("interrupted", n_traj_final, train_s, iterations)
+        raise SystemExit(stop.exit_code)
 
     def finish(self, status, n_traj_final, train_s, iterations, **extra) -> dict:
         for env in self.eval_envs:
@@ -166,10 +190,11 @@ class RunLog:
         summary = {**smile.summary(self.args, status, by_iteration, iterations,
                                       max(self.evals, default=0), self.wall_s(), train_s),
                    "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
-        with self.signals.held():
-            self.folder.write_json("summary.json", summary)
+        smile.ignore_signals()  # the run is over: what is left is its summary
+        self.folder.write("summary.json", smile.strict_json(summary))
         self.folder.close()
-        print(smile.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
+        if status != "interrupted":
+            smile.say(smile.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
         return summary
 
 
@@ -245,7 +270,7 @@ def coil_select(scores, S, returns, args: Args):
     return chosen
 
 
-def train_offline(args: Args, env, data, device, signals) -> dict:
+def train_offline(args: Args, env, data, device) -> dict:
     obs_all, act_all, traj_id = smile.as_tensors(data, device)  # the data SMILE trains on: unclipped actions
     if args.clip_actions:
         low, high = (torch.as_tensor(x, device=device) for x in (env.action_space.low, env.action_space.high))
@@ -306,7 +331,8 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
         chosen = coil_select(scores, S, returns, args).to(device)
         S["train_rows"] = torch.nonzero(torch.isin(traj_id, chosen)).flatten()
 
-    log = RunLog(args, env, act_fn, device, signals, data)
+    log = RunLog(args, env, act_fn, device, data,
+                 model_of=lambda saved: {k: saved["modules"][k] for k in ("policy", "ema_policy")})
 
     def save():
         log.save({"policy": policy.state_dict(), "ema_policy": ema_policy.state_dict()}, {"modules": {k: m.state_dict() for k, m in modules.items()},
@@ -337,7 +363,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
             idx = S["train_rows"][torch.randint(len(S["train_rows"]), (args.batch_size,), generator=gen, device=device)]
             loss = loss_fn(idx)
             if not torch.isfinite(loss):
-                print(f"\ndiverged at iteration {it}: loss {float(loss)}; {smile.divergence_advice(data)}",
+                print(f"\ndiverged at iteration {it}: loss {float(loss)}; {record.divergence_advice(data)}",
                       file=sys.stderr)
                 status = "diverged"
                 break
@@ -359,10 +385,7 @@ def train_offline(args: Args, env, data, device, signals) -> dict:
     except smile.Interrupted as stop:
         if bar is not None:
             bar.close()
-        print(f"\ninterrupted ({stop}) at iteration {S['iteration']}: rerun the same command to resume from the "
-              f"last evaluation; progress so far is in {args.out}", file=sys.stderr)
-        log.finish("interrupted", n_traj_now(), S["train_s"], S["iteration"])
-        raise SystemExit(stop.exit_code)
+        log.interrupted(stop, n_traj_now(), S["train_s"], S["iteration"])
     bar.close()
     if S["iteration"] * args.batch_size not in log.evals and status != "diverged":
         log.eval(S["iteration"], S["iteration"] * args.batch_size, n_traj_now(), len(S["train_rows"]))
@@ -514,7 +537,7 @@ def rms_of(saved: dict):
     return rms
 
 
-def train_online(args: Args, env, data, device, signals) -> dict:
+def train_online(args: Args, env, data, device) -> dict:
     from sb3_contrib import TRPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -538,7 +561,7 @@ def train_online(args: Args, env, data, device, signals) -> dict:
         obs_norm = venv.normalize_obs(obs.cpu().numpy())
         return torch.as_tensor(model.predict(obs_norm, deterministic=True)[0])
 
-    log = RunLog(args, env, act_fn, device, signals, data)
+    log = RunLog(args, env, act_fn, device, data)
     # NOTE: SB3's make_vec_env, which made the evaluation envs before smile.evaluate did, drew one number from numpy's
     # global generator (VecEnv.seed(None)); TRPO's minibatches draw from that generator, so the draw stays: the
     # committed GAIL and RIL-Co runs keep their numbers.
@@ -599,18 +622,15 @@ def train_online(args: Args, env, data, device, signals) -> dict:
             log.save(state=state())
         model.learn(args.env_steps - model.num_timesteps, callback=Loop(), reset_num_timesteps=saved is None)
     except smile.Interrupted as stop:  # a rerun of the same command resumes from the last saved state
-        print(f"\ninterrupted ({stop}); rerun the same command to resume; progress so far is in {args.out}",
-              file=sys.stderr)
-        log.finish("interrupted", len(data["traj_lengths"]), time.time() - t0,
-                   model.num_timesteps // (args.n_envs * args.n_steps))
-        raise SystemExit(stop.exit_code)
+        log.interrupted(stop, len(data["traj_lengths"]), time.time() - t0,
+                        model.num_timesteps // (args.n_envs * args.n_steps))
     if model.num_timesteps not in log.evals:
         log.eval(model.num_timesteps // (args.n_envs * args.n_steps), model.num_timesteps,
                  len(data["traj_lengths"]), len(demo_pairs))
-    with signals.held():
-        log.save()
-        smile.atomic_write(Path(args.out) / "model.zip", lambda p: model.save(p))
-        smile.atomic_write(Path(args.out) / "vecnormalize.pkl", lambda p: venv.save(str(p)))
+    log.save()
+    buf = io.BytesIO()
+    model.save(buf)
+    log.folder.save({"model.zip": buf.getvalue(), "vecnormalize.pkl": pickle.dumps(venv)})  # VecNormalize.save's pickle
     return log.finish(status, len(data["traj_lengths"]), time.time() - t0,
                       model.num_timesteps // (args.n_envs * args.n_steps))
 
@@ -618,20 +638,19 @@ def train_online(args: Args, env, data, device, signals) -> dict:
 def main(args: Args) -> dict:
     """smile.py's run order: the data set and its task, the seed, then the method's own loop in a smile.RunFolder."""
     env, data = smile.open_data(args, extra=smile.LABELS)
+    data = record.doubtful_data(data, env, args.dataset, data["env_id"], args.allow_env_mismatch, args.strict)
     torch.set_num_threads(args.threads)
     smile.seed_everything(args.seed)
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else smile.pick_device(args.device)
-    with smile.StopSignals() as signals:
-        try:
-            return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device, signals)
-        except smile.Interrupted as stop:  # before the training loop began (a signal while setting up)
-            out = Path(args.out)
-            if (out / "config.json").exists() and not (out / "summary.json").exists():
-                smile.write_text(out / "summary.json", smile.strict_json(
-                    {"status": "interrupted", "variant": args.algo, "env": args.env, "seed": args.seed,
-                     "final_return_mean": None, "iterations": 0, "samples": 0}))
-            print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)
-            raise SystemExit(stop.exit_code)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # put back at the end (RunLog sets them)
+    try:
+        return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device)
+    except smile.Interrupted as stop:  # before the training loop began: the run folder, if any, is left as it was
+        print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)
+        raise SystemExit(stop.exit_code)
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
 
 
 if __name__ == "__main__":

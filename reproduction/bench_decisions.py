@@ -16,8 +16,9 @@ import numpy as np
 import torch
 
 import smile
+from plumbing import record
 from reproduction import replay
-from smile import HERE as ROOT
+from plumbing.record import ROOT
 
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 p.add_argument("--run", default=str(ROOT / "runs" / "HalfCheetah-v4" / "smile" / "seed0"))
@@ -50,8 +51,8 @@ for _ in range(a.repeats):
 best = {k: min(v) for k, v in times.items()}
 names = list(actors)
 result = {"env": args.env, "decisions": a.decisions, "seconds": best, "all_runs": times,
-          "ratio": best[names[1]] / best[names[0]], "run": smile.repo_path(a.run),
-          "command": " ".join(["python"] + smile.recorded_argv(sys.argv)),
+          "ratio": best[names[1]] / best[names[0]], "run": record.repo_path(a.run),
+          "command": " ".join(["python"] + record.recorded_argv(sys.argv)),
           "seed": 0, "git_commit": commit, "T": args.T}
 out = Path(a.out) if a.out else ROOT / "results" / f"bench_decisions_{args.env}.json"
 out.parent.mkdir(parents=True, exist_ok=True)

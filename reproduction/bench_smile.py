@@ -19,7 +19,8 @@ from pathlib import Path
 
 
 import smile
-from smile import HERE as ROOT
+from plumbing import record
+from plumbing.record import ROOT
 from tests.reference_loop import reference_update_denoiser
 
 
@@ -70,7 +71,7 @@ if __name__ == "__main__":
     result["saving"] = {"iterations": a.save_iterations, "saves": len(saves), "save_s_total": sum(saves),
                         "save_s_mean": sum(saves) / len(saves), "run_wall_s": wall, "share_of_wall": sum(saves) / wall}
     result.update(ratio=result["fused"] / result["loop"], all_runs=speeds, iterations=a.iterations,
-                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + smile.recorded_argv(sys.argv)), seed=0,
+                  threads=a.threads, device=device, env=a.env, command=" ".join(["python"] + record.recorded_argv(sys.argv)), seed=0,
                   git_commit=commit)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")

@@ -20,8 +20,9 @@ import numpy as np
 import torch
 
 import smile
+from plumbing import record
 from reproduction.replay import load_run, prepare
-from smile import HERE as ROOT
+from plumbing.record import ROOT
 from smile import read_demonstrations
 
 STEPS = (3, 5, 7)  # the k of pi^k in the paper's Fig. 5
@@ -111,7 +112,7 @@ def same_run(run_args, args) -> list:
     ignored = SAME_RUN_IGNORES | ({"env"} if args.env is None else set())  # no --env: the data set's, compared below
     names = [f.name for f in fields(smile.Args) if f.name not in ignored]
     return [n for n in names if getattr(run_args, n) != getattr(args, n)] + (
-        ["dataset"] if smile.dataset_sha256(run_args.dataset) != smile.dataset_sha256(args.dataset) else [])
+        ["dataset"] if record.dataset_sha256(run_args.dataset) != record.dataset_sha256(args.dataset) else [])
 
 
 def main(argv=None):
@@ -133,18 +134,18 @@ def main(argv=None):
         except (OSError, ValueError, KeyError) as e:
             ap.error(f"--by-noise-level {a.by_noise_level}: {e}")
 
-        result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {smile.repo_path(a.by_noise_level)}",
+        result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {record.repo_path(a.by_noise_level)}",
                   "env": run_args.env, "seed": run_args.seed, "git_commit": smile.git_commit(),
-                  "run_git_commit": smile.read_json(a.by_noise_level / "summary.json").get("git_commit"),
-                  "dataset": smile.repo_path(run_args.dataset), "dataset_sha256": smile.dataset_sha256(run_args.dataset),
+                  "run_git_commit": record.read_json(a.by_noise_level / "summary.json").get("git_commit"),
+                  "dataset": record.repo_path(run_args.dataset), "dataset_sha256": record.dataset_sha256(run_args.dataset),
                   "levels": levels}
         out = a.root / "results" / "fig5" / "by_noise_level" / f"{run_args.env}_seed{run_args.seed}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
-        smile.write_text(out, smile.strict_json(result) + "\n")
+        record.write_text(out, smile.strict_json(result) + "\n")
         for lv, x in levels.items():
             print(f"noise {lv}: kept {x['kept_at_end']} of {x['trajectories']}; " + ", ".join(
                 f"{n} argmax {k} (want {w})" for n, (k, w) in x["argmax"].items() if n.startswith("pi0|")), file=sys.stderr)
-        print(f"wrote {smile.repo_path(out)}", file=sys.stderr)
+        print(f"wrote {record.repo_path(out)}", file=sys.stderr)
         return result
     if min(a.at) < 1:
         ap.error("--at takes positive iterations")
@@ -158,29 +159,29 @@ def main(argv=None):
             ap.error(f"--final-from {a.final_from}: {e}")
         if differ := same_run(run_args, args):
             ap.error(f"--final-from {a.final_from} is another run: its {', '.join(differ)} differ from this command's")
-        end = int(smile.read_json(a.final_from / "summary.json")["iterations"])
+        end = int(record.read_json(a.final_from / "summary.json")["iterations"])
         final = (end, conditioned_q_curves(a.final_from)["curves"])
         at = [it for it in at if it < end]
     by_iteration = replay_curves(args, at) if at else {}
     source = {it: "replay" for it in by_iteration}
     if final is not None:
-        by_iteration[final[0]], source[final[0]] = final[1], f"the run's model.pt ({smile.repo_path(a.final_from)})"
-    result = {"command": " ".join(["python -m reproduction.conditioned_q"] + smile.recorded_argv(rest)
+        by_iteration[final[0]], source[final[0]] = final[1], f"the run's model.pt ({record.repo_path(a.final_from)})"
+    result = {"command": " ".join(["python -m reproduction.conditioned_q"] + record.recorded_argv(rest)
                                   + ["--at", *map(str, sorted(set(a.at)))]
-                                  + (["--final-from", smile.repo_path(a.final_from)] if final else [])),
+                                  + (["--final-from", record.repo_path(a.final_from)] if final else [])),
               "env": args.env, "seed": args.seed, "T": args.T, "git_commit": commit,
-              "dataset": smile.repo_path(args.dataset), "models": [
+              "dataset": record.repo_path(args.dataset), "models": [
                   {"iteration": it, "samples": it * args.batch_size, "from": source[it], "curves": c,
                    "argmax": {n: list(v) for n, v in argmaxes(c).items()}} for it, c in sorted(by_iteration.items())]}
 
-    result["dataset_sha256"] = smile.dataset_sha256(args.dataset)
+    result["dataset_sha256"] = record.dataset_sha256(args.dataset)
     out = a.root / "results" / "fig5" / f"{args.env}_seed{args.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    smile.write_text(out, smile.strict_json(result) + "\n")
+    record.write_text(out, smile.strict_json(result) + "\n")
     for m in result["models"]:
         print(f"{m['samples']:.0e} samples: " + ", ".join(f"{n} argmax {k} (want {w})" for n, (k, w) in m["argmax"].items()),
               file=sys.stderr)
-    print(f"wrote {smile.repo_path(out)}", file=sys.stderr)
+    print(f"wrote {record.repo_path(out)}", file=sys.stderr)
     return result
 
 

@@ -44,12 +44,13 @@ from pathlib import Path
 import numpy as np
 
 import smile
+from plumbing import record
 from baselines import methods
 from reproduction import stats
 from reproduction.conditioned_q import conditioned_q_curves
 from reproduction.summarize_runs import labels_of, same_labels, summarize
 
-from smile import HERE as ROOT  # noqa: E402  (the repository)
+from plumbing.record import ROOT  # noqa: E402  (the repository)
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
                   "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # ours: the median loss at the 1st pass
@@ -433,7 +434,7 @@ def data_changed(run: Run) -> bool:
         return False
     if str(run.dataset).startswith("minari:"):
 
-        return made_on != smile.dataset_sha256(run.dataset)
+        return made_on != record.dataset_sha256(run.dataset)
     return Path(run.dataset).exists() and made_on != sha256_of(run.dataset)
 
 
@@ -466,7 +467,7 @@ def command_changed(run: Run) -> bool:
     if not isinstance(made, dict):
         return False
     want = asdict(cli.parse_args(flags))
-    skip = smile.RunFolder.IGNORED | {"dataset"}
+    skip = smile.RunFolder.IGNORED | {"dataset", "strict", "allow_env_mismatch"}
     return any(k in made and json.dumps(made[k]) != json.dumps(v) for k, v in want.items() if k not in skip)
 
 
@@ -615,7 +616,7 @@ def adopt(profile: str) -> int:
         agg = json.loads(theirs.read_text())
         commits = [agg.get("git_commit", "-dirty"), agg["summary"].get("git_commit", "-dirty")]
         if (any(c.endswith("-dirty") for c in commits) or replaced_expert(r.env, agg.get("expert_return"))
-                or command_words(agg["command"]) != command_words(" ".join(["python"] + smile.recorded_argv(r.argv[1:])))):
+                or command_words(agg["command"]) != command_words(" ".join(["python"] + record.recorded_argv(r.argv[1:])))):
             continue
         if not Path(r.dataset).exists():
             continue  # cannot tell whether it is the same data set
@@ -632,27 +633,9 @@ def adopt(profile: str) -> int:
         known.setdefault(as_recorded(r.dataset), set()).add(sha)
         agg["adopted_from"] = f"results/{source}/runs/{r.name}.json"
         mine.parent.mkdir(parents=True, exist_ok=True)
-        smile.write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")
+        record.write_text(mine, json.dumps(agg, separators=(",", ":")) + "\n")
         n += 1
     return n
-
-
-def lock_holder(out) -> int | None:
-    """The PID of the live process that holds a run folder's lock (smile.take_lock), or None: the kernel drops a dead
-    process's lock. A look, not a writer: a shared lock taken and given back at once."""
-    try:
-        fd = os.open(Path(out) / smile.LOCK, os.O_RDONLY)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return None
-    except BlockingIOError:
-        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
-        return int(text) if text.isdigit() else -1  # -1: locked, PID not written yet
-    finally:
-        os.close(fd)
 
 
 def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: str | None = None,
@@ -669,8 +652,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     adopt(profile)
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
     todo = [r for r in runs if not up_to_date(profile, r)]  # never redo a run, unless its expert was replaced
-    holders = {r.name: lock_holder(r.out) for r in todo}
-    status = {name: f"already running elsewhere (process {pid})" for name, pid in holders.items() if pid}
+    status = {r.name: "already running elsewhere (a live process holds its folder)" for r in todo
+              if record.folder_in_use(r.out)}
     todo = [r for r in todo if r.name not in status]  # another process writes its folder: never run it twice
     make_datasets(profile, todo)
     known, waiting = draws(profile), {}
@@ -713,11 +696,16 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             f.flush()
             proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                     errors="replace", preexec_fn=die_with_worker)
-            for line in proc.stdout:
-                f.write(line)
-                f.flush()
-                last.append(line.rstrip("\n").split("\r")[-1])
-            return proc.wait(), "\n".join(last)
+            try:
+                for line in proc.stdout:
+                    f.write(line)
+                    f.flush()
+                    last.append(line.rstrip("\n").split("\r")[-1])
+                return proc.wait(), "\n".join(last)
+            except BaseException:  # ray.cancel (KeyboardInterrupt here): stop the CLI this task started, by its handle
+                proc.terminate()
+                proc.wait()
+                raise
 
     task = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=1)(execute)  # max_retries: the worker died
     log_dir, tries, pending = ROOT / "runs" / profile / "logs", {}, {}
@@ -759,8 +747,8 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
                 continue
             if state == "finished":
                 status[r.name] = "done"
-            elif rc == 2 and smile.IN_USE in tail:  # another process took the folder after the check above
-                status[r.name] = "already running elsewhere: " + next(line for line in tail.splitlines() if smile.IN_USE in line)
+            elif rc == 2 and record.folder_in_use(r.out):  # another process took the folder after the check above
+                status[r.name] = "already running elsewhere (a live process holds its folder)"
             else:
                 status[r.name] = f"FAILED ({state}, exit {rc}); {log.relative_to(ROOT)} ends with:\n{tail}"
             if state == "finished":
@@ -772,7 +760,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
         if stop:
-            stopped = stop_runs([r for r, _ in pending.values()])
+            stopped = stop_runs(pending)
             bar.close()
             print(f"interrupted ({signal.Signals(stop[0]).name}): {stopped} run(s) in flight stopped at their last save "
                   f"(status 'interrupted'); rerun the same command to resume them", file=sys.stderr)
@@ -785,22 +773,22 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     return status
 
 
-def stop_runs(runs: list, timeout: float = 120.0) -> int:
-    """SIGTERM to the process that writes each run's folder (its lock's PID, on this machine), then wait until every
-    one has let its folder go: each writes its "interrupted" summary and exits 143, and a rerun resumes it."""
-    import signal
+def stop_runs(pending: dict, timeout: float = 120.0) -> int:
+    """Stop the runs in flight through their Ray tasks, never by a PID read from a file: ray.cancel interrupts each
+    task, which sends SIGTERM to the CLI it started through its Popen handle (execute); the CLI writes its
+    "interrupted" summary and exits 143. Then wait until every folder is let go. On a cluster the same call reaches
+    the task on its node. Returns how many were stopped."""
     import time
 
-    pids = {r.name: pid for r in runs if (pid := lock_holder(r.out)) and pid > 0}
-    for pid in pids.values():
-        try:
-            os.kill(pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
+    import ray
+
+    for ref in pending:
+        ray.cancel(ref)
+    runs = [r for r, _ in pending.values()]
     deadline = time.time() + timeout
-    while time.time() < deadline and any(lock_holder(r.out) for r in runs):
+    while time.time() < deadline and any(record.folder_in_use(r.out) for r in runs):
         time.sleep(0.1)
-    return len(pids)
+    return len(runs)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -832,7 +820,7 @@ def aggregate_run(profile: str, r: Run) -> bool:
             print(f"not aggregated, a file of {r.name} does not parse: {e}")
             return target.exists()
         target.parent.mkdir(parents=True, exist_ok=True)
-        smile.write_text(target, json.dumps(reduced, separators=(",", ":")) + "\n")  # atomic: a kill leaves no half file
+        record.write_text(target, json.dumps(reduced, separators=(",", ":")) + "\n")  # atomic: a kill leaves no half file
     return target.exists()
 
 
@@ -954,9 +942,9 @@ def main(argv=None):
                 state = "aggregated"
             elif state != "finished" and other_draw(a.profile, r, known):
                 state = "other draw"  # this machine makes another draw of its data set: it runs on another kind
-            if state != "finished" and lock_holder(r.out):
+            if state != "finished" and record.folder_in_use(r.out):
                 state = "running"  # a live process holds its folder
-            cmd = smile.recorded_argv(r.argv[1:])  # as the runs record it
+            cmd = record.recorded_argv(r.argv[1:])  # as the runs record it
             print(f"{state:10s} {r.name:55s} python {shlex.join(cmd)}")  # pasted into a shell, runs what it says
         return 0
     failed = {}

@@ -29,7 +29,8 @@ import torch
 from scipy import stats as sstats
 
 import smile
-from smile import HERE as ROOT
+from plumbing import record
+from plumbing.record import ROOT
 from reproduction.replay import prepare
 
 K_NEIGHBOURS, STATES_PER_TRAJ = 10, 50
@@ -276,7 +277,7 @@ def render(path: Path, root: Path = ROOT):
     traj = {k: np.asarray(v, float) for k, v in result["trajectories"].items()}
     result["correlations"] = correlations(result["passes"], traj)
     result["inverted_pass"] = inverted_pass(result["correlations"])
-    smile.write_text(path, smile.strict_json(result) + "\n")
+    record.write_text(path, smile.strict_json(result) + "\n")
     write_report(result, path.with_suffix(".md"))
     plot(result, root / "figures" / "filter_probe" / f"{path.stem}.png")
 
@@ -302,13 +303,13 @@ def main(argv=None):
     group, kind = groups_of(data)
     where = neighbourhood(data["observations"], data["actions"], data["traj_lengths"], group, args.seed)
     traj = {"return": np.asarray(data["traj_returns"], float), **where}
-    result = {"command": " ".join(["python -m reproduction.filter_probe"] + smile.recorded_argv(rest)),
-              "seed": args.seed, "git_commit": commit, "dataset": smile.repo_path(args.dataset),
-              "dataset_sha256": smile.dataset_sha256(args.dataset), "iterations": until, "grouped_by": kind,
+    result = {"command": " ".join(["python -m reproduction.filter_probe"] + record.recorded_argv(rest)),
+              "seed": args.seed, "git_commit": commit, "dataset": record.repo_path(args.dataset),
+              "dataset_sha256": record.dataset_sha256(args.dataset), "iterations": until, "grouped_by": kind,
               "threshold": args.filter_threshold, "trajectories": {k: np.round(v, 5).tolist() for k, v in traj.items()},
               "group_of_trajectory": group.tolist(), "passes": passes}
     if a.compare_to:
-        result["compared_to"], result["rows_compared"] = smile.repo_path(a.compare_to), compare(passes, a.compare_to)
+        result["compared_to"], result["rows_compared"] = record.repo_path(a.compare_to), compare(passes, a.compare_to)
     result["groups"] = by_group(passes, traj, group)
     result["critical_pass"] = critical_pass(result["groups"])
     result["correlations"] = correlations(passes, traj)
@@ -316,10 +317,10 @@ def main(argv=None):
     name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_seed{args.seed}"
     out = a.root / "results" / "filter_probe"
     out.mkdir(parents=True, exist_ok=True)
-    smile.write_text(out / f"{name}.json", smile.strict_json(result) + "\n")
+    record.write_text(out / f"{name}.json", smile.strict_json(result) + "\n")
     write_report(result, out / f"{name}.md")
     plot(result, a.root / "figures" / "filter_probe" / f"{name}.png")
-    print(f"wrote {smile.repo_path(out / name)}.json and .md, and {smile.repo_path(a.root / 'figures' / 'filter_probe' / name)}.png",
+    print(f"wrote {record.repo_path(out / name)}.json and .md, and {record.repo_path(a.root / 'figures' / 'filter_probe' / name)}.png",
           file=sys.stderr)
     return result
 

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 import smile
-from smile import HERE as ROOT
+from plumbing import record
+from plumbing.record import ROOT
 from reproduction import stats
 from reproduction.replay import prepare
 
@@ -173,7 +174,7 @@ def report(result: dict, md: Path, png: Path):
 def early_stop_verdict(paths: list) -> dict:
     """Over seeds: "stopping at the lowest held-out loss beats running to the end", by the claims rule on the
     normalised returns at the stop and at the end (stats.welch_interval, difference_verdict)."""
-    runs = [smile.read_json(Path(p)) for p in paths]
+    runs = [record.read_json(Path(p)) for p in paths]
     env = {r["command"].split("--env ")[1].split()[0] for r in runs}
     if len(env) != 1:
         raise SystemExit(f"the probes are of several tasks: {sorted(env)}")
@@ -186,7 +187,7 @@ def early_stop_verdict(paths: list) -> dict:
                                                                                 for r in runs],
             "stop": stop.round(3).tolist(), "end": end.round(3).tolist(), "d": d, "ci": (lo, hi),
             "p": stats.permutation_p(stop, end), "verdict": stats.difference_verdict(lo, hi, len(runs)),
-            "probes": [smile.repo_path(p) for p in paths], "commands": [r["command"] for r in runs],
+            "probes": [record.repo_path(p) for p in paths], "commands": [r["command"] for r in runs],
             "commits": [r["git_commit"] for r in runs], "dataset_sha256": sorted({r.get("dataset_sha256") for r in runs
                                                                                  if r.get("dataset_sha256")})}
 
@@ -206,26 +207,26 @@ def main(argv=None):
              "git_commit": smile.git_commit(), **v}
         out = a.root / "results" / "holdout" / f"{v['env']}_early_stop_verdict.json"
         out.parent.mkdir(parents=True, exist_ok=True)
-        smile.write_text(out, smile.strict_json(v) + "\n")
+        record.write_text(out, smile.strict_json(v) + "\n")
         print(f"{v['env']}, seeds {v['seeds']}: normalised return at the stop {v['stop']} vs at the end {v['end']}; "
               f"d = {v['d']:+.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]: stopping early {v['verdict']}; wrote "
-              f"{smile.repo_path(out)}")
+              f"{record.repo_path(out)}")
         return v
     if a.holdout_every < 2:
         ap.error("--holdout-every must be at least 2")
     args = smile.parse_args(rest)
     commit = smile.git_commit()  # the code that runs, taken before the long part
     probed = run(args, a.holdout_every)  # first: a bad data set is one line from load_dataset
-    result = {"command": " ".join(["python -m reproduction.holdout"] + smile.recorded_argv(
+    result = {"command": " ".join(["python -m reproduction.holdout"] + record.recorded_argv(
                   (["--holdout-every", str(a.holdout_every)] if a.holdout_every != 5 else []) + rest)),
-              "seed": args.seed, "git_commit": commit, "dataset": smile.repo_path(args.dataset),
-              "dataset_sha256": smile.dataset_sha256(args.dataset), **probed}
+              "seed": args.seed, "git_commit": commit, "dataset": record.repo_path(args.dataset),
+              "dataset_sha256": record.dataset_sha256(args.dataset), **probed}
     name = a.name or f"{args.env}_{Path(str(args.dataset)).stem}_{args.variant}_seed{args.seed}"
     md, png = a.root / "results" / "holdout" / f"{name}.md", a.root / "figures" / "holdout" / f"{name}.png"
     md.parent.mkdir(parents=True, exist_ok=True)
-    smile.write_text(md.with_suffix(".json"), smile.strict_json(result) + "\n")
+    record.write_text(md.with_suffix(".json"), smile.strict_json(result) + "\n")
     report(result, md, png)
-    print(f"wrote {smile.repo_path(md.with_suffix(''))}.json and .md, and {smile.repo_path(png)}", file=sys.stderr)
+    print(f"wrote {record.repo_path(md.with_suffix(''))}.json and .md, and {record.repo_path(png)}", file=sys.stderr)
     return result
 
 

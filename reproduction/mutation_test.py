@@ -18,7 +18,7 @@ import subprocess
 from pathlib import Path
 
 import smile
-from smile import HERE as ROOT
+from plumbing.record import ROOT
 
 METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
           "x_posterior_mean", "x_policy_loss", "x_conditioned_q", "x_predicted_steps", "x_self_motivated_filter",

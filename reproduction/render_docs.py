@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from smile import HERE as ROOT  # noqa: E402  (the repository)
+from plumbing.record import ROOT  # noqa: E402  (the repository)
 DOCS = [ROOT / "README.md", ROOT / "results" / "REPORT.md"]
 MAIN = ROOT / "results" / "main5"
 BLOCK = re.compile(r"(<!-- rendered: ([\w-]+) -->\n)(.*?)(<!-- /rendered -->)", re.S)

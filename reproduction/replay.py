@@ -4,12 +4,15 @@ the command line with the same flags: the evaluations the probes leave out use t
 readers of a run folder and of a data set that the probes, the benchmarks and the tests share (smile.py itself
 needs neither)."""
 
+import os
+import stat
 from dataclasses import fields
 from pathlib import Path
 
 import torch
 
 import smile
+from plumbing import record
 from smile import seed_everything
 
 
@@ -30,26 +33,40 @@ def prepare(args, select=None) -> tuple:
 
 
 def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) -> dict:
-    """A data set read and checked against env's spaces, as smile.open_data checks it (for code that has its env)."""
+    """A data set read and checked against env's spaces, as the baselines check it (for code that has its env)."""
     data = smile.read_demonstrations(source)
-    return smile.check_demonstrations(data, env, source, smile.recorded_env(data, source), extra, allow_env_mismatch,
-                                      strict)
+    data_env = smile.recorded_env(data, source)
+    return record.doubtful_data(smile.check_demonstrations(data, env, source, data_env, extra), env, source, data_env,
+                                allow_env_mismatch, strict)
 
 
-def load_run(run_dir, device="cpu", allow_unfinished: bool = False, allow_unverified: bool = False) -> tuple:
+def read_regular(path) -> bytes:
+    """A regular file's bytes, never through a link and never waiting on a pipe or a device; ValueError otherwise."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as e:
+        raise ValueError(f"{path} cannot be read ({e.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ValueError(f"{path} is not a regular file")
+    with os.fdopen(fd, "rb") as f:
+        return f.read()
+
+
+def load_run(run_dir, device="cpu", allow_unfinished: bool = False) -> tuple:
     """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`; no code in the file runs.
-    Refused: a run whose summary.json does not say it ended well (unless allow_unfinished: NaN weights if diverged,
-    or an earlier evaluation's), and a model.pt that checksums.json does not vouch for (unless allow_unverified)."""
-    status = (smile.read_json(Path(run_dir) / "summary.json") or {}).get("status", "no summary.json")
+    Refused (ValueError): a run whose summary.json does not say it ended well (unless allow_unfinished: NaN weights
+    if diverged, or an earlier evaluation's), and a model.pt that is not a regular file, fails its zip's CRC-32s or
+    holds more than weights."""
+    summary = record.read_json(Path(run_dir) / "summary.json")
+    status = summary.get("status") if isinstance(summary, dict) else None
+    status = status if isinstance(status, str) else "no readable summary.json"
     if not (allow_unfinished or status.startswith(("finished", "stopped"))):
         raise ValueError(f"{run_dir}: the run's status is {status!r}, not finished; load_run(..., allow_unfinished=True) "
                          f"loads its last saved weights anyway")
-    problem = smile.unverified(Path(run_dir) / "model.pt")
-    if problem and not allow_unverified:
-        raise ValueError(f"{run_dir}: {problem}: the file may be damaged (load_run(..., allow_unverified=True) loads it)")
-    w = torch.load(Path(run_dir) / "model.pt", map_location=device, weights_only=True)
+    w = smile.load_torch(read_regular(Path(run_dir) / "model.pt"), f"{run_dir}/model.pt")
     names = {f.name for f in fields(smile.Args)}
-    args = smile.Args(**{k: v for k, v in ((smile.RENAMED.get(k, k), v) for k, v in w["args"].items())
+    args = smile.Args(**{k: v for k, v in ((record.RENAMED.get(k, k), v) for k, v in w["args"].items())
                          if k in names and k != "device"})  # flags a newer version dropped are ignored
     args.normalize_obs = "obs_mean" in w["policy"]  # from the weights: runs saved before the flag existed are raw
     stats = (torch.zeros(w["obs_dim"]), torch.ones(w["obs_dim"])) if args.normalize_obs else None  # overwritten below

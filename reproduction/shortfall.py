@@ -32,7 +32,7 @@ import numpy as np
 from pathlib import Path
 
 import smile
-from smile import HERE as ROOT
+from plumbing.record import ROOT
 from reproduction import stats
 from reproduction.experiments import (ARM_RULE, PAPER_STATES, PROFILES, SHORTFALL_ARMS, judge_arms,  # noqa: F401
                                       load_runs, stage_outcome)

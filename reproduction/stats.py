@@ -53,7 +53,8 @@ import numpy as np
 
 import collect_demos
 import smile
-from smile import HERE as ROOT  # noqa: E402  (the repository)
+from plumbing import record
+from plumbing.record import ROOT  # noqa: E402  (the repository)
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
 EXPERT_RETURNS = ROOT / "results" / "expert_returns.json"
 REFERENCE_EPISODES = 30  # the expert's reference: 30 episodes, the runs' 10 evaluation start states and 20 more
@@ -94,7 +95,7 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
                       "seed": seed, "command": f"python -m reproduction.stats --env {env}", "git_commit": smile.git_commit()}
         RANDOM_RETURNS.parent.mkdir(parents=True, exist_ok=True)
-        smile.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
+        record.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
 
 
@@ -122,7 +123,7 @@ def expert_reference(env: str, episodes: int = REFERENCE_EPISODES) -> float | No
                       "expert_sha256": smile.file_sha256(path),
                       "command": f"python -m reproduction.stats --reference {env}", "git_commit": smile.git_commit()}
         EXPERT_RETURNS.parent.mkdir(parents=True, exist_ok=True)
-        smile.write_text(EXPERT_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
+        record.write_text(EXPERT_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
 
 

@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 
 import smile
+from plumbing import record
 from smile import read_demonstrations
-from smile import recorded_argv, repo_path
+from plumbing.record import recorded_argv, repo_path
 
-from smile import HERE as ROOT  # noqa: E402  (the repository)
+from plumbing.record import ROOT  # noqa: E402  (the repository)
 
 
 def summarize(run: Path) -> dict:
@@ -34,9 +35,9 @@ def summarize(run: Path) -> dict:
     out = {"run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
            "command": " ".join(["python"] + recorded_argv(config["argv"])),
            "seed": config["seed"],
-           "git_commit": config["git_commit"], "dataset": config["dataset"],
+           "git_commit": config["git_commit"], "dataset": repo_path(config["dataset"]),
            "dataset_sha256": config.get("dataset_sha256"), "summary": summary, "progress": curve}
-    source = config["dataset"]  # recorded relative to the repository, or minari:<id>
+    source = config["dataset"]  # as the command gave it (the launcher: an absolute path), or minari:<id>
     data = read_demonstrations(source if str(source).startswith("minari:") else ROOT / source)
     out["expert_return"] = float(data["expert_return"]) if "expert_return" in data else None
     out.update(labels_of(data))  # the data set's labels (Fig. 3, Tab. 1)
@@ -113,7 +114,7 @@ def backfill_sha(folder: Path) -> dict:
             continue
         agg["dataset_sha256"] = sha
         agg["dataset_sha256_by"] = "labels: the file's per-trajectory returns and labels equal the ones recorded here"
-        smile.write_text(f, json.dumps(agg, separators=(",", ":")) + "\n")
+        record.write_text(f, json.dumps(agg, separators=(",", ":")) + "\n")
         out["filled"] += 1
     return out
 

@@ -133,12 +133,9 @@ def test_normalize_obs_run_saves_the_data_statistics_and_reloads(tiny_dataset, t
     assert read_progress(out) != read_progress(raw)
     w_raw = torch.load(raw / "model.pt")
     assert "obs_mean" not in w_raw["policy"] and not json.loads((raw / "config.json").read_text())["normalize_obs"]
-    del w_raw["args"]["normalize_obs"]  # as saved before the flag existed (and before checksums were kept)
+    del w_raw["args"]["normalize_obs"]  # as saved before the flag existed
     torch.save(w_raw, raw / "model.pt")
-    (raw / "checksums.json").unlink()
-    with pytest.raises(ValueError, match="cannot verify model.pt"):  # no checksums.json: not loaded unless told
-        replay.load_run(raw)
-    args, den, pol = replay.load_run(raw, allow_unverified=True)
+    args, den, pol = replay.load_run(raw)
     assert not args.normalize_obs and not hasattr(pol, "obs_mean")
     s = torch.as_tensor(obs[:5])
     torch.testing.assert_close(pol(s), pol.net(s))  # raw: the network sees s itself
@@ -169,17 +166,28 @@ def test_bad_flags():
         assert "error" in res.stderr
 
 
-def test_help_lists_every_flag_with_its_default():
-    """`--help` is the flag list (docs/running.md points to it): each field of Args is there with its default."""
+def test_help_lists_every_flag_once_in_its_group_with_its_default():
+    """`--help` is the flag list (docs/running.md points to it): three groups, each field of Args once in its own with
+    its default once (none for a flag off by default or unset), no --no- form of a flag that is off by default, the
+    budget also as iterations, and no older spelling listed."""
     import re
 
     text = run_cli("--help").stdout
+    titles = [line[:-1] for line in text.splitlines() if line and not line.startswith(" ") and line.endswith(":")]
+    assert titles[1:] == list(smile.GROUPS.values()), titles
     entries = {}  # first flag of each option -> its help, whitespace collapsed
     for chunk in re.split(r"\n(?=  -)", text[text.index("options:"):])[1:]:
         entries[chunk.split()[0].rstrip(",")] = " ".join(chunk.split())
     for f in smile.fields(smile.Args):
-        help_ = entries["--" + smile.flag_of(f)]
-        assert f"(default: {f.default})" in help_, (f.name, help_)
+        help_ = entries["--" + f.name.replace("_", "-")].replace("- ", "-")  # argparse wraps at a hyphen
+        if f.default in (None, False):
+            assert "(default:" not in help_ and "--no-" not in help_, (f.name, help_)
+        else:
+            shown = f"{f.default:g}" if isinstance(f.default, float) else f"{f.default}"
+            assert help_.count("(default:") == 1 and f"(default: {shown})" in help_, (f.name, help_)
+    assert "156,250 iterations" in entries["--num-samples"] and "--zero-sigma" not in text and "--no-force" not in text
+    assert smile.parse_args(["--zero-sigma", "--no-filter"]).t0_candidate  # older spellings are still accepted
+    assert not smile.parse_args(["--no-zero-sigma"]).t0_candidate and not smile.parse_args(["--no-filter"]).filtering
 
 
 def test_evaluation_gives_sb3_evaluate_policys_numbers():

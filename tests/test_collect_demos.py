@@ -179,35 +179,28 @@ def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("cli", ["smile", "bc"])
-def test_a_first_run_that_makes_the_data_gives_the_numbers_of_every_later_run(tmp_path, monkeypatch, capsys, cli):
-    """With no data set at the default path, smile.py (and the baselines) make it with the shipped expert before
-    they seed anything, so the first run and a rerun with the data present give the same progress.csv."""
+def test_default_paths_are_under_the_working_directory_and_printed_as_they_are(tmp_path):
+    """Without --dataset and --out, smile.py reads data/<env>/noise.npz and writes runs/<env>/<method>/seed<k> (with
+    _<iterations>it for a budget that is not the default) under the working directory, and names them so; with no
+    data set there it says which command makes one, and writes nothing."""
     import smile
-    from baselines import methods
 
-    (tmp_path / "experts").symlink_to(ROOT / "experts")
-    monkeypatch.setattr(smile, "HERE", tmp_path)  # data/ and runs/ there; collect_demos.py runs as a command
-    (tmp_path / "collect_demos.py").write_text(  # keep the test fast: 11 trajectories of 20 steps
-        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import collect_demos, smile\n"
-        f"smile.HERE = collect_demos.HERE = __import__('pathlib').Path({str(tmp_path)!r})\n"
-        "collect_demos.main([*sys.argv[1:], '--expert-dir', str(smile.HERE / 'experts'), '--n-per-level', '1', "
-        "'--max-steps', '20'])\n")
-    if cli == "smile":
-        argv = ["--iterations", "30", "--eval-every", "15", "--filter-every", "15", "--min-trajectories", "2",
-                "--eval-episodes", "2", "--max-episode-steps", "20", "--batch-size", "16"]
-        train = lambda out: smile.main(smile.parse_args([*argv, "--out", str(out)]))  # noqa: E731
-    else:
-        argv = ["--algo", "bc", "--num-samples", "960", "--eval-every-samples", "480", "--batch-size", "32",
-                "--eval-episodes", "2", "--max-episode-steps", "20"]
-        train = lambda out: methods.main(methods.parse_args([*argv, "--out", str(out)]))  # noqa: E731
-    data = tmp_path / "data" / "HalfCheetah-v4" / "noise.npz"
-    train(tmp_path / "first")
-    assert data.exists() and "making it with the shipped expert" in capsys.readouterr().out
-    torch.manual_seed(123), np.random.seed(123)  # whatever the global state is before the run
-    train(tmp_path / "second")
-    assert "making it" not in capsys.readouterr().out
-    assert read_progress(tmp_path / "first") == read_progress(tmp_path / "second")
+    def cli(*argv, script=ROOT / "smile.py"):
+        return subprocess.run([sys.executable, str(script), *argv], cwd=tmp_path, capture_output=True, text=True,
+                              timeout=300)
+    short = ["--env", "HalfCheetah-v4", "--iterations", "30", "--eval-every", "15", "--filter-every", "15",
+             "--min-trajectories", "2", "--eval-episodes", "2", "--max-episode-steps", "20", "--batch-size", "16"]
+    res = cli(*short)
+    assert res.returncode == 1 and res.stderr.strip().splitlines()[-1] == (
+        "error: no data set at data/HalfCheetah-v4/noise.npz: make one with python collect_demos.py --env "
+        "HalfCheetah-v4, or pass --dataset PATH") and list(tmp_path.iterdir()) == []
+    made = cli("--env", "HalfCheetah-v4", "--n-per-level", "1", "--max-steps", "20", "--out",
+               "data/HalfCheetah-v4/noise.npz", script=ROOT / "collect_demos.py")
+    assert made.returncode == 0, made.stderr[-1500:]
+    res = cli(*short)
+    assert res.returncode == 0 and res.stdout.strip().endswith("wrote runs/HalfCheetah-v4/smile/seed0_30it"), res.stdout
+    assert (tmp_path / "runs" / "HalfCheetah-v4" / "smile" / "seed0_30it" / "summary.json").exists()
+    assert smile.parse_args([]).out is None  # the default budget's folder has no suffix (open_data names it)
 
 
 def test_import_sb3_zip_ships_the_same_actor_without_unpickling_its_spaces(tmp_path):

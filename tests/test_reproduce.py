@@ -307,20 +307,27 @@ def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
     assert "--force" in logs["main_Hopper-v4_folder_seed0.log"] and "--force" not in logs["main_Hopper-v4_agg_seed0.log"]
 
 
+def hold(folder) -> int:
+    """An exclusive flock on a run folder itself, as a live smile.RunFolder holds it."""
+    import fcntl
+
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
+
+
 def test_the_launcher_leaves_a_run_that_another_process_writes(tmp_path, monkeypatch, capsys):
     """A run whose folder is locked by a live process is reported as running elsewhere, never launched twice, and
     --list marks it running."""
-    import smile
-
     monkeypatch.setattr(ex, "ROOT", tmp_path)
     r = ex.make_run("smoke", "main", "HalfCheetah-v4", "smile", 0, tmp_path / "noise.npz")
     r.out.mkdir(parents=True)
-    fd = smile.take_lock(r.out)
+    fd = hold(r.out)
     try:
         status = ex.run_profile("smoke", runs=[r])
-        assert status == {r.name: f"already running elsewhere (process {os.getpid()})"}
+        assert status == {r.name: "already running elsewhere (a live process holds its folder)"}
         capsys.readouterr()
-        assert sorted(p.name for p in r.out.iterdir()) == [smile.LOCK]  # nothing was started there
+        assert list(r.out.iterdir()) == []  # nothing was started there
         monkeypatch.setattr(ex, "plan", lambda profile: [r])
         ex.main(["--profile", "smoke", "--list"])
         assert capsys.readouterr().out.split()[:2] == ["running", r.name]
@@ -329,22 +336,27 @@ def test_the_launcher_leaves_a_run_that_another_process_writes(tmp_path, monkeyp
 
 
 def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_dataset, tmp_path, monkeypatch):
-    """Two launchers can pass the lock check at the same moment; the CLI that comes second exits 2 naming the live
-    PID, and its launcher reports the run as running elsewhere (not failed, not retried)."""
-    import smile
+    """Two launchers can pass the lock check at the same moment; the CLI that comes second exits 2, and its
+    launcher reports the run as running elsewhere (not failed, not retried)."""
+    from plumbing import record
 
     r = ex.make_run("smoke", "lock_check", "HalfCheetah-v4", "smile", 0, tiny_dataset)  # no aggregate of it exists
     r.out = tmp_path / "run"
     r.argv[r.argv.index("--out") + 1] = str(r.out)
     r.out.mkdir()
-    fd = smile.take_lock(r.out)
-    monkeypatch.setattr(ex, "lock_holder", lambda out: None)  # as if the other process took it just after
+    fd = hold(r.out)
+    looks, real = [0], record.folder_in_use
+
+    def free_at_the_first_look(out):  # as if the other process took the folder just after the launcher's check
+        looks[0] += 1
+        return looks[0] > 1 and real(out)
+    monkeypatch.setattr(record, "folder_in_use", free_at_the_first_look)
     try:
         status = ex.run_profile("smoke", runs=[r])
     finally:
         os.close(fd)
-    assert list(status) == [r.name] and status[r.name].startswith("already running elsewhere: error:")
-    assert f"in use by process {os.getpid()}" in status[r.name] and not (r.out / "config.json").exists()
+    assert status == {r.name: "already running elsewhere (a live process holds its folder)"}
+    assert not (r.out / "config.json").exists()
 
 
 def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_only(tiny_dataset, tmp_path, monkeypatch):
@@ -354,7 +366,7 @@ def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_onl
     the data set, one whose data set is not here, or one shortfall already has, is not adopted; an adopted
     aggregate says where it came from. main5 adopts from main3 (no main3 aggregate is here)."""
     from smile import read_demonstrations
-    from smile import recorded_argv
+    from plumbing.record import recorded_argv
     from reproduction.summarize_runs import labels_of
 
     monkeypatch.setattr(ex, "ROOT", tmp_path)  # run folders and data sets under tmp_path, away from live runs
@@ -397,7 +409,7 @@ def test_a_profiles_runs_of_a_data_set_never_mix_two_draws_of_it(tiny_dataset, t
     nothing of that data set is adopted; on the recorded draw they run and are adopted, and an adopted aggregate
     that recorded no SHA-256 (main3's) gets the file's. A task no run has read yet takes whatever draw is here."""
     from smile import file_sha256, read_demonstrations
-    from smile import recorded_argv
+    from plumbing.record import recorded_argv
     from reproduction.summarize_runs import labels_of
 
     monkeypatch.setattr(ex, "ROOT", tmp_path)

@@ -2,6 +2,7 @@
 overwrite (--force), data set identity, checks of data and flags before anything is written, divergence, a full
 disk, damaged files, atomic files; for smile.py, the offline baselines and collect_demos.py's early check."""
 
+import errno
 import json
 import os
 import re
@@ -17,62 +18,79 @@ import torch
 
 import smile
 from conftest import RESUMABLE, TINY, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
-from reproduction import experiments as ex
+from plumbing import record
 from reproduction import replay
 
 torch.set_num_threads(1)
 
 
 def test_one_writer_per_run_folder(tiny_dataset, tmp_path):
-    """A second smile.py on the folder of a live run exits 2 with one line naming the live PID and touches
-    nothing, even with --force; the kernel drops the lock when the first process dies (SIGKILL)."""
+    """A second smile.py on the folder of a live run exits 2 with one line and touches nothing, even with --force;
+    the lock is the folder's own (no file in it to remove), and the kernel drops it when the first process dies."""
     out = tmp_path / "r"
     argv = ["--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE[:1], "100000", *RESUMABLE[2:]]
     proc = start("smile.py", *argv)
     try:
         wait_for(lambda: n_rows(out) >= 2)
-        assert ex.lock_holder(out) == proc.pid
+        assert record.folder_in_use(out) and not (out / ".lock").exists()
         config = (out / "config.json").read_text()
         second = run_cli(*argv)
         assert second.returncode == 2 and "Traceback" not in second.stderr
-        assert second.stderr.strip().splitlines()[-1] == (f"error: {out} is in use by process {proc.pid}: another run "
-                                                          "writes there; wait for it to end, or choose another --out")
+        assert second.stderr.strip().splitlines()[-1] == (f"error: {out} is in use by another run: wait for it to "
+                                                          "end, or choose another --out")
         forced = run_cli(*argv, "--force", "--eval-every", "7")  # --force does not take a live run's folder either
-        assert forced.returncode == 2 and f"in use by process {proc.pid}" in forced.stderr
+        assert forced.returncode == 2 and "is in use by another run" in forced.stderr
         assert proc.poll() is None and (out / "config.json").read_text() == config  # the first run goes on, alone
     finally:
         proc.kill()
         proc.communicate(timeout=60)
-    assert ex.lock_holder(out) is None  # no stale lock: the next process takes the folder at once
-    os.close(smile.take_lock(out))
+    assert not record.folder_in_use(out)  # no stale lock: the next process takes the folder at once
 
 
-def test_temporary_files_of_live_writers_are_kept(tmp_path):
-    """RunFolder removes the temporary files that processes which are gone left behind, never a live one's."""
-    out = tmp_path / "r"
+def test_a_lock_file_or_temporary_that_is_a_link_leaves_its_target_untouched(tiny_dataset, tmp_path):
+    """Files planted in a run folder are never followed: a .lock that is a symbolic link (earlier versions locked
+    that name), a temporary that is a link, and a temporary left by a SIGKILL; the run finishes, the targets keep
+    their bytes, and no temporary stays."""
+    out, target = tmp_path / "r", tmp_path / "precious"
     out.mkdir()
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    target.write_text("keep me")
+    (out / ".lock").symlink_to(target)
+    (out / ".tmp-model.pt").symlink_to(target)
+    (out / ".tmp-state.pt").write_bytes(b"partial, left by a SIGKILL")
+    assert run_cli("--dataset", str(tiny_dataset), "--out", str(out), *TINY).returncode == 0
+    assert target.read_text() == "keep me" and no_temporary_files(out)
+
+
+def test_a_renamed_live_folder_keeps_its_run_and_the_old_path_is_a_new_run(tiny_dataset, tmp_path):
+    """The writer holds its folder, not its path: renamed while it runs, its saves go on in the renamed folder, and a
+    new run started at the old path is a run of its own; both end as an uninterrupted run does."""
+    out, moved = tmp_path / "r", tmp_path / "moved"
+    argv = ["--dataset", str(tiny_dataset), *RESUMABLE]
+    run_cli(*argv, "--out", str(tmp_path / "ref"))
+    proc = start("smile.py", *argv, "--out", str(out))
     try:
-        live, dead, old = (out / f"{smile.TMP_PREFIX}{sleeper.pid}-model.pt", out / f"{smile.TMP_PREFIX}999999999-model.pt",
-                           out / f"{smile.TMP_PREFIX}state.pt")
-        for f in (live, dead, old):
-            f.write_bytes(b"partial")
-        smile.RunFolder(out, {"x": 1}).close()
-        assert live.exists() and not dead.exists() and not old.exists()
+        wait_for(lambda: n_rows(out) >= 2)
+        out.rename(moved)
+        second = run_cli(*argv, "--out", str(out))
+        assert proc.wait(timeout=120) == 0 and second.returncode == 0, second.stderr[-1500:]
     finally:
-        sleeper.kill()
-        sleeper.wait()
+        proc.kill()
+        proc.communicate(timeout=60)
+    assert outcome(moved) == outcome(tmp_path / "ref") == outcome(out)
 
 
 def test_data_made_for_another_task_is_refused_unless_allowed(tiny_dataset, tmp_path, capsys):
-    """HalfCheetah's data has Walker2d's shapes (17, 6): the env id the file records decides, before anything is
-    written; --allow-env-mismatch trains on it with a warning."""
-    argv = ["--env", "Walker2d-v4", "--dataset", str(tiny_dataset), *TINY]
+    """HalfCheetah's data has Walker2d's shapes (17, 6): for the baselines the env id the file records decides, before
+    anything is written; --allow-env-mismatch trains on it with a warning (plumbing/record.py's checks)."""
+    from baselines import methods
+
+    argv = ["--algo", "bc", "--env", "Walker2d-v4", "--dataset", str(tiny_dataset), "--num-samples", "640",
+            "--eval-every-samples", "320", "--eval-episodes", "1", "--max-episode-steps", "10"]
     with pytest.raises(SystemExit) as e:
-        smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "no")]))
+        methods.main(methods.parse_args([*argv, "--out", str(tmp_path / "no")]))
     err = capsys.readouterr().err
     assert e.value.code == 1 and "made for HalfCheetah-v4, not Walker2d-v4" in err and not (tmp_path / "no").exists()
-    assert smile.main(smile.parse_args([*argv, "--allow-env-mismatch", "--out", str(tmp_path / "yes")]))["status"] == "finished"
+    assert methods.main(methods.parse_args([*argv, "--allow-env-mismatch", "--out", str(tmp_path / "yes")]))["status"] == "finished"
     assert "training on Walker2d-v4 (--allow-env-mismatch)" in capsys.readouterr().err
 
 
@@ -199,24 +217,27 @@ def test_bad_data_from_the_command_line_has_no_traceback(tiny_dataset, tmp_path)
 
 def test_observation_rows_far_out_of_scale_are_reported_or_refused(tiny_dataset, tmp_path, capsys):
     """2 of 100 rows at 1e30 in one column would set its std and squash the other 98 rows to 0 after
-    standardisation: a warning with the count, or exit 1 with --strict before anything is written."""
+    standardisation: the baselines warn with the count, or exit 1 with --strict before anything is written."""
     data = dict(np.load(tiny_dataset))
     data["observations"][[10, 60], 3] = 1e30
     np.savez(tmp_path / "huge.npz", **data)
-    argv = ["--dataset", str(tmp_path / "huge.npz"), *TINY]
+    from baselines import methods
+
+    argv = ["--algo", "bc", "--dataset", str(tmp_path / "huge.npz"), "--num-samples", "640", "--eval-every-samples",
+            "320", "--eval-episodes", "1", "--max-episode-steps", "10"]
     with pytest.raises(SystemExit) as e:
-        smile.main(smile.parse_args([*argv, "--strict", "--out", str(tmp_path / "strict")]))
+        methods.main(methods.parse_args([*argv, "--strict", "--out", str(tmp_path / "strict")]))
     err = capsys.readouterr().err
     assert e.value.code == 1 and "2 of 100 rows hold observations far out of scale in column(s) [3]" in err
     assert not (tmp_path / "strict").exists()
-    smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "warned")]))
+    methods.main(methods.parse_args([*argv, "--out", str(tmp_path / "warned")]))
     assert "warning: " in capsys.readouterr().err
     import gymnasium as gym
 
     clean = replay.load_dataset(tiny_dataset, gym.make("HalfCheetah-v4"))  # the clean data set: no warning
-    assert "far out of scale" not in capsys.readouterr().err and "lower --lr" in smile.divergence_advice(clean)
+    assert "far out of scale" not in capsys.readouterr().err and "lower --lr" in record.divergence_advice(clean)
     huge = replay.load_dataset(tmp_path / "huge.npz", gym.make("HalfCheetah-v4"))
-    assert huge["out_of_scale"] == (2, [3]) and "check the data" in smile.divergence_advice(huge)  # not the lr
+    assert huge["out_of_scale"] == (2, [3]) and "check the data" in record.divergence_advice(huge)  # not the lr
 
 
 def test_a_data_set_of_the_shipped_expert_is_not_out_of_scale(tmp_path):
@@ -226,7 +247,7 @@ def test_a_data_set_of_the_shipped_expert_is_not_out_of_scale(tmp_path):
 
     out = collect_demos.collect(collect_demos.parse_args(["--env", "HalfCheetah-v4", "--n-per-level", "1",
                                                           "--out", str(tmp_path / "d.npz")]))
-    assert smile.out_of_scale_rows(np.load(out)["observations"]) is None
+    assert record.out_of_scale_rows(np.load(out)["observations"]) is None
 
 
 def test_float64_is_cast_and_far_outside_actions_are_reported(tiny_dataset, tmp_path, capsys):
@@ -317,24 +338,22 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
     assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
-def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp_path, monkeypatch, capsys):
-    """ENOSPC while saving: exit 1 with one line; the files of the previous save are whole, and the rerun resumes
-    from them to the numbers of an uninterrupted run."""
+@pytest.mark.parametrize("code, words", [(errno.ENOSPC, "the disk is full"), (errno.EDQUOT, "the disk quota is used up"),
+                                         (errno.EFBIG, "a file is too large")])
+def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp_path, monkeypatch, capsys, code, words):
+    """ENOSPC, EDQUOT or EFBIG while saving: exit 1 with one line; the files of the previous save are whole, no
+    temporary stays, and the rerun resumes from them to the numbers of an uninterrupted run."""
     argv = ["--dataset", str(tiny_dataset), *TINY]
     smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
-    saves, real = [0], smile.atomic_write
+    saves, real = [0], os.replace
 
-    def half_then_full(tmp):
-        tmp.write_bytes(b"half")
-        raise OSError(28, "No space left on device")
-
-    def full_on_the_third(path, write):
-        if Path(path).name == "state.pt":
+    def full_on_the_third(src, dst, **kw):
+        if dst == "state.pt":
             saves[0] += 1
-            if saves[0] == 3:  # the disk fills half-way through writing the third state
-                return real(path, half_then_full)
-        return real(path, write)
-    monkeypatch.setattr(smile, "atomic_write", full_on_the_third)
+            if saves[0] == 3:  # the third state is written, then the disk has no room for it
+                raise OSError(code, os.strerror(code))
+        return real(src, dst, **kw)
+    monkeypatch.setattr(os, "replace", full_on_the_third)
     out = tmp_path / "full"
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
@@ -342,16 +361,17 @@ def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp
     err = re.split(r"[\r\n]", capsys.readouterr().err)  # the progress bar's lines end in \r
     assert e.value.code == 1 and "Traceback" not in "\n".join(err) and no_temporary_files(out)
     assert [line for line in err if line.startswith("error")] == [
-        f"error: disk full while saving in {out}; the last save is whole: free space and rerun the same command to resume"]
+        f"error: {words} while saving state.pt in {out}; the last save is whole: make room and rerun the same command "
+        f"to resume"]
     assert torch.load(out / "state.pt", weights_only=False)["iteration"] == 20  # the second save, whole
-    monkeypatch.setattr(smile, "atomic_write", real)
+    monkeypatch.setattr(os, "replace", real)
     smile.main(smile.parse_args([*argv, "--out", str(out)]))
     assert outcome(out) == outcome(tmp_path / "ref")
 
 
 def test_damaged_weights_or_state_are_never_used_silently(tiny_dataset, tmp_path, capsys):
-    """40 flipped bytes in state.pt: its SHA-256 no longer matches, the rerun says so and starts over (to the
-    numbers of an uninterrupted run); in model.pt, load_run refuses it."""
+    """40 flipped bytes at the end of state.pt (its zip's directory): the rerun says so and starts over (to the
+    numbers of an uninterrupted run); a flipped byte in model.pt's first record fails its CRC-32: load_run refuses it."""
     argv = ["--dataset", str(tiny_dataset), *TINY]
     smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
     out = tmp_path / "r"
@@ -362,7 +382,8 @@ def test_damaged_weights_or_state_are_never_used_silently(tiny_dataset, tmp_path
     (out / "state.pt").write_bytes(bytes(raw))
     capsys.readouterr()
     smile.main(smile.parse_args([*argv, "--out", str(out)]))
-    assert "state.pt does not match its SHA-256 in checksums.json; starting" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "warning: state.pt is not a whole torch file" in err and "starting" in err and "resuming" not in err
     assert outcome(out) == outcome(tmp_path / "ref")
     replay.load_run(out)
     raw = bytearray((out / "model.pt").read_bytes())
@@ -385,12 +406,11 @@ def test_atomic_write_keeps_the_old_file_whole_on_failure(tmp_path):
         p.write_text("new but trunc")
         raise OSError("disk full")
     with pytest.raises(OSError):
-        smile.atomic_write(target, half_then_fail)
+        record.atomic_write(target, half_then_fail)
     assert target.read_text() == "old" and no_temporary_files(tmp_path)
-    (tmp_path / f"{smile.TMP_PREFIX}model.pt").write_bytes(b"left by SIGKILL")
-    smile.RunFolder(tmp_path / "new", {"x": 1})
-    smile.RunFolder(tmp_path, {"x": 1}, force=True)
-    assert no_temporary_files(tmp_path)
+    (tmp_path / ".tmp-model.pt").write_bytes(b"left by SIGKILL")
+    smile.RunFolder(tmp_path, {"x": 1}, force=True).close()  # --force clears the run's files and their temporaries
+    assert no_temporary_files(tmp_path) and not target.exists()
 
 
 def test_load_run_reads_weights_saved_on_cuda(tiny_dataset, tmp_path):
@@ -408,7 +428,7 @@ def test_load_run_reads_weights_saved_on_cuda(tiny_dataset, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="CUDA"):
             torch.load(dst)  # what load_run did before map_location
-    args, den, pol = replay.load_run(dst.parent, allow_unfinished=True, allow_unverified=True)  # weights only
+    args, den, pol = replay.load_run(dst.parent, allow_unfinished=True)  # weights only
     ref = torch.load(src)
     for k, v in pol.state_dict().items():
         torch.testing.assert_close(v, ref["policy"][k])
@@ -426,15 +446,122 @@ def test_collect_demos_checks_out_before_the_rollouts(tmp_path):
 def test_paths_are_recorded_repo_relative_also_behind_a_link(tmp_path, monkeypatch):
     """A data/ folder linked to another disk (or a worktree's data/ linked to the main checkout's) is still recorded
     as data/..., never as this machine's absolute path; a path outside the repository stays as given."""
-    import smile
-
     repo, disk = tmp_path / "repo", tmp_path / "disk"
     (disk / "Hopper-v4").mkdir(parents=True)
     (disk / "Hopper-v4" / "noise.npz").write_bytes(b"x")
     repo.mkdir()
     (repo / "data").symlink_to(disk)
-    monkeypatch.setattr(smile, "HERE", repo)
-    assert smile.repo_path(repo / "data" / "Hopper-v4" / "noise.npz") == "data/Hopper-v4/noise.npz"
-    assert smile.recorded_argv(["--dataset", str(repo / "data" / "Hopper-v4" / "noise.npz")]) == [
+    monkeypatch.setattr(record, "ROOT", repo)
+    assert record.repo_path(repo / "data" / "Hopper-v4" / "noise.npz") == "data/Hopper-v4/noise.npz"
+    assert record.recorded_argv(["--dataset", str(repo / "data" / "Hopper-v4" / "noise.npz")]) == [
         "--dataset", "data/Hopper-v4/noise.npz"]
-    assert smile.repo_path(disk / "Hopper-v4" / "noise.npz") == str(disk / "Hopper-v4" / "noise.npz")
+    assert record.repo_path(disk / "Hopper-v4" / "noise.npz") == str(disk / "Hopper-v4" / "noise.npz")
+
+
+# ---------------------------------------------------------------------------------------------
+# Every way a run can end: one line, the documented exit code, a folder a rerun can use
+# ---------------------------------------------------------------------------------------------
+def test_sigterm_while_config_json_is_written_is_one_line_and_the_rerun_starts_clean(tiny_dataset, tmp_path,
+                                                                                     monkeypatch, capsys):
+    """A SIGTERM that arrives while config.json is renamed into place stops the run with exit 143 and one line; the
+    same command then runs to the numbers of an uninterrupted run."""
+    import signal
+
+    argv = ["--dataset", str(tiny_dataset), *TINY]
+    smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
+    real = os.replace
+
+    def sigterm_at_config(src, dst, **kw):
+        result = real(src, dst, **kw)
+        if dst == "config.json":
+            os.kill(os.getpid(), signal.SIGTERM)  # delivered in this thread, as from another process
+        return result
+    monkeypatch.setattr(os, "replace", sigterm_at_config)
+    out = tmp_path / "r"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    err = capsys.readouterr().err
+    assert e.value.code == 143 and "Traceback" not in err and len([x for x in err.splitlines() if x.startswith(
+        "interrupted (SIGTERM)")]) == 1, err
+    monkeypatch.setattr(os, "replace", real)
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # main puts the caller's handlers back
+    smile.main(smile.parse_args([*argv, "--out", str(out)]))
+    assert outcome(out) == outcome(tmp_path / "ref")
+
+
+def test_a_signal_after_the_training_ends_lets_the_summary_be_written(tiny_dataset, tmp_path, monkeypatch):
+    """SIGTERM while summary.json is written: the run is over, so the signal is ignored and the summary says
+    finished; no traceback, exit 0."""
+    import signal
+
+    real = os.replace
+
+    def sigterm_at_summary(src, dst, **kw):
+        if dst == "summary.json":
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(src, dst, **kw)
+    monkeypatch.setattr(os, "replace", sigterm_at_summary)
+    out = tmp_path / "r"
+    assert smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))["status"] == "finished"
+    assert strict_load(out / "summary.json")["status"] == "finished"
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # main puts the caller's handlers back
+
+
+def test_a_disk_full_at_the_start_leaves_no_folder(tiny_dataset, tmp_path, monkeypatch, capsys):
+    real = os.replace
+
+    def full(src, dst, **kw):
+        if dst == "config.json":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst, **kw)
+    monkeypatch.setattr(os, "replace", full)
+    out = tmp_path / "new" / "r"
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
+    assert e.value.code == 1 and "the disk is full while saving config.json" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_no_locks_on_the_file_system_is_one_line(tiny_dataset, tmp_path, monkeypatch, capsys):
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / "r"), *TINY]))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err[-1].startswith(f"error: cannot lock {tmp_path / 'r'}") and not (tmp_path / "r").exists()
+
+
+def test_a_closed_stdout_is_one_note_and_the_run_goes_on(tiny_dataset, tmp_path):
+    """`python smile.py ... | head -n 1`: the reader goes away after the first line; the run ends as it would, with
+    its summary, exit 0."""
+    out = tmp_path / "r"
+    proc = start("smile.py", "--dataset", str(tiny_dataset), "--out", str(out), *TINY)
+    proc.stdout.readline()
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0 and "Traceback" not in err and "note: stdout is closed" in err, err[-1500:]
+    assert strict_load(out / "summary.json")["status"] == "finished"
+
+
+@pytest.mark.parametrize("planted", ["config.json holding []", "summary.json holding a string",
+                                     "checksums.json holding a string"])
+def test_odd_run_files_are_one_line_or_ignored(tiny_dataset, tmp_path, planted, capsys):
+    """A config.json that is not an object is another configuration (exit 2, --force starts over); a summary.json
+    or an earlier version's checksums.json that is not an object is no status, and the run resumes."""
+    argv = ["--dataset", str(tiny_dataset), "--out", str(tmp_path / "r"), *TINY]
+    want = smile.main(smile.parse_args(argv))
+    name, text = {"config.json holding []": ("config.json", "[]"), "summary.json holding a string":
+                  ("summary.json", '"done"'), "checksums.json holding a string": ("checksums.json", '"x"')}[planted]
+    if name != "summary.json":
+        (tmp_path / "r" / "summary.json").unlink()
+    (tmp_path / "r" / name).write_text(text)
+    if name == "config.json":
+        with pytest.raises(SystemExit) as e:
+            smile.main(smile.parse_args(argv))
+        assert e.value.code == 2 and "config.json (missing or unreadable)" in capsys.readouterr().err
+        argv.append("--force")
+    assert smile.main(smile.parse_args(argv))["final_return_mean"] == want["final_return_mean"]

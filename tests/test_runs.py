@@ -90,7 +90,7 @@ def test_sigint_mid_run_keeps_progress_and_weights(tiny_dataset, tmp_path):
     out = tmp_path / "int"
     proc = start("smile.py", "--dataset", str(tiny_dataset), "--out", str(out), "--iterations", "1000000",
                  "--eval-every", "50", "--eval-episodes", "1", "--max-episode-steps", "5", "--no-filter")
-    wait_for(lambda: n_rows(out) >= 3)
+    wait_for(lambda: n_rows(out) >= 4)  # progress.csv at 150: state.pt, written after it, holds 100 or later
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-2000:]

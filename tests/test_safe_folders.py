@@ -1,12 +1,15 @@
-"""A run folder is safe to share: no code runs from it, damage is reported without a checksum record, two kills
-between the renames of saves never throw away a whole save, a data set names a task and never a module, and bad
-input is one line with the documented exit code."""
+"""A run folder is safe to share: no code runs from it, a damaged torch file is found by its own CRC-32s, a planted
+link, pipe or folder is never followed or waited on, two kills between the renames of saves never throw away a whole
+save, a data set names a task and never a module, and bad input is one line with the documented exit code."""
 
+import io
 import json
 import os
 import re
+import struct
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +18,7 @@ import torch
 
 import smile
 from conftest import ROOT, TINY, outcome, run_cli
+from plumbing import record
 from reproduction import experiments as ex
 from reproduction import replay
 
@@ -29,29 +33,20 @@ class Payload:
         return os.system, (f"touch {self.marker}",)
 
 
-def plant(path: Path, marker: Path, record: bool):
-    """A pickle that runs code, in place of a run file; its SHA-256 recorded in checksums.json, or no record."""
-    torch.save({"x": Payload(marker)}, path)
-    sums = path.parent / smile.CHECKSUMS
-    if record:
-        sums.write_text(json.dumps({**json.loads(sums.read_text()), path.name: [smile.file_sha256(path)]}))
-    else:
-        sums.unlink(missing_ok=True)
-
-
-@pytest.mark.parametrize("record", [True, False])
-def test_a_pickle_in_state_pt_or_model_pt_never_runs(tiny_dataset, tmp_path, record):
+def test_a_pickle_in_state_pt_or_model_pt_never_runs(tiny_dataset, tmp_path):
+    """A whole torch file (every CRC-32 right) that holds a pickle of code: weights_only refuses it, the run says so
+    and starts over, load_run refuses model.pt; the code never runs."""
     out, marker = tmp_path / "run", tmp_path / "marker"
     argv = ["--dataset", str(tiny_dataset), "--out", str(out), *TINY]
     assert run_cli(*argv).returncode == 0
     (out / "summary.json").unlink()  # as if it was killed: the next start resumes from state.pt
-    plant(out / "state.pt", marker, record)
+    torch.save({"x": Payload(marker)}, out / "state.pt")
     res = run_cli(*argv)
     assert res.returncode == 0 and not marker.exists(), res.stderr[-1500:]
-    assert "starting" in res.stderr and "resuming" not in res.stderr  # reported, and not resumed
-    plant(out / "model.pt", marker, record)
-    with pytest.raises(Exception):
-        replay.load_run(out, allow_unverified=True)
+    assert "warning: state.pt does not load as weights" in res.stderr and "resuming" not in res.stderr
+    torch.save({"x": Payload(marker)}, out / "model.pt")
+    with pytest.raises(ValueError, match="does not load as weights"):
+        replay.load_run(out)
     assert not marker.exists()
 
 
@@ -61,29 +56,63 @@ def test_a_baselines_save_never_runs_a_pickle(tiny_dataset, tmp_path):
             "--eval-every-samples", "1600", "--batch-size", "32", "--eval-episodes", "1", "--max-episode-steps", "10"]
     assert run_cli(*argv, script="baselines").returncode == 0
     (out / "summary.json").unlink()
-    plant(out / "state.pt", marker, record=True)
+    torch.save({"x": Payload(marker)}, out / "state.pt")
     res = run_cli(*argv, script="baselines")
-    assert res.returncode == 0 and not marker.exists() and "state.pt is unreadable" in res.stderr, res.stderr[-1500:]
+    assert res.returncode == 0 and not marker.exists() and "state.pt does not load as weights" in res.stderr, res.stderr[-1500:]
 
 
-@pytest.mark.parametrize("sums", ["deleted", "truncated"])
-def test_flipped_bytes_without_a_record_are_reported(tiny_dataset, tmp_path, sums):
+def flipped(raw: bytes, record: zipfile.ZipInfo) -> bytes:
+    """raw with one byte flipped in the middle of a zip record's data (after its local header)."""
+    name_len, extra_len = struct.unpack("<HH", raw[record.header_offset + 26: record.header_offset + 30])
+    start = record.header_offset + 30 + name_len + extra_len
+    at = start + record.compress_size // 2
+    return raw[:at] + bytes([raw[at] ^ 0x01]) + raw[at + 1:]
+
+
+def test_a_flipped_byte_in_any_record_of_state_pt_or_model_pt_is_reported_and_never_loaded(tiny_dataset, tmp_path):
+    """torch.load(weights_only=True) alone loads a tensor with a flipped byte silently; the zip's CRC-32 of every
+    record is checked first, so each such file is refused with the record's name. A run resumes from none of them."""
+    out = tmp_path / "run"
+    assert run_cli("--dataset", str(tiny_dataset), "--out", str(out), *TINY).returncode == 0
+    for name in ("state.pt", "model.pt"):
+        raw = (out / name).read_bytes()
+        records = [r for r in zipfile.ZipFile(io.BytesIO(raw)).infolist() if r.compress_size > 0]
+        assert len(records) > 10, name
+        tensor = next(r for r in records if "/data/" in r.filename)
+        torch.load(io.BytesIO(flipped(raw, tensor)), weights_only=True)  # torch alone does not see it
+        for r in records:
+            with pytest.raises(ValueError, match=f"is damaged .its record {re.escape(r.filename)} fails its CRC-32"):
+                smile.load_torch(flipped(raw, r), name)
+    (out / "summary.json").unlink()
+    raw = (out / "state.pt").read_bytes()
+    last = [r for r in zipfile.ZipFile(io.BytesIO(raw)).infolist() if "/data/" in r.filename][-1]
+    (out / "state.pt").write_bytes(flipped(raw, last))
+    res = run_cli("--dataset", str(tiny_dataset), "--out", str(out), *TINY)
+    assert res.returncode == 0 and "fails its CRC-32); starting" in res.stderr and "resuming" not in res.stderr
+
+
+@pytest.mark.parametrize("planted", ["symlink to /dev/zero", "fifo", "directory"])
+def test_a_run_file_that_is_not_a_regular_file_is_one_line_never_a_hang(tiny_dataset, tmp_path, planted):
+    """state.pt or model.pt as a link to /dev/zero, a named pipe or a folder: the rerun says so and starts over (the
+    run's own file takes the name), load_run refuses model.pt; nothing waits on the pipe or reads the device."""
     out = tmp_path / "run"
     argv = ["--dataset", str(tiny_dataset), "--out", str(out), *TINY]
     assert run_cli(*argv).returncode == 0
     (out / "summary.json").unlink()
     for name in ("state.pt", "model.pt"):
-        raw = bytearray((out / name).read_bytes())
-        raw[len(raw) // 2: len(raw) // 2 + 64] = bytes(64)
-        (out / name).write_bytes(raw)
-    if sums == "deleted":
-        (out / smile.CHECKSUMS).unlink()
-    else:
-        (out / smile.CHECKSUMS).write_text((out / smile.CHECKSUMS).read_text()[:20])
-    with pytest.raises(ValueError, match="cannot verify model.pt"):
+        (out / name).unlink()
+        if planted == "fifo":
+            os.mkfifo(out / name)
+        elif planted == "directory":
+            (out / name).mkdir()
+        else:
+            (out / name).symlink_to("/dev/zero")
+    with pytest.raises(ValueError, match="model.pt"):
         replay.load_run(out, allow_unfinished=True)
-    res = run_cli(*argv)
-    assert "cannot verify state.pt" in res.stderr and "resuming" not in res.stderr, res.stderr[-1500:]
+    res = run_cli(*argv, timeout=120)
+    assert res.returncode == 0 and "starting" in res.stderr and "Traceback" not in res.stderr, res.stderr[-1500:]
+    assert (out / "state.pt").is_file() and not (out / "state.pt").is_symlink()
+    replay.load_run(out)
 
 
 class Killed(BaseException):
@@ -92,24 +121,24 @@ class Killed(BaseException):
 
 def test_two_kills_at_any_renames_of_the_saves_resume_from_the_last_whole_save(tiny_dataset, tmp_path, monkeypatch,
                                                                               capsys):
-    """Renames: 1 config.json; each save 7 (progress, filter, eval, checksums, model.pt, checksums, state.pt). The
-    first start is killed at each rename of its second save (9-15), the second, resumed from the first save, at each
-    rename of its own first save (1-7): all 49 pairs. The third start resumes (never 'starting over') and ends with
-    the uninterrupted numbers. With the old record [new, previous record], (15, 7) lost the whole save."""
+    """Renames: 1 config.json; each save 5 (progress, filter, eval, model.pt, then state.pt, the commit point). The
+    first start is killed at each rename of its second save (7-11); the second, resumed from the first save, renders
+    its 4 files from the state, then makes its own first save: it is killed at each of those 9 renames. All 45 pairs:
+    the third start resumes (never 'starting over') and ends with the uninterrupted numbers."""
     argv = ["--dataset", str(tiny_dataset), *TINY]
     smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
     want, real = outcome(tmp_path / "ref"), os.replace
-    for first in range(9, 16):
-        for second in range(1, 8):
+    for first in range(7, 12):
+        for second in range(1, 10):
             out = tmp_path / f"run_{first}_{second}"
             for kill_at in (first, second):
                 calls = [0]
 
-                def replace(src, dst):
+                def replace(src, dst, **kw):
                     calls[0] += 1
                     if calls[0] == kill_at:
                         raise Killed
-                    return real(src, dst)
+                    return real(src, dst, **kw)
                 monkeypatch.setattr(os, "replace", replace)
                 with pytest.raises(Killed):
                     smile.main(smile.parse_args([*argv, "--out", str(out)]))
@@ -216,8 +245,8 @@ ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_t
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_dataset, tmp_path, sig):
-    """Ctrl-C or SIGTERM of the launcher: the run in flight ends with its "interrupted" summary, no process is left
-    writing its folder, the launcher says so in one line and exits 130 / 143, and the run resumes from there."""
+    """Ctrl-C or SIGTERM of the launcher: it stops the run in flight through its Ray task (never a PID read from a
+    file), the run ends with its "interrupted" summary, no process is left writing its folder, the launcher says so in one line and exits 130 / 143, and the run resumes from there."""
     import signal
     import time
 
@@ -229,8 +258,7 @@ def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_d
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         wait_for(lambda: n_rows(out) >= 2 or launcher.poll() is not None, timeout=180)
-        child = ex.lock_holder(out)
-        assert child and child > 0, launcher.communicate(timeout=60)
+        assert record.folder_in_use(out), launcher.communicate(timeout=60)
         launcher.send_signal(getattr(signal, sig))
         _, err = launcher.communicate(timeout=180)
     finally:
@@ -239,7 +267,7 @@ def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_d
     assert "Traceback" not in err and len([line for line in err.splitlines() if line.startswith("interrupted")]) == 1
     assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
     time.sleep(0.5)
-    assert ex.lock_holder(out) is None and not smile.pid_alive(child)  # no orphan writes on
+    assert not record.folder_in_use(out)  # no orphan writes on
     saved = n_rows(out)
     rerun = subprocess.Popen([sys.executable, str(ROOT / "smile.py"), "--dataset", str(tiny_dataset), "--out", str(out),
                               *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

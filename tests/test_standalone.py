@@ -49,7 +49,7 @@ def test_smile_py_alone_runs_resumes_and_refuses(alone):
     try:
         wait_for(lambda: (alone / "busy" / "config.json").exists())
         res = smile_alone(alone, "--out", "busy", *RESUMABLE, "--iterations", "1000000")
-        assert res.returncode == 2 and "is in use by process" in res.stderr
+        assert res.returncode == 2 and "busy is in use by another run" in res.stderr
     finally:
         writer.kill()
         writer.wait()
@@ -75,7 +75,11 @@ def test_smile_py_alone_bad_input_and_extras_are_one_line(alone, argv, code, mes
 def test_smile_py_alone_without_a_data_set_names_what_it_needs(alone):
     res = subprocess.run([sys.executable, "-I", "smile.py", "--env", "Hopper-v4"], cwd=alone, capture_output=True,
                          text=True, timeout=120)
-    assert res.returncode == 2 and "needs collect_demos.py and experts/Hopper-v4/" in res.stderr
+    assert res.returncode == 1 and res.stderr.strip().splitlines()[-1] == (
+        "error: no data set at data/Hopper-v4/noise.npz: make one with python collect_demos.py --env Hopper-v4, or "
+        "pass --dataset PATH")
+    res = subprocess.run([sys.executable, "-I", "smile.py"], cwd=alone, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "pass --dataset D.npz" in res.stderr and "Traceback" not in res.stderr
 
 
 def project_imports() -> dict:
