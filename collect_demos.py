@@ -38,7 +38,9 @@ smile.py evaluates with seeds from 100_000 on, so demonstrations and evaluation 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -100,6 +102,10 @@ class Args:
         self.levels = tuple(self.levels)
         if self.expert_fraction is not None and not 0.0 < self.expert_fraction < 1.0:
             raise ValueError("--expert-fraction must lie strictly between 0 and 1")
+        if bad := [v for v in self.levels if not (math.isfinite(v) and v >= 0)]:  # before any rollout
+            raise ValueError(f"--levels are noise stds, finite and >= 0 (got {', '.join(map(str, bad))})")
+        if self.out is not None and not self.out.endswith(".npz"):
+            raise ValueError(f"--out {self.out}: a data set is an .npz file (pass --out {self.out}.npz)")
 
 
 def parse_args(argv=None) -> Args:
@@ -113,6 +119,9 @@ def expert_path(args: Args) -> Path:
     """experts/<env>/expert.pt, or the actor a carried-over expert's card points to (a -v5 task's -v4 expert)."""
     card = Path(args.expert_dir) / args.env / "card.json"
     carried = json.loads(card.read_text()).get("expert_from") if card.exists() else None
+    if carried is not None and not (isinstance(carried, str) and re.fullmatch(r"[\w.\-]+/expert\.pt", carried)
+                                    and ".." not in carried):  # the expert is unpickled: only the expert folder's own
+        raise SystemExit(f"error: {card}: expert_from must name <task>/expert.pt in {args.expert_dir}, not {carried!r}")
     return Path(args.expert_dir) / carried if carried else Path(args.expert_dir) / args.env / "expert.pt"
 
 

@@ -673,13 +673,40 @@ def read_demonstrations(source) -> dict:
         except ValueError as e:
             fail(str(e))
     try:
-        with open(source, "rb") as f:
-            npz = np.load(f, allow_pickle=False)  # an .npz: its arrays are read one at a time
-            if not isinstance(npz, np.lib.npyio.NpzFile):
-                fail(f"cannot read {source}: it holds one array, not the named arrays of an .npz data set")
-            return {k: npz[k] for k in npz.files}
+        with zipfile.ZipFile(source) as z:
+            members = {i.filename.removesuffix(".npy"): i for i in z.infolist() if i.filename.endswith(".npy")}
+            members = {k: i for k, i in members.items() if k in (*DATA_KEYS, *LABELS, "env_id", "expert_return")}
+            headers = {k: npy_header(z, info, source) for k, info in members.items()}  # before any array is read
+            rows = {k: headers[k][0][:1] for k in DATA_KEYS[:5] if k in headers}
+            if len(set(rows.values())) > 1:
+                fail(f"{source}: {', '.join(f'{k} {headers[k][0]}' for k in rows)} do not have one row per step")
+            data = {}
+            for k, info in members.items():
+                with z.open(info) as f:
+                    data[k] = np.lib.format.read_array(f, allow_pickle=False)
+            return data
     except (OSError, ValueError, EOFError, KeyError, MemoryError, zipfile.BadZipFile, zlib.error) as e:
-        fail(f"cannot read {source}: not a complete .npz data set ({type(e).__name__}: {str(e)[:200].splitlines()[0]})")
+        message = str(e)[:200].splitlines()[0] if str(e) else ""
+        fail(f"cannot read {source}: not a complete .npz data set ({type(e).__name__}: {message})")
+
+
+def npy_header(z: zipfile.ZipFile, info: zipfile.ZipInfo, source) -> tuple:
+    """(shape, dtype) of one .npz member from its .npy header, refused (one line) when it declares more bytes than the
+    member holds, or holds more than its compressed bytes can (deflate expands at most 1032-fold): a small file never
+    asks for more memory than its data."""
+    with z.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            fail(f"cannot read {source}: {info.filename} has .npy format {version}")
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(f)
+    declared = math.prod(shape) * dtype.itemsize  # Python integers: no overflow
+    stored = info.compress_type == zipfile.ZIP_STORED and info.file_size == info.compress_size
+    deflated = info.compress_type == zipfile.ZIP_DEFLATED and info.file_size <= 1032 * info.compress_size + 1024
+    if dtype.hasobject or declared > info.file_size or not (stored or deflated):
+        fail(f"{source}: {info.filename} declares {shape} of {dtype} ({declared:,} bytes) in {info.compress_size:,} "
+             f"bytes of the file: not an array it holds")
+    return shape, dtype
 
 
 def recorded_env(data: dict, source) -> str | None:
@@ -726,9 +753,10 @@ def check_demonstrations(data, env, source, data_env=None, extra=()) -> dict:
             fail(f"{source}: {k} holds {bad} values that are not finite in float32 (NaN, inf, or beyond +-3.4e38)")
     if N < 2:
         fail(f"{source} holds {N} transition: the observations' standard deviation needs at least 2")
-    for k in extra:
-        if k in data and data[k].shape != (len(whole),):
-            fail(f"{source}: {k} has shape {data[k].shape}, expected one value per trajectory ({len(whole)},)")
+    for k in extra:  # the labels a baseline reads: numbers, one per trajectory
+        if k in data and (data[k].shape != (len(whole),) or data[k].dtype.kind not in "biuf"):
+            fail(f"{source}: {k} holds {data[k].dtype} of shape {data[k].shape}, expected one number per trajectory "
+                 f"({len(whole)},)")
     expert = data.get("expert_return")
     if expert is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
         fail(f"{source}: expert_return must be one number, not {np.asarray(expert).dtype} of shape {np.shape(expert)}")

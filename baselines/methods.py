@@ -201,12 +201,12 @@ class RunLog:
 def demonstrator_ids(data) -> np.ndarray:
     """Which demonstrator made each trajectory: the grouping by noise level or checkpoint (a label
     index; ILEED never sees the noise value itself)."""
-    for key in ("traj_checkpoint", "traj_noise"):
+    for key in ("traj_checkpoint", "traj_noise"):  # numbers, one per trajectory (smile.check_demonstrations)
         labels = data.get(key)
         if labels is not None and np.isfinite(labels).all():
             return np.unique(labels, return_inverse=True)[1]
-    smile.fail("ILEED needs the demonstrator of each trajectory (traj_noise or traj_checkpoint); make the data set "
-               "with collect_demos.py")
+    smile.fail("ILEED needs the demonstrator of each trajectory: traj_noise or traj_checkpoint, finite for every "
+               "trajectory; make the data set with collect_demos.py")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,8 +303,10 @@ def train_offline(args: Args, env, data, device) -> dict:
             return torch.sigmoid((feat * omega[ids]).sum(-1)).clamp(min=1e-3)  # floored at 1e-3 (docs/baselines.md)
     elif args.algo == "coil":
         returns = data.get("traj_returns")
-        if returns is None:
-            smile.fail("COIL needs traj_returns (it is return-based); make the data set with collect_demos.py")
+        if returns is None or not np.isfinite(returns).all():
+            smile.fail("COIL needs traj_returns (it is return-based), finite for every trajectory"
+                       + (f": {int(np.sum(~np.isfinite(returns)))} of {len(returns)} are not" if returns is not None else
+                          "; make the data set with collect_demos.py"))
         returns = torch.as_tensor(returns, dtype=torch.float32)
         S.update(running_mean=min(0.0, float(returns.min())), stage_min_returns=[])
         opt = torch.optim.Adam(policy.parameters(), lr=args.coil_lr, betas=(0.25, 0.999))

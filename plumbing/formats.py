@@ -85,6 +85,7 @@ def read_d4rl_hdf5(path: Path) -> dict:
             missing = [k for k in D4RL_KEYS if not isinstance(f.get(k), h5py.Dataset)]
             if missing:
                 raise ValueError(f"{path} lacks the arrays {missing}; expected D4RL's layout {list(D4RL_KEYS)}")
+            check_before_reading(path, {k: f[k] for k in D4RL_KEYS})
             arrays = {k: f[k][()] for k in D4RL_KEYS}
             env_id = next((f.attrs[a] for a in ("env_id", "env") if a in f.attrs), None)
     except OSError as e:
@@ -98,6 +99,22 @@ def read_d4rl_hdf5(path: Path) -> dict:
     ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
     bounds = [0, *ends[ends < N], N]
     return from_episodes([tuple(arrays[k][a:b] for k in D4RL_KEYS) for a, b in zip(bounds[:-1], bounds[1:])], env_id)
+
+
+def check_before_reading(path, datasets: dict):
+    """Shapes, dtypes and sizes of HDF5 datasets, from their metadata, before any is read: numbers, one row per step
+    in each, observations and actions 2-D, and no more bytes than the file stores for them (gzip expands at most
+    about 1032-fold): a small file that declares a huge shape is refused, never allocated."""
+    rows = {k: d.shape[:1] for k, d in datasets.items()}
+    if len(set(rows.values())) > 1 or any(len(datasets[k].shape) != 2 for k in ("observations", "actions")):
+        raise ValueError(f"{path}: {', '.join(f'{k} {d.shape}' for k, d in datasets.items())} do not have one row per "
+                         f"step (observations and actions 2-D)")
+    for k, d in datasets.items():
+        if d.dtype.kind not in "biuf":
+            raise ValueError(f"{path}: {k} holds {d.dtype}, not numbers")
+        if d.nbytes > 1100 * d.id.get_storage_size() + 2**20:
+            raise ValueError(f"{path}: {k} declares {d.shape} of {d.dtype} ({d.nbytes:,} bytes) but the file stores "
+                             f"{d.id.get_storage_size():,} bytes of it: not an array it holds")
 
 
 def source_sha256(source) -> str:

@@ -407,11 +407,15 @@ def judge_arms(root=None, arms=None) -> dict:
 def run_state(out: Path) -> str:
     """What a run folder's summary.json says: 'finished' (also "finished: COIL's pool is empty" and "stopped: ...",
     the normal ends), 'diverged' (a rerun is refused: the run failed), or 'unfinished' (no summary, "interrupted",
-    "running", or a file that does not parse: such a run is launched, and resumes from its last save)."""
+    "running", or a file that does not parse: such a run is launched, and resumes from its last save), or
+    'unreadable' (a summary whose status is not a string: launched the same way)."""
     try:
-        status = json.loads((Path(out) / "summary.json").read_text()).get("status", "")
-    except (OSError, ValueError, AttributeError):
+        summary = json.loads((Path(out) / "summary.json").read_text())
+    except (OSError, ValueError):
         return "unfinished"
+    status = summary.get("status") if isinstance(summary, dict) else None
+    if not isinstance(status, str):  # a summary of another shape: launched, the run resumes from its state.pt
+        return "unreadable"
     if status.startswith(("finished", "stopped")):
         return "finished"
     return "diverged" if status == "diverged" else "unfinished"
@@ -741,7 +745,7 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             except ray.exceptions.RayError as e:  # the worker died twice
                 rc, tail = type(e).__name__, log_tail(log)
             state, died = run_state(r.out), not isinstance(rc, int) or rc < 0 or rc in (137, 143)  # a signal, or Ray
-            if state == "unfinished" and died and tries[r.name] < 2:
+            if state in ("unfinished", "unreadable") and died and tries[r.name] < 2:
                 bar.write(f"{r.name}: ended unfinished (exit {rc}); retrying once, from its last save")
                 submit(r)
                 continue

@@ -191,8 +191,8 @@ def bad_data_sets(tiny_dataset, tmp_path) -> dict:
 @pytest.mark.parametrize("case, message", [
     ("expert_return_text", "expert_return must be one number"), ("expert_return_two", "expert_return must be one number"),
     ("env_id_ints", "env_id must be one string"), ("complex_obs", "is not real-valued"),
-    ("one_row", "needs at least 2"), ("npy_named_npz", "holds one array, not the named arrays"),
-    ("huge_header", "not a complete .npz data set (MemoryError")])
+    ("one_row", "needs at least 2"), ("npy_named_npz", "not a complete .npz data set (BadZipFile"),
+    ("huge_header", "observations.npy declares (10000000000000,) of float64")])
 def test_bad_data_is_one_line_exit_1_and_nothing_written(tiny_dataset, tmp_path, case, message):
     path = bad_data_sets(tiny_dataset, tmp_path)[case]
     out = tmp_path / "o"
