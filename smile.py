@@ -1165,9 +1165,7 @@ def main(args: Args) -> dict:
         except ImportError:
             fail("--tensorboard needs plumbing/tensorboard.py of the repository and the tensorboard package", 2)
     config = run_config(args, device)
-    folder, status, code, board = None, "interrupted", 0, None
-    bar = tqdm(total=args.iterations, desc=f"{args.variant} {args.env}", unit="it", mininterval=2, smoothing=0.02,
-               delay=1)  # made before signals are caught: a signal inside tqdm's constructor would leave half a bar
+    folder, status, code, bar, board = None, "interrupted", 0, None, None
     handlers = stop_on_signals()  # from here on (MuJoCo has compiled its models) a signal ends the run at once
     try:
         folder = RunFolder(args.out, config, args.force)  # 4. the run folder: its lock, a resume or a start
@@ -1194,7 +1192,10 @@ def main(args: Args) -> dict:
             if board is not None:
                 board.write(state.progress)
 
-        bar.n = bar.last_print_n = bar.initial = state.iteration  # a resumed run's bar starts where it left off
+        signal.pthread_sigmask(signal.SIG_BLOCK, handlers)  # a signal inside tqdm's constructor leaves half a bar
+        bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
+                   mininterval=2, smoothing=0.02)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, handlers)  # one that came meanwhile is raised here
         advice = "the last finite weights are kept; check the data's scale or try a lower --lr"
         hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
                       log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr))
@@ -1209,7 +1210,8 @@ def main(args: Args) -> dict:
         saved = None if folder is None or folder.kind("state.pt") is None else folder.load_state()  # the last save
         if saved is not None:
             folder.save(rendered_files(saved, args, *dims))  # every file as the last save has it
-        bar.close()
+        if bar is not None:
+            bar.close()
         print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): rerun the "
               f"same command to resume{f'; progress so far is in {folder.out}' if folder else ''}", file=sys.stderr)
     except BaseException:  # a one-line error (SystemExit) or a bug: the folder is given up as the last save left it
@@ -1219,7 +1221,8 @@ def main(args: Args) -> dict:
             signal.signal(s, handler)
         raise
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         for e in eval_envs:
             e.close()
         if board is not None:

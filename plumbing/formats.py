@@ -106,6 +106,8 @@ def check_before_reading(path, datasets: dict):
     in each, observations and actions 2-D, and no more bytes than the file stores for them (gzip expands at most
     about 1032-fold): a small file that declares a huge shape is refused, never allocated."""
     rows = {k: d.shape[:1] for k, d in datasets.items()}
+    if set(rows.values()) <= {(0,), ()}:
+        raise ValueError(f"{path} holds no steps")
     if len(set(rows.values())) > 1 or any(len(datasets[k].shape) != 2 for k in ("observations", "actions")):
         raise ValueError(f"{path}: {', '.join(f'{k} {d.shape}' for k, d in datasets.items())} do not have one row per "
                          f"step (observations and actions 2-D)")

@@ -147,7 +147,7 @@ def test_run_state_reads_the_summary_and_counts_damaged_files_as_unfinished(tmp_
                         ('{"status": "finished: COIL\'s pool is empty"}', "finished"),
                         ('{"status": "stopped: naive SPL dropped every sample"}', "finished"),
                         ('{"status": "diverged"}', "diverged"), ('{"status": "fini', "unfinished"), ("", "unfinished"),
-                        ("[1, 2]", "unfinished"), ("\x00\x01", "unfinished")]:
+                        ("[1, 2]", "unreadable"), ('{"status": null}', "unreadable"), ("\x00\x01", "unfinished")]:
         (out / "summary.json").write_text(text)
         assert ex.run_state(out) == state, text
 
