@@ -888,6 +888,19 @@ def load_torch(raw: bytes, name: str):
         raise ValueError(f"{name} does not load as weights ({type(e).__name__}: {str(e)[:120].splitlines()[0]})") from None
 
 
+def read_regular(path, dir_fd=None) -> bytes:
+    """A regular file's bytes (no link followed, no wait on a pipe or a device); ValueError otherwise."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=dir_fd)
+    except OSError as e:
+        raise ValueError(f"{path} cannot be read ({e.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ValueError(f"{path} is not a regular file")
+    with os.fdopen(fd, "rb") as f:
+        return f.read()
+
+
 class RunFolder:
     """One run's folder, opened once: every file is read and written through the folder's descriptor, so a rename
     or a replaced path never sends a write elsewhere; one writer, by an exclusive flock on that descriptor (no lock
@@ -978,16 +991,7 @@ class RunFolder:
             shutil.rmtree(name, dir_fd=self.fd)
 
     def read(self, name) -> bytes:
-        """A regular file's bytes (no link followed, no wait on a pipe or a device); ValueError otherwise."""
-        try:
-            fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=self.fd)
-        except OSError as e:
-            raise ValueError(f"{name} cannot be read ({e.strerror})") from None
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            os.close(fd)
-            raise ValueError(f"{name} is not a regular file")
-        with os.fdopen(fd, "rb") as f:
-            return f.read()
+        return read_regular(name, self.fd)
 
     def read_json(self, name):
         """The parsed file, or None if it is missing, not a regular file, truncated or not JSON."""

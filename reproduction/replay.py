@@ -4,8 +4,6 @@ the command line with the same flags: the evaluations the probes leave out use t
 readers of a run folder and of a data set that the probes, the benchmarks and the tests share (smile.py itself
 needs neither)."""
 
-import os
-import stat
 from dataclasses import fields
 from pathlib import Path
 
@@ -40,19 +38,6 @@ def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) 
                                 allow_env_mismatch, strict)
 
 
-def read_regular(path) -> bytes:
-    """A regular file's bytes, never through a link and never waiting on a pipe or a device; ValueError otherwise."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError as e:
-        raise ValueError(f"{path} cannot be read ({e.strerror})") from None
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise ValueError(f"{path} is not a regular file")
-    with os.fdopen(fd, "rb") as f:
-        return f.read()
-
-
 def load_run(run_dir, device="cpu", allow_unfinished: bool = False) -> tuple:
     """(args, eps_theta, pi_phi) from a run's model.pt (the EMA weights) on `device`; no code in the file runs.
     Refused (ValueError): a run whose summary.json does not say it ended well (unless allow_unfinished: NaN weights
@@ -64,7 +49,7 @@ def load_run(run_dir, device="cpu", allow_unfinished: bool = False) -> tuple:
     if not (allow_unfinished or status.startswith(("finished", "stopped"))):
         raise ValueError(f"{run_dir}: the run's status is {status!r}, not finished; load_run(..., allow_unfinished=True) "
                          f"loads its last saved weights anyway")
-    w = smile.load_torch(read_regular(Path(run_dir) / "model.pt"), f"{run_dir}/model.pt")
+    w = smile.load_torch(smile.read_regular(Path(run_dir) / "model.pt"), f"{run_dir}/model.pt")
     names = {f.name for f in fields(smile.Args)}
     args = smile.Args(**{k: v for k, v in ((record.RENAMED.get(k, k), v) for k, v in w["args"].items())
                          if k in names and k != "device"})  # flags a newer version dropped are ignored
