@@ -31,7 +31,6 @@ Profiles:
 from __future__ import annotations
 
 import argparse
-import fcntl
 import functools
 import json
 import os

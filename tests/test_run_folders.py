@@ -6,8 +6,6 @@ import errno
 import json
 import os
 import re
-import subprocess
-import sys
 import time
 import zipfile
 from pathlib import Path

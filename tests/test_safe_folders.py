@@ -10,7 +10,6 @@ import struct
 import subprocess
 import sys
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +18,6 @@ import torch
 import smile
 from conftest import ROOT, TINY, outcome, run_cli
 from plumbing import record
-from reproduction import experiments as ex
 from reproduction import replay
 
 
