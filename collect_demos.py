@@ -109,7 +109,7 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0])
+    return smile.parse_args(argv, Args, __doc__.split("\n\n")[0], groups={"paper": "the experts and the data sets"})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -588,7 +588,7 @@ def parse_args(argv=None, cls=None, description=None, groups=GROUPS):
     out of range) is a usage error: exit 2."""
     cls = cls or Args
     parser = argparse.ArgumentParser(description=description or __doc__.split("\n\n")[1].replace("\n", " "),
-                                     usage="%(prog)s [--dataset D.npz] [--env ENV] [options]")
+                                     usage="%(prog)s [--dataset D.npz] [--env ENV] [options]" if cls is Args else None)
     sections = {key: parser.add_argument_group(title) for key, title in groups.items()}
     for f in fields(cls):
         flag, hidden = f"--{f.name.replace('_', '-')}", [f"--{a}" for a in f.metadata.get("hidden_aliases", ())]
@@ -922,11 +922,18 @@ class RunFolder:
             fail(f"cannot use --out {out}: {e.strerror or e}", 2)
         try:
             self.lock()
+        except BaseException:  # another run's folder, or no locks: left as it is
+            self.close()
+            raise
+        try:
             self.open(config, force)
         except BaseException:
+            if made:  # a folder this start made and could not use (a full disk): removed if empty, under the lock
+                try:
+                    os.rmdir(self.out)
+                except OSError:
+                    pass
             self.close()
-            if made:
-                shutil.rmtree(self.out, ignore_errors=True)  # a folder this start made and could not use
             raise
 
     def lock(self):
@@ -985,9 +992,7 @@ class RunFolder:
             return
         try:
             os.unlink(name, dir_fd=self.fd)
-        except IsADirectoryError:
-            shutil.rmtree(name, dir_fd=self.fd)
-        except PermissionError:  # Linux says EPERM for unlink of a directory
+        except (IsADirectoryError, PermissionError):  # a folder (Linux says EPERM)
             shutil.rmtree(name, dir_fd=self.fd)
 
     def read(self, name) -> bytes:

@@ -530,7 +530,8 @@ def test_no_locks_on_the_file_system_is_one_line(tiny_dataset, tmp_path, monkeyp
     with pytest.raises(SystemExit) as e:
         smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / "r"), *TINY]))
     err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and err[-1].startswith(f"error: cannot lock {tmp_path / 'r'}") and not (tmp_path / "r").exists()
+    assert e.value.code == 2 and err[-1].startswith(f"error: cannot lock {tmp_path / 'r'}")
+    assert list((tmp_path / "r").iterdir()) == []  # nothing written (a folder whose lock failed is never removed)
 
 
 def test_a_closed_stdout_is_one_note_and_the_run_goes_on(tiny_dataset, tmp_path):
