@@ -288,11 +288,15 @@ def filter_summary() -> str:
 
 def power_summary() -> str:
     """How many rows are inconclusive, and what their cells could have decided."""
-    rows = [r for r in claims().values() if r["verdict"] == "inconclusive" and r["power"]]
+    inconclusive = [r for r in claims().values() if r["verdict"].startswith("inconclusive")]
+    rows = [r for r in inconclusive if r["power"]]
     diff = sorted(float(r["power"].lstrip("±")) for r in rows if r["power"].startswith("±"))
-    one = sorted(float(r["power"].split("± ")[1]) for r in rows if not r["power"].startswith("±"))
+    one = sorted(max(float(x) for x in re.findall(r"[-+±] ?(\d+\.\d+)", r["power"].split(" ", 1)[1]))
+                 for r in rows if not r["power"].startswith("±"))  # "0.95 -0.13 / +0.18": the larger side
     pees = [float(r["holm"]) for r in claims().values() if r["holm"]]
-    return (f"{len(rows)} rows are inconclusive. Of them, {len(diff)} are differences whose cells decide a true d "
+    few = len(inconclusive) - len(rows)
+    return (f"{len(inconclusive)} rows are inconclusive ({few} for lack of seeds). Of the "
+            f"others, {len(diff)} are differences whose cells decide a true d "
             f"beyond ±{np.median(diff):.2f} (median; from ±{diff[0]:.2f} to ±{diff[-1]:.2f}) with 80% power, and "
             f"{len(one)} are one method against a threshold, decided beyond ±{np.median(one):.2f} of it (median). "
             f"{len(pees)} rows have a permutation p; after Holm's correction the smallest is {min(pees):.3f}."

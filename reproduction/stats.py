@@ -15,7 +15,8 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
                        reference's own standard error (ratio_interval: the delta method on the ratio); Tab. 2's
                        "falls short" is its mirror, "near random" the same interval against NEAR_RANDOM
     power              beside each interval, the smallest true effect its cell decides with 80% power at its seeds
-                       and spreads (detectable: the noncentral t)
+                       and spreads (detectable: the noncentral t); for one method against a threshold, below and
+                       above it, the reference's error taken at threshold -+ that distance (detectable_ratio)
     p-values           an exact two-sided permutation test of d = 0 (every split of the pooled seeds) beside each
                        interval, and Holm's step-down correction over every p-value of one claims table
     over tasks         d averaged over tasks, its interval from a bootstrap that resamples tasks, then seeds within
@@ -270,6 +271,31 @@ def detectable(se: float, df: float, margin: float = 0.0, power: float = POWER, 
     return float(margin + delta * se)
 
 
+def detectable_ratio(scores, env: str, expert: float, expert_se: float, expert_n: int | None, threshold: float,
+                     power: float = POWER, confidence: float = CONFIDENCE) -> tuple:
+    """(below, above): the smallest distances from `threshold` at which ratio_interval's cell decides with `power`,
+    for a true mean below it and above it. The reference's share of the error grows with the mean, so it is taken
+    where the power is computed, at threshold - below and threshold + above (a fixed point), not at the observed
+    mean; the seeds' spread is the cell's own. Without a reference error both are detectable(se, n - 1)."""
+    x = normalised(scores, env, expert)
+    n = len(x)
+    if n < 2:
+        return float("inf"), float("inf")
+    v_runs, s_ref = x.var(ddof=1) / n, expert_se / (expert - random_return(env))
+    out = []
+    for sign in (-1.0, 1.0):
+        dist = detectable(np.sqrt(v_runs), n - 1, power=power, confidence=confidence)
+        for _ in range(100):
+            v_ref = ((threshold + sign * dist) * s_ref) ** 2
+            df = (v_runs + v_ref) ** 2 / (v_runs ** 2 / (n - 1) + (v_ref ** 2 / (expert_n - 1) if v_ref else 0.0))
+            new = detectable(float(np.sqrt(v_runs + v_ref)), float(df), power=power, confidence=confidence)
+            if abs(new - dist) < 1e-7:
+                break
+            dist = new
+        out.append(float(dist))
+    return out[0], out[1]
+
+
 def welch_se(a, b) -> tuple:
     """(se, df) of mean(a) - mean(b) from the two samples' spreads (Welch, Satterthwaite's df)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -346,12 +372,19 @@ def reaches_expert(runs: list, env: str) -> dict:
     """Claim "SMILE reaches the expert" on one task from its runs' aggregates: the interval of the mean normalised
     score carries the seeds' spread and the reference's own standard error (ratio_interval); "detectable" is the
     smallest distance from 1 - TOLERANCE the cell decides with 80% power."""
+    return one_method(runs, env, 1 - TOLERANCE)
+
+
+def one_method(runs: list, env: str, threshold: float) -> dict:
+    """One method's mean normalised score against a threshold (ratio_interval), with the power column at that
+    threshold on both sides (detectable_ratio: "detectable" is the larger, "detectable_sides" both)."""
     expert, scores = reference_of(runs, env), [run_score(r) for r in runs]
     expert_se, expert_n = reference_error(runs, env)
     mean, lo, hi, se, df = ratio_interval(scores, env, expert, expert_se, expert_n)
+    sides = detectable_ratio(scores, env, expert, expert_se, expert_n, threshold)
     return {"n": len(runs), "normalised_mean": mean, "ci": (lo, hi), "raw_mean": float(np.mean(scores)),
             "expert": expert, "expert_se": expert_se / (expert - random_return(env)), "expert_episodes": expert_n,
-            "detectable": detectable(se, df), "verdict": verdict(lo, hi, 1 - TOLERANCE, len(runs))}
+            "detectable": max(sides), "detectable_sides": sides, "verdict": verdict(lo, hi, threshold, len(runs))}
 
 
 def falls_short(runs: list, env: str) -> dict:
@@ -368,10 +401,8 @@ NEAR_RANDOM = 0.25  # Tab. 2's collapse: the paper's naive SPL scores 0.08 or le
 def near_random(runs: list, env: str) -> dict:
     """Claim "naive SPL collapses to near random" (Tab. 2's numbers): holds when the interval of the mean normalised
     score (reaches_expert's, with the reference's error) lies below NEAR_RANDOM, does not hold when above."""
-    c = reaches_expert(runs, env)
-    lo, hi = c["ci"]
-    v = c["verdict"] if c["verdict"].startswith("inconclusive (") else (
-        "holds" if hi < NEAR_RANDOM else "does not hold" if lo > NEAR_RANDOM else "inconclusive")
+    c = one_method(runs, env, NEAR_RANDOM)
+    v = {"holds": "does not hold", "does not hold": "holds"}.get(c["verdict"], c["verdict"])
     return {**c, "verdict": v}
 
 

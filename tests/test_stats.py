@@ -466,3 +466,32 @@ def test_near_random_is_decided_against_a_quarter_of_the_scale():
     high = [fake_run([0, r, r]) for r in (700, 720, 710, 690, 705)]
     assert [stats.near_random(x, "X")["verdict"] for x in (low, mid, high)] == ["holds", "inconclusive", "does not hold"]
     assert stats.near_random(low[:2], "X")["verdict"].startswith("inconclusive (2 seeds")
+
+
+@pytest.mark.parametrize("observed, side", [(0.2, "below"), (0.2, "above"), (0.95, "below"), (0.95, "above")])
+def test_the_power_column_of_a_one_method_row_takes_the_references_error_at_the_threshold(observed, side):
+    """An Ant-like reference (30 episodes, std a third of its mean: s.e. about 0.06 of the scale) and 5 seeds of
+    spread 0.05: a true mean at 0.95 - below (or + above), the distances detectable_ratio gives from a cell observed
+    at `observed`, is called "does not reach" (or "reaches") about 80% of the time, with the reference re-estimated
+    from its own 30 episodes in each simulation. Taking the reference's error at the observed mean (0.2, far from
+    the threshold) instead gives a distance that is decided far less often."""
+    rng, sims, E, sd, n = np.random.default_rng(3), 3000, 4000.0, 0.05, 5
+    z = np.array([-2.0, -1.0, 0.0, 1.0, 2.0])
+    cell = E * (observed + sd * z / z.std(ddof=1))
+    se_E = 1300.0 / np.sqrt(30)
+    below, above = stats.detectable_ratio(cell, "X", E, se_E, 30, 0.95)
+    dist = below if side == "below" else above
+
+    def rate(distance):
+        truth = 0.95 - distance if side == "below" else 0.95 + distance
+        hits = 0
+        for _ in range(sims):
+            episodes = rng.normal(E, 1300.0, 30)
+            x = E * (truth + sd * rng.standard_normal(n))
+            _, lo, hi, _, _ = stats.ratio_interval(x, "X", episodes.mean(), episodes.std(ddof=1) / np.sqrt(30), 30)
+            hits += (hi < 0.95) if side == "below" else (lo > 0.95)
+        return hits / sims
+    assert 0.74 <= rate(dist) <= 0.87, (observed, side, dist)
+    if observed == 0.2:  # the reference's error taken at the observed mean: far less than 80%
+        _, _, _, se, df = stats.ratio_interval(cell, "X", E, se_E, 30)
+        assert rate(stats.detectable(se, df)) < 0.5
