@@ -17,6 +17,9 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
     power              beside each interval, the smallest true effect its cell decides with 80% power at its seeds
                        and spreads (detectable: the noncentral t); for one method against a threshold, below and
                        above it, the reference's error taken at threshold -+ that distance (detectable_ratio)
+    stability          "A is more stable than B": the spreads of the second-half evaluations, each run's over the
+                       same number of evaluations spread evenly over its second half (steadier), "level" within half
+                       the smaller spread, a B near random said in the row
     p-values           an exact two-sided permutation test of d = 0 (every split of the pooled seeds) beside each
                        interval, and Holm's step-down correction over every p-value of one claims table
     over tasks         d averaged over tasks, its interval from a bootstrap that resamples tasks, then seeds within
@@ -486,29 +489,45 @@ def per_seed_claim(values, threshold: float) -> dict:
             "verdict": verdict(lo, hi, threshold, len(x))}
 
 
-def second_half_spread(agg: dict, env: str, expert: float) -> float:
-    """Fig. 7's stability of one run: the standard deviation of its normalised mean evaluation returns over the
-    second half of the run (the evaluations run_score averages)."""
+def second_half(agg: dict) -> list:
+    """The mean evaluation returns of a run's second half (the evaluations run_score averages)."""
     end = agg["progress"][-1]["samples"]
-    x = [p["return_mean"] for p in agg["progress"] if p["samples"] >= end / 2]
+    return [p["return_mean"] for p in agg["progress"] if p["samples"] >= end / 2]
+
+
+def second_half_spread(agg: dict, env: str, expert: float, points: int | None = None) -> float:
+    """Fig. 7's stability of one run: the standard deviation of its normalised mean evaluation returns over the
+    second half of the run; with `points`, of that many of them spread evenly over the second half (the first,
+    the last and evenly between), so that two runs evaluated at different rates are compared on equal footing."""
+    x = second_half(agg)
+    if points is not None and points < len(x):
+        x = [x[i] for i in np.linspace(0, len(x) - 1, points).round().astype(int)]
     return float(np.std(normalised(x, env, expert)))
 
 
 def steadier(runs_a: list, runs_b: list, env: str) -> dict:
     """Claim "A is more stable than B" (Fig. 7): d = mean spread of B - mean spread of A over seeds (second_half_spread),
-    with the rule of beats (Welch t interval against +-MARGIN) and its budgets."""
+    each run's spread over the same number of evaluations (the fewest any run of the two has in its second half,
+    spread evenly over it: a standard deviation of 3 points runs low against one of 32), with the rule of beats and
+    its budgets. "Level" needs the interval within +-(half the smaller mean spread), when that is below MARGIN:
+    a margin larger than both spreads would call any two runs level. "b_near_random" marks a B whose mean score is
+    below NEAR_RANDOM: being steadier than a method that did not learn says little."""
     runs_a, runs_b, budget = comparable(runs_a, runs_b)
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "spread_a": float("nan"),
                 "spread_b": float("nan"), "budget": budget, "detectable": float("nan"), "verdict": "not comparable"}
     expert = reference_of(runs_a, env)
-    xa = np.array([second_half_spread(r, env, expert) for r in runs_a])
-    xb = np.array([second_half_spread(r, env, expert) for r in runs_b])
+    points = min(len(second_half(r)) for r in (*runs_a, *runs_b))
+    xa = np.array([second_half_spread(r, env, expert, points) for r in runs_a])
+    xb = np.array([second_half_spread(r, env, expert, points) for r in runs_b])
+    margin = min(MARGIN, 0.5 * min(xa.mean(), xb.mean()))
     d, lo, hi = welch_interval(xb, xa)
+    b_score = float(np.mean(normalised([run_score(r) for r in runs_b], env, expert)))
     return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xb, xa),
-            "spread_a": float(xa.mean()), "spread_b": float(xb.mean()), "budget": budget,
-            "detectable": detectable(*welch_se(xb, xa), MARGIN),
-            "verdict": difference_verdict(lo, hi, min(len(runs_a), len(runs_b)))}
+            "spread_a": float(xa.mean()), "spread_b": float(xb.mean()), "budget": budget, "points": points,
+            "margin": margin, "b_near_random": b_score < NEAR_RANDOM,
+            "detectable": detectable(*welch_se(xb, xa), margin),
+            "verdict": difference_verdict(lo, hi, min(len(runs_a), len(runs_b)), margin)}
 
 
 def argmax_within(argmaxes, lo: float, hi: float) -> dict:

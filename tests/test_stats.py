@@ -495,3 +495,21 @@ def test_the_power_column_of_a_one_method_row_takes_the_references_error_at_the_
     if observed == 0.2:  # the reference's error taken at the observed mean: far less than 80%
         _, _, _, se, df = stats.ratio_interval(cell, "X", E, se_E, 30)
         assert rate(stats.detectable(se, df)) < 0.5
+
+
+def test_steadier_compares_equal_numbers_of_evaluations_and_says_when_b_is_near_random():
+    """32 evaluations of A against 4 of B: A's spread is taken over 4 of its own, spread evenly over its second half,
+    so a standard deviation of few points (which runs low) is not set against one of many. Two runs of equal small
+    spreads are level only within half that spread; a B that never learned is flagged."""
+    rng = np.random.default_rng(0)
+    many = [fake_run([0, *(800 + 15 * rng.standard_normal(63))], samples_per_eval=2e7 / 63) for _ in range(5)]
+    few = [fake_run([0, *(800 + 15 * rng.standard_normal(6))], samples_per_eval=1e6 / 6, variant="rilco")
+           for _ in range(5)]
+    res = stats.steadier(many, few, "X")
+    assert len(stats.second_half(many[0])) == 32 and len(stats.second_half(few[0])) == 4 and res["points"] == 4
+    assert res["margin"] == pytest.approx(0.5 * min(res["spread_a"], res["spread_b"])) and res["margin"] < stats.MARGIN
+    assert not res["b_near_random"]
+    half = [r / 1000 for r in stats.second_half(many[0])]
+    assert stats.second_half_spread(many[0], "X", 1000.0, points=3) == pytest.approx(np.std([half[0], half[16], half[31]]))
+    dead = [fake_run([0, *(50 + 15 * rng.standard_normal(6))], samples_per_eval=1e6 / 6, variant="rilco") for _ in range(5)]
+    assert stats.steadier(many, dead, "X")["b_near_random"]
