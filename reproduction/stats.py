@@ -515,7 +515,8 @@ def steadier(runs_a: list, runs_b: list, env: str) -> dict:
     runs_a, runs_b, budget = comparable(runs_a, runs_b)
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "spread_a": float("nan"),
-                "spread_b": float("nan"), "budget": budget, "detectable": float("nan"), "verdict": "not comparable"}
+                "spread_b": float("nan"), "budget": budget, "points": 0, "margin": float("nan"), "b_near_random": False,
+                "detectable": float("nan"), "verdict": "not comparable"}
     expert = reference_of(runs_a, env)
     points = min(len(second_half(r)) for r in (*runs_a, *runs_b))
     xa = np.array([second_half_spread(r, env, expert, points) for r in runs_a])
