@@ -22,9 +22,9 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
                        the smaller spread, a B near random said in the row
     p-values           an exact two-sided permutation test of d = 0 (every split of the pooled seeds) beside each
                        interval, and Holm's step-down correction over every p-value of one claims table
-    over tasks         d averaged over tasks, its interval from a bootstrap that resamples tasks, then seeds within
-                       each method and task; the per-task verdicts are listed, and any task that reverses the
-                       aggregate's direction makes it "mixed"
+    over tasks         d averaged over tasks, tasks taken as a sample: the t interval over the per-task differences;
+                       the per-task verdicts are listed, and any task that reverses the aggregate's direction makes
+                       it "mixed"
     budgets            a row compares runs at equal budgets only: offline runs at the same number of samples (the
                        longer run's curve is cut there: naive SPL against SMILE at the same iterations, as the
                        paper does), the online baselines at their full default of 1e6 environment steps; anything
@@ -561,27 +561,26 @@ def beats(runs_a: list, runs_b: list, env: str) -> dict:
             "detectable": detectable(*welch_se(xa, xb), MARGIN), "verdict": difference_verdict(lo, hi, n)}
 
 
-def beats_over_tasks(scores_a: dict, scores_b: dict, reps: int = REPS, seed: int = 0) -> dict:
-    """"A beats B over tasks": {task: normalised scores of A's seeds} and the same for B. d is the mean over tasks
-    of the per-task differences; its interval resamples tasks, then seeds within each method and task. Per-task
-    verdicts are listed; a task whose verdict goes the other way than the aggregate's makes the claim "mixed"."""
+def beats_over_tasks(scores_a: dict, scores_b: dict) -> dict:
+    """"A beats B over tasks": {task: normalised scores of A's seeds} and the same for B. The population is tasks
+    like these: d is the mean over tasks of the per-task differences, its interval the t interval over those
+    differences (n_tasks - 1 degrees of freedom), which carries both the seeds' noise and how much tasks differ;
+    with six tasks it keeps the per-task rule's 2.5% false "holds" per direction (a test simulates it), where a
+    bootstrap over six tasks ran near 5%. Per-task verdicts are listed; a task whose verdict goes the other way than
+    the aggregate's makes the claim "mixed"."""
     tasks = sorted(scores_a)
     per_task = {e: difference_verdict(*welch_interval(scores_a[e], scores_b[e])[1:],
                                       min(len(scores_a[e]), len(scores_b[e]))) for e in tasks}
-    rng = np.random.default_rng(seed)
-    d = float(np.mean([np.mean(scores_a[e]) - np.mean(scores_b[e]) for e in tasks]))
-    boot = np.empty(reps)
-    for k in range(reps):
-        chosen = rng.choice(tasks, len(tasks))
-        boot[k] = np.mean([rng.choice(scores_a[e], len(scores_a[e])).mean() - rng.choice(scores_b[e], len(scores_b[e])).mean()
-                           for e in chosen])
-    lo, hi = (float(x) for x in np.quantile(boot, [(1 - CONFIDENCE) / 2, (1 + CONFIDENCE) / 2]))
+    diffs = np.array([np.mean(scores_a[e]) - np.mean(scores_b[e]) for e in tasks])
+    d, lo, hi = t_interval(diffs)
     n = min(min(len(scores_a[e]), len(scores_b[e])) for e in tasks)
     overall = difference_verdict(lo, hi, n)
     wins = sum(v == "holds" for v in per_task.values()), sum(v == "does not hold" for v in per_task.values())
     if (overall == "holds" and wins[1]) or (overall == "does not hold" and wins[0]) or (wins[0] and wins[1]):
         overall = "mixed"
-    return {"d": d, "ci": (lo, hi), "per_task": per_task, "wins": wins, "n_tasks": len(tasks), "verdict": overall}
+    se = float(diffs.std(ddof=1) / np.sqrt(len(tasks))) if len(tasks) > 1 else float("inf")
+    return {"d": d, "ci": (lo, hi), "per_task": per_task, "wins": wins, "n_tasks": len(tasks), "verdict": overall,
+            "detectable": detectable(se, len(tasks) - 1, MARGIN)}
 
 
 def error_rates(n_seeds: int, sims: int = 4000, spread: float = 0.05, seed: int = 0) -> dict:

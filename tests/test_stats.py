@@ -160,17 +160,17 @@ def test_over_tasks_is_mixed_when_a_task_reverses():
     rng = np.random.default_rng(4)
     a = {e: rng.normal(0.9, 0.005, 5) for e in "ABCD"}
     b = {e: rng.normal(0.8, 0.005, 5) for e in "ABCD"}
-    res = stats.beats_over_tasks(a, b, reps=500)
+    res = stats.beats_over_tasks(a, b)
     assert res["verdict"] == "holds" and res["wins"] == (4, 0) and res["ci"][0] > stats.MARGIN
     b["D"] = rng.normal(0.99, 0.005, 5)  # B wins one task outright
-    res = stats.beats_over_tasks(a, b, reps=500)
+    res = stats.beats_over_tasks(a, b)
     assert res["per_task"]["D"] == "does not hold" and res["verdict"] == "mixed"
 
 
 def test_over_tasks_takes_every_seed_of_each_task():
     a = {"A": np.array([0.9, 0.9, 0.9, 0.9, 0.9]), "B": np.array([0.5, 0.5, 0.5])}  # B has fewer seeds, as Humanoid
     b = {"A": np.array([0.8, 0.8, 0.8, 0.8, 0.2]), "B": np.array([0.4, 0.4, 0.4, 0.4])}
-    res = stats.beats_over_tasks(a, b, reps=200)
+    res = stats.beats_over_tasks(a, b)
     assert res["d"] == pytest.approx(((0.9 - 0.68) + (0.5 - 0.4)) / 2)  # b's fifth seed on A (0.2) counts
     assert res["per_task"]["A"] == stats.difference_verdict(*stats.welch_interval(a["A"], b["A"])[1:], 5)
 
@@ -513,3 +513,19 @@ def test_steadier_compares_equal_numbers_of_evaluations_and_says_when_b_is_near_
     assert stats.second_half_spread(many[0], "X", 1000.0, points=3) == pytest.approx(np.std([half[0], half[16], half[31]]))
     dead = [fake_run([0, *(50 + 15 * rng.standard_normal(6))], samples_per_eval=1e6 / 6, variant="rilco") for _ in range(5)]
     assert stats.steadier(many, dead, "X")["b_near_random"]
+
+
+def test_over_tasks_keeps_the_per_task_rules_false_holds_at_six_tasks():
+    """Six tasks drawn from a population whose mean effect is exactly the margin (each task's true difference
+    scattered around it by 0.05), 5 seeds each, seed spreads like main5's cells (0.005 to 0.15 of the scale): the
+    over-tasks "holds" (interval above +MARGIN) comes out about 2.5% of the time, the per-task rule's rate in one
+    direction (a bootstrap over the six tasks ran near 5%)."""
+    rng, sims = np.random.default_rng(5), 1500
+    spreads = np.array([0.005, 0.01, 0.02, 0.05, 0.1, 0.15])
+    holds = 0
+    for _ in range(sims):
+        true_d = stats.MARGIN + rng.normal(0, 0.05, 6)
+        a = {k: rng.normal(0.8 + true_d[k], s, 5) for k, s in enumerate(spreads)}
+        b = {k: rng.normal(0.8, s, 5) for k, s in enumerate(spreads)}
+        holds += stats.beats_over_tasks(a, b)["ci"][0] > stats.MARGIN
+    assert holds / sims <= 0.035, holds / sims
