@@ -62,6 +62,9 @@ from plumbing.record import ROOT  # noqa: E402  (the repository)
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
 EXPERT_RETURNS = ROOT / "results" / "expert_returns.json"
 REFERENCE_EPISODES = 30  # the expert's reference: 30 episodes, the runs' 10 evaluation start states and 20 more
+# Ant's expert falls in about one episode in ten: its reference is a mixture, and over 30 episodes the ratio interval
+# calls a method truly at 0.95 "does not reach" about 7% of the time; over 100, at most 5% (a test simulates it)
+REFERENCE_EPISODES_OF = {"Ant-v4": 100}
 TOLERANCE = 0.05  # "reaches the expert": within 5% of the expert's normalised score
 MARGIN = 0.02  # "A beats B" needs a difference of more than 2% of the expert-random gap; within it: "level"
 MIN_SEEDS = 3  # fewer seeds decide nothing
@@ -103,13 +106,18 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
     return cache[env]["mean"]
 
 
-def expert_reference(env: str, episodes: int = REFERENCE_EPISODES) -> float | None:
+def reference_episodes(env: str) -> int:
+    return REFERENCE_EPISODES_OF.get(env, REFERENCE_EPISODES)
+
+
+def expert_reference(env: str, episodes: int | None = None) -> float | None:
     """The shipped expert's mean return over `episodes` deterministic episodes on the evaluation's start states
     (seeds EVAL_SEED, EVAL_SEED + 1, ...: the runs' 10 and more), computed once and cached with provenance in
     results/expert_returns.json; None where no expert is shipped. The data set's expert_return (10 episodes on
     other start states) moves too much to be the 1 of the scale: Ant's is 4655 on its card, about 4170 here."""
     cache = json.loads(EXPERT_RETURNS.read_text()) if EXPERT_RETURNS.exists() else {}
-    if env not in cache:
+    episodes = episodes or reference_episodes(env)
+    if env not in cache or cache[env]["episodes"] != episodes:
         import gymnasium as gym
         import torch
 
@@ -605,7 +613,7 @@ def main(argv=None):
     for env in a.env:
         print(f"{env}: random policy {random_return(env):.1f}")
     for env in (a.env if a.reference == [] else a.reference or []):
-        print(f"{env}: expert reference {expert_reference(env):.1f} over {REFERENCE_EPISODES} episodes")
+        print(f"{env}: expert reference {expert_reference(env):.1f} over {reference_episodes(env)} episodes")
 
 
 if __name__ == "__main__":

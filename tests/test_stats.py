@@ -228,7 +228,8 @@ def test_the_committed_references_come_from_a_clean_commit_and_the_shipped_exper
             assert ref["command"].startswith("python -m reproduction.stats") and env in ref["command"]
             assert len(ref["git_commit"]) == 40, (env, ref["git_commit"])  # a '-dirty' suffix makes it longer
     for env, ref in experts.items():
-        assert ref["episodes"] >= 30 and ref["expert_sha256"] == smile.file_sha256(stats.ROOT / ref["expert"]), env
+        assert ref["episodes"] == stats.reference_episodes(env) and ref["expert_sha256"] == smile.file_sha256(
+            stats.ROOT / ref["expert"]), env
 
 
 def test_fig5_argmax_claims_within_one_step():
@@ -529,3 +530,25 @@ def test_over_tasks_keeps_the_per_task_rules_false_holds_at_six_tasks():
         b = {k: rng.normal(0.8, s, 5) for k, s in enumerate(spreads)}
         holds += stats.beats_over_tasks(a, b)["ci"][0] > stats.MARGIN
     assert holds / sims <= 0.035, holds / sims
+
+
+@pytest.mark.parametrize("episodes, most", [(100, 0.05), (30, None)])
+def test_a_falls_mixture_reference_over_100_episodes_keeps_does_not_reach_at_5_percent(episodes, most):
+    """An expert like Ant's that falls in one episode in ten (4700 +- 100, falls at 1300 +- 500): a method truly at
+    0.95 of its mean, 5 seeds, with the reference re-estimated from its own episodes each time. Over 100 episodes the
+    ratio interval calls it "does not reach" at most 5% of the time; over 30 (the other tasks' reference) it does
+    more often, which is why Ant's reference has 100 (stats.REFERENCE_EPISODES_OF)."""
+    rng, sims = np.random.default_rng(0), 3000
+    E = 0.9 * 4700 + 0.1 * 1300
+    wrong = 0
+    for _ in range(sims):
+        fall = rng.random(episodes) < 0.1
+        ep = np.where(fall, rng.normal(1300, 500, episodes), rng.normal(4700, 100, episodes))
+        x = E * (0.95 + 0.05 * rng.standard_normal(5))
+        _, lo, hi, _, _ = stats.ratio_interval(x, "X", ep.mean(), ep.std(ddof=1) / np.sqrt(episodes), episodes)
+        wrong += hi < 0.95
+    if most is not None:
+        assert wrong / sims <= most, wrong / sims
+    else:
+        assert wrong / sims > 0.05, wrong / sims
+    assert stats.reference_episodes("Ant-v4") == 100 and stats.reference_episodes("Hopper-v4") == 30
