@@ -117,7 +117,7 @@ def expert_reference(env: str, episodes: int | None = None) -> float | None:
     other start states) moves too much to be the 1 of the scale: Ant's is 4655 on its card, about 4170 here."""
     cache = json.loads(EXPERT_RETURNS.read_text()) if EXPERT_RETURNS.exists() else {}
     episodes = episodes or reference_episodes(env)
-    if env not in cache or cache[env]["episodes"] != episodes:
+    if env not in cache or cache[env].get("episodes", episodes) != episodes:  # another count: made again
         import gymnasium as gym
         import torch
 

@@ -3,6 +3,7 @@ real CLIs on tiny budgets) and writes every figure and table; the plans and the 
 
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -535,7 +536,8 @@ def test_a_hand_edited_block_is_caught(tmp_path):
 
     doc = tmp_path / "doc.md"
     good = render_docs.rendered("intro\n<!-- rendered: reference -->\n<!-- /rendered -->\n")
-    doc.write_text(good.replace("4368.1", "4400.0"))
+    number = re.search(r"\d+\.\d+", good.split("rendered: reference")[1]).group(0)  # the first number of the block
+    doc.write_text(good.replace(number, number + "1", 1))
     assert render_docs.render(check=True, docs=[doc]) and doc.read_text() != good  # reported, not rewritten
     render_docs.render(docs=[doc])
     assert doc.read_text() == good
