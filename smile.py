@@ -1153,10 +1153,12 @@ def closing_line(result: dict, n_traj: int, expert_return: float | None, out) ->
 
 
 # --- One run of the command line, top to bottom ---------------------------------------------------------
-def main(args: Args) -> dict:
+def main(args: Args, restore_signals: bool = True) -> dict:
     """Train and evaluate one run in --out: config.json, then at every evaluation progress.csv, filter.csv, eval.npz,
     model.pt and, last, state.pt; at the end summary.json. An unfinished run there is resumed from its state.pt.
-    Exit 1 on divergence, 130 / 143 on SIGINT / SIGTERM (then the files are those of the last save)."""
+    Exit 1 on divergence, 130 / 143 on SIGINT / SIGTERM (then the files are those of the last save). The caller's
+    signal handlers are put back at the end, but for the command line, whose process ends with the run (a second
+    signal then must not kill it with the default action)."""
     env, data = open_data(args)  # 1. the data set and its task, checked before anything is written
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)  # 2. seed: the initial weights below come from it
@@ -1226,7 +1228,7 @@ def main(args: Args) -> dict:
     except BaseException:  # a one-line error (SystemExit) or a bug: the folder is given up as the last save left it
         if folder is not None:
             folder.close()
-        for s, handler in handlers.items():
+        for s, handler in handlers.items() if restore_signals else ():
             signal.signal(s, handler)
         raise
     finally:
@@ -1243,7 +1245,7 @@ def main(args: Args) -> dict:
         folder.write("summary.json", strict_json(result))  # 6. the summary, rendered from the state
         folder.close()
     finally:
-        for s, handler in handlers.items():  # the caller's handlers again
+        for s, handler in handlers.items() if restore_signals else ():  # the caller's handlers again
             signal.signal(s, handler)
     if status != "interrupted":
         say(closing_line(result, len(data["traj_lengths"]), data["expert_return"], folder.out))
@@ -1253,4 +1255,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(parse_args(), restore_signals=False)

@@ -1,3 +1,3 @@
 from baselines.methods import main, parse_args
 
-main(parse_args())
+main(parse_args(), restore_signals=False)

@@ -637,7 +637,7 @@ def train_online(args: Args, env, data, device) -> dict:
                       model.num_timesteps // (args.n_envs * args.n_steps))
 
 
-def main(args: Args) -> dict:
+def main(args: Args, restore_signals: bool = True) -> dict:
     """smile.py's run order: the data set and its task, the seed, then the method's own loop in a smile.RunFolder."""
     env, data = smile.open_data(args, extra=smile.LABELS)
     data = record.doubtful_data(data, env, args.dataset, data["env_id"], args.allow_env_mismatch, args.strict)
@@ -651,7 +651,7 @@ def main(args: Args) -> dict:
         print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)
         raise SystemExit(stop.exit_code)
     finally:
-        for s, handler in handlers.items():
+        for s, handler in handlers.items() if restore_signals else ():  # the command line ends with the run
             signal.signal(s, handler)
 
 
