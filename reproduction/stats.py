@@ -298,6 +298,8 @@ def detectable_ratio(scores, env: str, expert: float, expert_se: float, expert_n
         dist = detectable(np.sqrt(v_runs), n - 1, power=power, confidence=confidence)
         for _ in range(100):
             v_ref = ((threshold + sign * dist) * s_ref) ** 2
+            if v_runs + v_ref == 0:  # seeds that agree exactly and an exact reference: any distance is decided
+                break
             df = (v_runs + v_ref) ** 2 / (v_runs ** 2 / (n - 1) + (v_ref ** 2 / (expert_n - 1) if v_ref else 0.0))
             new = detectable(float(np.sqrt(v_runs + v_ref)), float(df), power=power, confidence=confidence)
             if abs(new - dist) < 1e-7:
