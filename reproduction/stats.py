@@ -78,9 +78,10 @@ warnings.filterwarnings("ignore", message="random_state is deprecated", category
 
 # === Scores =========================================================================================
 def run_score(agg: dict) -> float:
-    """Mean evaluation return over the second half of a run (evaluations at or after half its final samples)."""
+    """Mean evaluation return over the second half of a run (evaluations at or after half its final samples, or half
+    the samples its curve was cut at: cut_at)."""
     progress = agg["progress"]
-    half = progress[-1]["samples"] / 2
+    half = agg.get("window_end", progress[-1]["samples"]) / 2
     return float(np.mean([p["return_mean"] for p in progress if p["samples"] >= half]))
 
 
@@ -358,8 +359,10 @@ def budget_of(agg: dict) -> tuple:
 
 
 def cut_at(agg: dict, samples: float) -> dict:
-    """The run as it stood at `samples`: its curve up to there (naive SPL against SMILE at the same iterations)."""
-    return {**agg, "progress": [p for p in agg["progress"] if p["samples"] <= samples]}
+    """The run as it stood at `samples`: its curve up to there (naive SPL against SMILE at the same iterations), and
+    its second half taken from samples / 2, the window of the run it is compared with (whose last evaluation is at
+    samples), not from half of its own last evaluation before the cut."""
+    return {**agg, "progress": [p for p in agg["progress"] if p["samples"] <= samples], "window_end": samples}
 
 
 def comparable(runs_a: list, runs_b: list) -> tuple:
@@ -501,7 +504,7 @@ def per_seed_claim(values, threshold: float) -> dict:
 
 def second_half(agg: dict) -> list:
     """The mean evaluation returns of a run's second half (the evaluations run_score averages)."""
-    end = agg["progress"][-1]["samples"]
+    end = agg.get("window_end", agg["progress"][-1]["samples"])
     return [p["return_mean"] for p in agg["progress"] if p["samples"] >= end / 2]
 
 

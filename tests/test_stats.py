@@ -552,3 +552,12 @@ def test_a_falls_mixture_reference_over_100_episodes_keeps_does_not_reach_at_5_p
     else:
         assert wrong / sims > 0.05, wrong / sims
     assert stats.reference_episodes("Ant-v4") == 100 and stats.reference_episodes("Hopper-v4") == 30
+
+
+def test_a_curve_cut_at_the_other_runs_samples_is_scored_over_the_same_window():
+    """SMILE evaluated every 320k samples, cut at naive SPL's 2e6: its last evaluation is at 1.92e6, but its second
+    half starts at 1e6, as naive SPL's does, not at 0.96e6."""
+    smile_run = fake_run([0, *range(1, 63)], samples_per_eval=320_000)  # 0 .. 1.98e7
+    cut = stats.cut_at(smile_run, 2e6)
+    assert cut["progress"][-1]["samples"] == 1_920_000
+    assert stats.run_score(cut) == pytest.approx(np.mean([4, 5, 6]))  # 1.28e6, 1.6e6, 1.92e6; not 0.96e6's 3
