@@ -101,6 +101,10 @@ class Profile:
     # runs, `seeds` each; which arms passed, shortfall.judge_arms reads from the landed aggregates
     table2: dict = field(default_factory=dict)  # env -> methods run in group "table2" on a second draw of its noise
     # data set (data/table2/<env>/noise.npz), `seeds` each: Tab. 2 and Fig. 4 compare these runs among themselves only
+    spl: dict = field(default_factory=dict)  # Tab. 2 by the paper's protocol, group "spl": env -> the draw on which
+    # naive SPL (fixed rule) runs until its D is empty or the default budget, `seeds` each, task by task: "" the main
+    # draw (SMILE's main runs are its comparison) or "table2" the second draw (SMILE runs beside it there)
+    ckpt_online: list = field(default_factory=list)  # online baselines in the checkpoint setup (Fig. 6), `seeds` each
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -176,10 +180,11 @@ PROFILES = {
     # "SMILE beats BC" can fail) on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
     # draw of its data set, with its SHA-256: main3's clean runs at the same commands are adopted where main5 made none
     # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours. Naive SPL with the paper's fixed
-    # rule (Tab. 2 as the paper states it) runs at 2e6 samples; SMILE is scored against it at the same samples (its
-    # curve cut there). On HalfCheetah, Walker2d and Humanoid, whose main draw was made on another kind of CPU,
-    # Tab. 2 and Fig. 4 run in group "table2": SMILE, naive SPL (and naive reverse) at 2e6 on a second draw, so that
-    # each comparison reads one draw. Fig. 4 (naive reverse at 2e6) on Hopper and (table2) HalfCheetah
+    # rule ran first at 2e6 samples, SMILE scored against it at the same samples (its curve cut there); group "spl"
+    # runs it as the paper states Tab. 2, until its D is empty or 2e7 samples. On HalfCheetah, Walker2d and Humanoid,
+    # whose main draw was made on another kind of CPU, Tab. 2 and Fig. 4 run on a second draw ("table2" at 2e6,
+    # "spl" at 2e7), SMILE beside naive SPL, so that each comparison reads one draw. Fig. 4 (naive reverse at 2e6) on
+    # Hopper and (table2) HalfCheetah. GAIL and RIL-Co also run in the checkpoint setup (Fig. 6)
     "main5": Profile(
         tasks=TASKS, seeds=[0, 1, 2, 3, 4],
         offline=["smile", "smile_no_filter", "naive_spl_median", "naive_spl", "bc", "ileed", "coil"],
@@ -191,7 +196,9 @@ PROFILES = {
         fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main3",
         reduced={k: ["--num-samples", "2e6"] for k in ("naive_spl", "reverse", "table2")},
         table2={"HalfCheetah-v4": ["smile", "naive_spl", "naive_reverse"], "Walker2d-v4": ["smile", "naive_spl"],
-                "Humanoid-v4": ["smile", "naive_spl"]}),
+                "Humanoid-v4": ["smile", "naive_spl"]},
+        spl={"Hopper-v4": "", "Reacher-v4": "", "HalfCheetah-v4": "table2", "Walker2d-v4": "table2", "Ant-v4": "",
+             "Humanoid-v4": "table2"}, ckpt_online=["gail", "rilco"]),
     # SHORTFALL: SMILE with one choice changed, on the three tasks where it falls short, 3 seeds at 2e7 samples;
     # the defaults' runs are main5's seeds 0-2 (adopted once they land). Stage 2 (the other three tasks) only for an
     # arm that passes stage 1
@@ -269,7 +276,7 @@ def make_run(profile: str, group: str, env: str, method: str, seed: int, dataset
     else:
         budget_smile, budget_base = p.smile_budget, p.baseline_budget
         budget_online = p.online_budget if online_budget is None else online_budget
-        for key, flags in p.reduced.items():  # a reduced budget for this method or group (main3)
+        for key, flags in p.reduced.items() if group != "spl" else ():  # a reduced budget for this method or group
             if method == key or group.startswith(key):
                 budget_smile = budget_base = flags
     arms = {**SMILE_VARIANTS, **SMILE_ABLATIONS, **SHORTFALL_ARMS}
@@ -307,7 +314,7 @@ def plan(profile: str) -> list[Run]:
             runs.append(make_run(profile, "reverse", env, "naive_reverse", seed, dataset_path(profile, env)))
         for env in p.ckpt_tasks:
             runs += [make_run(profile, "checkpoints", env, m, seed, dataset_path(profile, env, "checkpoints"))
-                     for m in p.ckpt_methods]
+                     for m in p.ckpt_methods + p.ckpt_online]
         for f in FRACTIONS:
             if profile in ("smoke", "quick") and seed != p.seeds[0]:  # Fig. 7: one seed in smoke and quick
                 continue
@@ -316,6 +323,9 @@ def plan(profile: str) -> list[Run]:
             for env in p.fraction_tasks:
                 runs += [make_run(profile, f"fraction{f:g}", env, m, seed, dataset_path(profile, env, "noise", f),
                                   online_budget=p.fraction_online_budget) for m in p.fraction_methods]
+    for env, draw in p.spl.items():  # task by task, so that a task's five seeds land together
+        runs += [make_run(profile, "spl", env, m, seed, dataset_path(profile, env, draw=draw))
+                 for seed in p.seeds for m in ["naive_spl"] + ["smile"] * bool(draw)]
     runs += [make_run(profile, "long", env, m, 0, dataset_path(profile, env)) for env, m in p.long_runs]
     for seed in p.seeds if p.ablation_tasks else []:
         runs += [make_run(profile, f"ablation_{setup}", env, m, seed, dataset_path(profile, env, setup))

@@ -74,15 +74,29 @@ def test_plans_cover_every_figure_with_distinct_folders():
     assert all(r.argv[r.argv.index("--num-samples") + 1] == "2e6" for r in quick)
     main5 = ex.plan("main5")  # the verdicts at five seeds and equal budgets: every run at its method's default budget
     assert len({r.out for r in main5}) == len(main5) and {r.seed for r in main5} == {0, 1, 2, 3, 4}
-    assert {r.group for r in main5} == {"main", "checkpoints", "fraction0.05", "fraction0.14", "reverse", "table2"}
+    assert {r.group for r in main5} == {"main", "checkpoints", "fraction0.05", "fraction0.14", "reverse", "table2", "spl"}
     assert {r.env for r in main5} == set(ex.TASKS)
     fraction = [r for r in main5 if r.group.startswith("fraction")]  # Fig. 7: 3 seeds, SMILE, RIL-Co, BC, w/o filtering
     assert {(r.method, r.seed) for r in fraction} == {(m, s) for m in ("smile", "rilco", "bc", "smile_no_filter")
                                                       for s in (0, 1, 2)}
     assert {ex.budget_of(r) for r in fraction if r.method != "rilco"} == {2e7}
-    short = [r for r in main5 if r.method == "naive_spl" or r.group in ("reverse", "table2")]  # Tab. 2 and Fig. 4
+    short = [r for r in main5 if r.group != "spl" and r.method == "naive_spl" or r.group in ("reverse", "table2")]
     assert all(not {"--num-samples", "--env-steps", "--iterations"} & set(r.argv) for r in main5 if r not in short)
-    assert {ex.budget_of(r) for r in short} == {2e6} and len([r for r in main5 if r.method == "naive_spl"]) == 45
+    assert {ex.budget_of(r) for r in short} == {2e6} and len([r for r in short if r.method == "naive_spl"]) == 45
+    # Tab. 2 by the paper's protocol: naive SPL (fixed rule) at the default budget (it stops when D is empty) on six
+    # tasks x 5 seeds, task by task; SMILE beside it where it runs on the second draw, else SMILE's main runs
+    spl = [r for r in main5 if r.group == "spl"]
+    envs = [r.env for r in spl]  # task by task: each task's runs in one block
+    assert [e for k, e in enumerate(envs) if k == 0 or envs[k - 1] != e] == list(ex.PROFILES["main5"].spl)
+    assert "--naive-spl" in spl[0].argv and "--spl-rule" not in spl[0].argv
+    second = {e for e, draw in ex.PROFILES["main5"].spl.items() if draw} == set(ex.PROFILES["main5"].table2)
+    assert second and {(r.env, r.method, r.seed) for r in spl} == {
+        (e, m, s) for e in ex.TASKS for s in range(5) for m in ("naive_spl", "smile") if m == "naive_spl" or e in ex.PROFILES["main5"].table2}
+    assert {r.dataset for r in spl if r.method == "smile"} == {r.dataset for r in main5 if r.group == "table2" and r.method == "smile"}
+    assert {r.dataset for r in spl if r.env == "Hopper-v4"} == {str(ex.ROOT / "data" / "Hopper-v4" / "noise.npz")}
+    ckpt = [r for r in main5 if r.group == "checkpoints" and r.method in ex.ONLINE]  # Fig. 6 against GAIL and RIL-Co
+    assert {(r.env, r.method, r.seed) for r in ckpt} == {(e, m, s) for e in ex.PROFILES["main5"].ckpt_tasks
+                                                         for m in ex.ONLINE for s in range(5)}
     # Tab. 2's second draw: SMILE and naive SPL (fixed rule) on the tasks whose main draw needs another machine, each
     # comparison within one data set; Fig. 4's naive reverse on Hopper (main draw) and HalfCheetah (second draw)
     table2 = [r for r in main5 if r.group == "table2"]
