@@ -139,8 +139,10 @@ def seeds() -> str:
             main = len(list((MAIN / "runs" / "main" / env).glob(f"{m}_seed*.json")))
             second = len(list((MAIN / "runs" / "table2" / env).glob(f"{m}_seed*.json")))
             rev = len(list((MAIN / "runs" / "reverse" / env).glob(f"{m}_seed*.json")))
+            full = len(list((MAIN / "runs" / "spl" / env).glob(f"{m}_seed*.json")))  # Tab. 2 to an empty D or 2e7
             n = main or rev
-            cells.append(" + ".join([f"{n}"] * bool(n) + [f"{second} (second draw)"] * bool(second)) or "-")
+            cells.append(" + ".join([f"{n}"] * bool(n) + [f"{second} (second draw)"] * bool(second)
+                                    + [f"{full} (spl)"] * bool(full)) or "-")
         out.append(f"| {env} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -171,23 +173,54 @@ def other_figures() -> str:
 
 
 def fig7() -> str:
-    """Fig. 7 (5% and 14% expert data) in a sentence per fraction."""
+    """Fig. 7 (5% and 14% expert data) in a sentence per fraction: SMILE against RIL-Co, BC and w/o filtering."""
     out = []
+    def said(pattern):  # "holds on HalfCheetah; inconclusive on Walker2d", and the tasks still short of seeds
+        v = by_verdict(pattern)
+        v["short of seeds"] = [t.removesuffix("-v4") for t in TASKS for name, r in claims().items()
+                               if re.search(pattern.format(t=re.escape(t)), name) and r["verdict"].startswith("inconclusive (")]
+        return "; ".join(f"{x} on {listing(ts)}" for x, ts in v.items() if ts) or "no runs"
+
     for f in ("5%", "14%"):
-        beats = by_verdict(f"^{f} expert data: SMILE beats RIL-Co on {{t}}$")
-        stable = by_verdict(f"^Fig. 7: SMILE is more stable than RIL-Co, {f} expert data, {{t}}$")
-        out.append(f"with {f} expert data, SMILE beats RIL-Co: "
-                   + "; ".join(f"{x} on {listing(ts)}" for x, ts in beats.items() if ts)
-                   + "; SMILE is more stable: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in stable.items() if ts))
-    return "; ".join(out) + "."
+        beats = [f"{m} ({said(f'^{f} expert data: SMILE beats {re.escape(m)} on {{t}}$')})"
+                 for m in ("RIL-Co", "BC", "SMILE w/o filtering")]
+        stable = said(f"^Fig. 7: SMILE is more stable than RIL-Co, {f} expert data, {{t}}$")
+        out.append(f"With {f} expert data SMILE beats {', '.join(beats)}; it is more stable than RIL-Co ({stable})")
+    return ". ".join(out) + "."
+
+
+def ceiling() -> str:
+    """Why an offline method can sit at the expert: each data set's mean return per noise level on the score's scale
+    (0 random, 1 the expert's reference), and the share of its trajectories at 0.95 or more, from the runs' records."""
+    from reproduction import stats
+
+    sets = [("main", e, "all levels") for e in TASKS[:3]] + [("fraction0.05", e, "5% expert data") for e in TASKS[1:3]]
+    rows, levels = [], None
+    for group, env, name in sets:
+        path = MAIN / "runs" / group / env / "bc_seed0.json"
+        if not path.exists():
+            continue
+        agg = json.loads(path.read_text())
+        ret, noise = np.array(agg["traj_returns"]), np.array(agg["traj_noise"])
+        score = stats.normalised(ret, env, stats.reference_of([agg], env))
+        levels = levels or sorted(set(noise.tolist()))
+        bins = [noise == x for x in levels if x < 0.5] + [noise > 0.5]  # the levels above 0.5 together
+        cells = [f"{score[b].mean():.2f}" if b.any() else "-" for b in bins]
+        rows.append(f"| {env}, {name} | {(score >= 1 - stats.TOLERANCE).mean():.0%} | " + " | ".join(cells) + " |")
+    if not rows:
+        return "no runs"
+    names = [f"{x:g}" for x in levels if x < 0.5] + [f"{min(x for x in levels if x > 0.5):g}-{max(levels):g}"]
+    return "\n".join(["| data set | at 0.95 or more | noise " + " | ".join(names) + " |",
+                      "|---|---|" + "---|" * len(names)] + rows)
 
 
 def checkpoints() -> str:
     """The checkpoint setup's comparisons, a sentence per baseline: on which tasks each verdict."""
     out = []
-    for m in ("SMILE w/o filtering", "BC", "ILEED", "COIL"):
+    for m in ("SMILE w/o filtering", "BC", "ILEED", "COIL", "GAIL", "RIL-Co"):
         v = by_verdict(f"^Checkpoint setup: SMILE beats {re.escape(m)} on {{t}}$")
-        out.append(f"SMILE beats {m}: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in v.items() if ts) + ".")
+        if any(v.values()):
+            out.append(f"SMILE beats {m}: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in v.items() if ts) + ".")
     return " ".join(out)
 
 
@@ -213,19 +246,28 @@ def holdout() -> str:
             f"exact p = {v['p']:.2g}: {v['verdict']}")
 
 
+def spl_budget(row: dict) -> str:
+    """"2e6" or "2e7 (ran 1.1e7-1.3e7)": the samples a Tab. 2 row's runs were given, and ran where they stopped
+    earlier (their D was empty), from its budget cell."""
+    given, _, ran = row["budget"].partition(" ran ")
+    short = lambda x: re.sub(r"e\+0(\d)", r"e\1", x)  # noqa: E731  2e+06 -> 2e6
+    return short(given.split(" samples")[0]) + (f" (ran {short(ran.removesuffix(' samples'))})" if ran else "")
+
+
 def table2_by_task() -> str:
-    """Tab. 2 one line per task: the paper's fixed rule (with how much of D it still has) and our median rule."""
+    """Tab. 2 one line per task: the paper's fixed rule (its budget, how much of D it still has) and our median rule."""
     c, fixed, median = claims(), "naive SPL (fixed rule, the paper's)", "naive SPL (median rule, ours)"
     left = d_left()
-    out = ["| task | fixed rule: score [95%] | D left | near random | SMILE at its samples: d [95%] | median rule: score "
-           "[95%] | near random | SMILE beats it | paper (of its SMILE) |", "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| task | fixed rule: samples | score [95%] | D left | near random | SMILE at its samples: d [95%] | median "
+           "rule: score [95%] | near random | SMILE beats it | paper (of its SMILE) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for env in TASKS:
         row = lambda claim: c.get(claim) or c.get(claim + " (second draw)")  # noqa: E731
         f_near, f_beat = row(f"Tab. 2: {fixed} collapses to near random on {env}"), row(f"Tab. 2: SMILE beats {fixed} on {env}")
         m_near, m_beat = row(f"Tab. 2: {median} collapses to near random on {env}"), row(f"Tab. 2: SMILE beats {median} on {env}")
         draw = " (second draw)" if c.get(f"Tab. 2: {fixed} collapses to near random on {env} (second draw)") else ""
         cell = lambda r, f: "-" if r is None else f(r)  # noqa: E731
-        out.append(f"| {env}{draw} | {cell(f_near, score)} | {format(left[env], '.0%') if env in left else '-'} | "
+        out.append(f"| {env}{draw} | {cell(f_near, spl_budget)} | {cell(f_near, score)} | "
+                   f"{format(left[env], '.0%') if env in left else '-'} | "
                    f"{cell(f_near, lambda r: r['verdict'])} | {cell(f_beat, lambda r: score(r) + ': ' + r['verdict'])} | "
                    f"{cell(m_near, score)} | {cell(m_near, lambda r: r['verdict'])} | "
                    f"{cell(m_beat, lambda r: r['verdict'])} | {cell(m_near, lambda r: r['paper'].removesuffix(' of SMILE'))} |")
@@ -236,14 +278,20 @@ def table2_reading() -> str:
     """What Tab. 2's rows say together: where each rule is near random, and SMILE beside the fixed rule there."""
     c, fixed = claims(), "naive SPL (fixed rule, the paper's)"
     near = where(f"^Tab. 2: {re.escape(fixed)} collapses to near random on {{t}}", "holds")
+    rows = {t: c.get(f"Tab. 2: {fixed} collapses to near random on {t}") or
+            c.get(f"Tab. 2: {fixed} collapses to near random on {t} (second draw)") for t in TASKS}
+    budgets = {}  # given budget -> tasks
+    for t, r in rows.items():
+        if r is not None:
+            budgets.setdefault(spl_budget(r).split(" (")[0], []).append(t.removesuffix("-v4"))
     smile_there = []
     for t in near:
         r = c.get(f"Tab. 2: SMILE beats {fixed} on {t}-v4") or c.get(f"Tab. 2: SMILE beats {fixed} on {t}-v4 (second draw)")
         smile_there.append(f"{t}: SMILE at the same samples {r['ours'].split('(')[1].split(' vs')[0]}, "
                            f"{score(r)}, {r['verdict']}")
     median = where("^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}", "holds")
-    return (f"The fixed rule at 2e6 samples is near random on {listing(near)}"
-            + (f" ({'; '.join(smile_there)})" if smile_there else "")
+    return (f"The fixed rule ({'; '.join(f'{b} samples on {listing(ts)}' for b, ts in budgets.items())}) is near random "
+            f"on {listing(near)}" + (f" ({'; '.join(smile_there)})" if smile_there else "")
             + f"; our median rule at 2e7 is near random on {listing(median)}.")
 
 
@@ -306,7 +354,7 @@ def power_summary() -> str:
 BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget, "seeds": seeds, "reaches": reaches,
           "over-tasks": over_tasks, "reference": reference, "secondary": secondary, "table2-left": table2_left,
           "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
-          "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "power": power_summary,
+          "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "ceiling": ceiling, "power": power_summary,
           "holdout": holdout}
 
 

@@ -346,8 +346,8 @@ def holm(pvalues) -> np.ndarray:
 
 def budget_of(agg: dict) -> tuple:
     """(unit, amount) a run was given: environment steps for GAIL and RIL-Co, samples (updates x batch) else, from
-    its command's flags or the CLI's default. A run that ended by its own rule before it (COIL's empty pool, naive
-    SPL's empty data set) has run its method to the end, so it counts at the budget it was given."""
+    its command's flags or the CLI's default. A run may end by its own rule before it (COIL's empty pool, naive
+    SPL's empty data set): ran_to gives the samples it trained for."""
     words = agg.get("command", "").split()
     flag = lambda name: float(words[words.index(name) + 1]) if name in words else None  # noqa: E731
     online = agg["summary"].get("variant") in ONLINE
@@ -358,6 +358,11 @@ def budget_of(agg: dict) -> tuple:
     return "samples", flag("--num-samples") or OFFLINE_BUDGET
 
 
+def ran_to(agg: dict) -> float:
+    """The samples an offline run trained for: its budget, or fewer where it ended by its own rule."""
+    return min(budget_of(agg)[1], float(agg["summary"].get("samples") or budget_of(agg)[1]))
+
+
 def cut_at(agg: dict, samples: float) -> dict:
     """The run as it stood at `samples`: its curve up to there (naive SPL against SMILE at the same iterations), and
     its second half taken from samples / 2, the window of the run it is compared with (whose last evaluation is at
@@ -365,9 +370,21 @@ def cut_at(agg: dict, samples: float) -> dict:
     return {**agg, "progress": [p for p in agg["progress"] if p["samples"] <= samples], "window_end": samples}
 
 
+def matched(runs: list, rivals: list) -> list:
+    """`runs`, each cut at the samples its rival ran where the rival ran fewer: the rival of the same seed, else the
+    rivals' median (two methods are compared at the samples both ran, over the same window)."""
+    by_seed, median = {r.get("seed"): ran_to(r) for r in rivals}, float(np.median([ran_to(r) for r in rivals]))
+    out = []
+    for r in runs:
+        cut = by_seed.get(r.get("seed"), median) if r.get("seed") is not None else median
+        out.append(cut_at(r, cut) if cut < 0.99 * ran_to(r) else r)
+    return out
+
+
 def comparable(runs_a: list, runs_b: list) -> tuple:
-    """(runs_a, runs_b, budget text) at one budget, or (None, None, reason) when they cannot be compared: an online
-    run below its full default, or offline runs of different lengths where the shorter did not run to its end."""
+    """(runs_a, runs_b, budget text) at the samples both ran, or (None, None, reason) when they cannot be compared:
+    an online run below its full default. Offline runs of different lengths (a shorter budget, or a run that ended
+    by its own rule: COIL, naive SPL) are compared at the shorter one's samples, seed by seed (matched)."""
     ba, bb = {budget_of(r) for r in runs_a}, {budget_of(r) for r in runs_b}
     if len(ba) > 1 or len(bb) > 1:
         return None, None, "seeds of one method ran different budgets"
@@ -375,13 +392,18 @@ def comparable(runs_a: list, runs_b: list) -> tuple:
     for unit, amount in ((ua, xa), (ub, xb)):
         if unit == "env steps" and amount < ONLINE_BUDGET * 0.99:
             return None, None, f"online baseline at {amount:.1g} env steps, below its default {ONLINE_BUDGET:.0e}"
-    if ua == ub == "samples" and abs(xa - xb) > 0.01 * max(xa, xb):
-        cut = min(xa, xb)
-        runs_a = [cut_at(r, cut) for r in runs_a] if xa > cut else runs_a
-        runs_b = [cut_at(r, cut) for r in runs_b] if xb > cut else runs_b
-        return runs_a, runs_b, f"{cut:.1g} samples (the {'first' if xa > cut else 'second'} method's curve cut there)"
     fmt = lambda u, x: f"{x:.1g} {u}"  # noqa: E731
-    return runs_a, runs_b, fmt(ua, xa) if ua == ub else f"{fmt(ua, xa)} vs {fmt(ub, xb)}"
+    if ua != ub:
+        return runs_a, runs_b, f"{fmt(ua, xa)} vs {fmt(ub, xb)}"
+    if ua == "env steps":
+        return runs_a, runs_b, fmt(ua, xa)
+    cut_a, cut_b = matched(runs_a, runs_b), matched(runs_b, runs_a)
+    if not any("window_end" in agg for agg in cut_a + cut_b):
+        return runs_a, runs_b, fmt(ua, xa)
+    which = "first" if any("window_end" in agg for agg in cut_a) else "second"
+    cut = [agg.get("window_end", ran_to(agg)) for agg in (cut_a if which == "first" else cut_b)]  # the samples compared
+    span = f"{min(cut):.2g}" if min(cut) == max(cut) else f"{min(cut):.2g}-{max(cut):.2g}"
+    return cut_a, cut_b, f"{span} samples (the {which} method's curve cut where the other's ended)"
 
 
 def reaches_expert(runs: list, env: str) -> dict:
@@ -558,18 +580,26 @@ def argmax_within(argmaxes, lo: float, hi: float) -> dict:
     return {"n": n, "mean": mean, "ci": (a, b), "verdict": v}
 
 
-def beats(runs_a: list, runs_b: list, env: str) -> dict:
-    """Claim "A beats B" on one task: the difference of the mean normalised second-half scores at equal budgets."""
+def pair_scores(runs_a: list, runs_b: list, env: str) -> tuple:
+    """(A's normalised scores, B's, budget text) on one task at the samples both ran (comparable); (None, None,
+    reason) where they cannot be compared."""
     runs_a, runs_b, budget = comparable(runs_a, runs_b) if "summary" in runs_a[0] else (runs_a, runs_b, "")
     if runs_a is None:
+        return None, None, budget
+    expert = reference_of(runs_a, env)
+    return (normalised([run_score(r) for r in runs_a], env, expert),
+            normalised([run_score(r) for r in runs_b], env, expert), budget)
+
+
+def beats(runs_a: list, runs_b: list, env: str) -> dict:
+    """Claim "A beats B" on one task: the difference of the mean normalised second-half scores at equal budgets."""
+    xa, xb, budget = pair_scores(runs_a, runs_b, env)
+    if xa is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "mean_a": float("nan"),
                 "mean_b": float("nan"), "budget": budget, "detectable": float("nan"), "verdict": "not comparable"}
-    expert = reference_of(runs_a, env)
-    xa = normalised([run_score(r) for r in runs_a], env, expert)
-    xb = normalised([run_score(r) for r in runs_b], env, expert)
     d, lo, hi = welch_interval(xa, xb)
-    n = min(len(runs_a), len(runs_b))
-    return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xa, xb),
+    n = min(len(xa), len(xb))
+    return {"n": (len(xa), len(xb)), "d": d, "ci": (lo, hi), "p": permutation_p(xa, xb),
             "mean_a": float(xa.mean()), "mean_b": float(xb.mean()), "budget": budget,
             "detectable": detectable(*welch_se(xa, xb), MARGIN), "verdict": difference_verdict(lo, hi, n)}
 

@@ -146,12 +146,24 @@ def test_unequal_budgets_are_cut_or_not_comparable():
     assert stats.beats(smile, gail, "X")["verdict"] == "not comparable"
     gail_full = [fake_run([0, 100, 200], samples_per_eval=500_000, variant="gail") for _ in range(3)]  # 1e6
     assert stats.beats(smile, gail_full, "X")["verdict"] != "not comparable"
-    # COIL ends by its own rule before its budget: it counts at the budget it was given, nothing is cut
+    # COIL ends by its own rule at 200 of its 800 samples: SMILE is scored at the samples COIL ran, over COIL's window
     coil = [fake_run([0, 300, 400], variant="coil") for _ in range(3)]
     for r in coil:
         r["command"] = "python -m baselines --algo coil --num-samples 800"
     res = stats.beats(smile, coil, "X")
-    assert res["budget"] == "8e+02 samples" and res["mean_a"] == pytest.approx(0.9)  # SMILE's whole second half
+    assert res["budget"] == "2e+02 samples (the first method's curve cut where the other's ended)"
+    assert res["mean_a"] == pytest.approx(0.5) and res["mean_b"] == pytest.approx(0.35)
+    # seed by seed: each SMILE seed at the samples naive SPL's run of that seed ran (its D emptied at 200, 400, 800)
+    spl = [fake_run([0, 100, 200, 300, 400, 500, 600, 700, 800], variant="naive_spl") for _ in range(3)]
+    for seed, (r, stop) in enumerate(zip(spl, (200, 400, 800))):
+        r.update(seed=seed, progress=r["progress"][:stop // 100 + 1], command="python smile.py --num-samples 800")
+        r["summary"]["samples"] = stop
+    for seed, r in enumerate(smile):
+        r["seed"] = seed
+    res = stats.beats(smile, spl, "X")
+    assert res["budget"] == "2e+02-8e+02 samples (the first method's curve cut where the other's ended)"
+    assert res["mean_a"] == pytest.approx(np.mean([0.5, 0.5, 0.9]))  # windows [100, 200], [200, 400], [400, 800]
+    assert stats.matched(smile, spl[:1])[2]["window_end"] == 200  # a seed without its rival: the rivals' median
     assert stats.budget_of({"command": "python -m baselines --algo gail", "summary": {"variant": "gail"}}) == ("env steps", 1e6)
     assert stats.budget_of({"command": "python smile.py --iterations 10", "summary": {}}) == ("samples", 1280)
 
