@@ -126,7 +126,8 @@ PROFILES = {
         online_budget=["--env-steps", "1024", "--n-steps", "256", "--eval-every-samples", "512", *SMOKE_EVAL],
         fraction_online_budget=["--env-steps", "1024", "--n-steps", "256", "--eval-every-samples", "512", *SMOKE_EVAL],
         data_flags=["--n-per-level", "1", "--max-steps", "40"], data_dir="runs/smoke/data",
-        ablation_tasks=[("HalfCheetah-v4", "noise")], ablation_methods=["smile", *SMILE_ABLATIONS, "bc"]),
+        ablation_tasks=[("HalfCheetah-v4", "noise")], ablation_methods=["smile", *SMILE_ABLATIONS, "bc"],
+        spl={"HalfCheetah-v4": ""}, ckpt_online=["rilco"]),
     # QUICK: about 3.5 hours of one core. Offline methods at 2e6 samples (a tenth of the paper's budget; SMILE
     # reaches its expert on HalfCheetah by 1.6e6): seeds 0 and 1 on HalfCheetah and Hopper (the two strong
     # experts), seed 0 elsewhere; the online baselines only on HalfCheetah at their full 1e6 steps (20 min each);

@@ -56,6 +56,13 @@ def test_notebook_smoke_profile(monkeypatch):
     # Table 2 has a row per task and the smoke task's numbers
     t2 = (res / "table2_naive_spl.csv").read_text().splitlines()
     assert t2[1].startswith("HalfCheetah-v4,") or any(line.startswith("HalfCheetah-v4,") for line in t2)
+    # Tab. 2 by the paper's protocol: once group spl's run has landed, the fixed rule's rows are its, against SMILE's
+    # main run on the same draw at the samples naive SPL ran; the checkpoint setup compares with RIL-Co too
+    fixed = [line.split(",") for line in t2 if line.startswith("HalfCheetah-v4,fixed")]
+    assert [row[12] for row in fixed] == ["spl"]
+    claims = (res / "claims.md").read_text()
+    assert "| Tab. 2: SMILE beats naive SPL (fixed rule, the paper's) on HalfCheetah-v4 |" in claims
+    assert "| Checkpoint setup: SMILE beats RIL-Co on HalfCheetah-v4 |" in claims
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
