@@ -156,16 +156,17 @@ def over_tasks() -> str:
     return table(rows, ["claim", "number", "tasks", "verdict"], ["claim", "ours [95% interval]", "tasks", "verdict"])
 
 
-def d_left() -> dict:
-    """{task: share of D the fixed rule still trains on when its budget ends} (results/main5/table2_naive_spl.csv)."""
+def fixed_rule(column: str) -> dict:
+    """{task: the fixed rule's value in `column`} of results/main5/table2_naive_spl.csv: d_left, the share of D it
+    still trains on at its end; second_half_change, its score's change over its second half."""
     import csv
 
     rows = csv.DictReader((MAIN / "table2_naive_spl.csv").read_text().splitlines())
-    return {r["task"]: float(r["d_left"]) for r in rows if r["rule"].startswith("fixed") and r["d_left"]}
+    return {r["task"]: float(r[column]) for r in rows if r["rule"].startswith("fixed") and r.get(column)}
 
 
-def table2_left() -> str:
-    return "; ".join(f"{t.removesuffix('-v4')} {x:.0%}" for t, x in d_left().items()) or "no runs"
+def d_left() -> dict:
+    return fixed_rule("d_left")
 
 
 def other_figures() -> str:
@@ -258,8 +259,10 @@ def table2_by_task() -> str:
     """Tab. 2 one line per task: the paper's fixed rule (its budget, how much of D it still has) and our median rule."""
     c, fixed, median = claims(), "naive SPL (fixed rule, the paper's)", "naive SPL (median rule, ours)"
     left = d_left()
-    out = ["| task | fixed rule: samples | score [95%] | D left | near random | SMILE at its samples: d [95%] | median "
-           "rule: score [95%] | near random | SMILE beats it | paper (of its SMILE) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    change = fixed_rule("second_half_change")
+    out = ["| task | fixed rule: samples | score [95%] | D left | second half | near random | SMILE at its samples: d "
+           "[95%] | median rule: score [95%] | near random | SMILE beats it | paper (of its SMILE) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for env in TASKS:
         row = lambda claim: c.get(claim) or c.get(claim + " (second draw)")  # noqa: E731
         f_near, f_beat = row(f"Tab. 2: {fixed} collapses to near random on {env}"), row(f"Tab. 2: SMILE beats {fixed} on {env}")
@@ -268,6 +271,7 @@ def table2_by_task() -> str:
         cell = lambda r, f: "-" if r is None else f(r)  # noqa: E731
         out.append(f"| {env}{draw} | {cell(f_near, spl_budget)} | {cell(f_near, score)} | "
                    f"{format(left[env], '.0%') if env in left else '-'} | "
+                   f"{format(change[env], '+.2f') if env in change else '-'} | "
                    f"{cell(f_near, lambda r: r['verdict'])} | {cell(f_beat, lambda r: score(r) + ': ' + r['verdict'])} | "
                    f"{cell(m_near, score)} | {cell(m_near, lambda r: r['verdict'])} | "
                    f"{cell(m_beat, lambda r: r['verdict'])} | {cell(m_near, lambda r: r['paper'].removesuffix(' of SMILE'))} |")
@@ -352,7 +356,7 @@ def power_summary() -> str:
 
 
 BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget, "seeds": seeds, "reaches": reaches,
-          "over-tasks": over_tasks, "reference": reference, "secondary": secondary, "table2-left": table2_left,
+          "over-tasks": over_tasks, "reference": reference, "secondary": secondary,
           "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
           "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "ceiling": ceiling, "power": power_summary,
           "holdout": holdout}
