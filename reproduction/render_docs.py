@@ -341,7 +341,7 @@ def filter_summary() -> str:
 def power_summary() -> str:
     """How many rows are inconclusive, and what their cells could have decided."""
     inconclusive = [r for r in claims().values() if r["verdict"].startswith("inconclusive")]
-    rows = [r for r in inconclusive if r["power"]]
+    rows = [r for r in inconclusive if r["power"] and not r["power"].endswith("steps")]  # not Fig. 5's argmax rows
     diff = sorted(float(r["power"].lstrip("±")) for r in rows if r["power"].startswith("±"))
     one = sorted(max(float(x) for x in re.findall(r"[-+±] ?(\d+\.\d+)", r["power"].split(" ", 1)[1]))
                  for r in rows if not r["power"].startswith("±"))  # "0.95 -0.13 / +0.18": the larger side

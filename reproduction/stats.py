@@ -577,7 +577,8 @@ def argmax_within(argmaxes, lo: float, hi: float) -> dict:
         v = f"inconclusive ({n} seed{'s' if n != 1 else ''} < {MIN_SEEDS})"
     else:
         v = "holds" if lo <= a and b <= hi else "does not hold" if b < lo or a > hi else "inconclusive"
-    return {"n": n, "mean": mean, "ci": (a, b), "verdict": v}
+    se = float(np.std(argmaxes, ddof=1) / np.sqrt(n)) if n > 1 else float("inf")
+    return {"n": n, "mean": mean, "ci": (a, b), "verdict": v, "detectable": detectable(se, n - 1)}  # steps past a bound
 
 
 def pair_scores(runs_a: list, runs_b: list, env: str) -> tuple:

@@ -573,3 +573,10 @@ def test_a_curve_cut_at_the_other_runs_samples_is_scored_over_the_same_window():
     cut = stats.cut_at(smile_run, 2e6)
     assert cut["progress"][-1]["samples"] == 1_920_000
     assert stats.run_score(cut) == pytest.approx(np.mean([4, 5, 6]))  # 1.28e6, 1.6e6, 1.92e6; not 0.96e6's 3
+
+
+def test_fig5_argmax_rows_have_a_power_entry():
+    # seeds that agree decide any shift (a point interval); spread seeds need the one-sample t's distance
+    assert stats.argmax_within([3, 3, 3, 3, 3], 2, 4)["detectable"] == 0.0
+    c = stats.argmax_within([3, 4, 5, 4, 5], 3, 5)
+    assert c["detectable"] == pytest.approx(stats.detectable(np.std([3, 4, 5, 4, 5], ddof=1) / np.sqrt(5), 4))
