@@ -25,10 +25,11 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
     over tasks         d averaged over tasks, tasks taken as a sample: the t interval over the per-task differences;
                        the per-task verdicts are listed, and any task that reverses the aggregate's direction makes
                        it "mixed"
-    budgets            a row compares runs at equal budgets only: offline runs at the same number of samples (the
-                       longer run's curve is cut there: naive SPL against SMILE at the same iterations, as the
-                       paper does), the online baselines at their full default of 1e6 environment steps; anything
-                       else is "not comparable"
+    budgets            a row compares runs at equal budgets only: offline runs at the samples both ran (the
+                       longer run's curve is cut there, and scored over the same window; where one ended by its own
+                       rule, COIL's pool or naive SPL's D, seed by seed at its samples: naive SPL against SMILE at
+                       the same iterations, as the paper does), the online baselines at their full default of 1e6
+                       environment steps; anything else is "not comparable"
     seeds              fewer than MIN_SEEDS per method: inconclusive whatever the numbers
     Fig. 5's argmaxes  per seed, argmax_t' of the conditioned Q curve; Prop. 3.3 (= k) and 3.4 (= 0) hold when the t
                        interval of the mean over seeds lies within one step of the wanted t' (argmax_within)
@@ -376,7 +377,7 @@ def matched(runs: list, rivals: list) -> list:
     by_seed, median = {r.get("seed"): ran_to(r) for r in rivals}, float(np.median([ran_to(r) for r in rivals]))
     out = []
     for r in runs:
-        cut = by_seed.get(r.get("seed"), median) if r.get("seed") is not None else median
+        cut = by_seed.get(r.get("seed"), median)
         out.append(cut_at(r, cut) if cut < 0.99 * ran_to(r) else r)
     return out
 
