@@ -688,38 +688,42 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         return status
     if address:
         ray.init(address=address, log_to_driver=False)
-    else:  # Ray nices its workers to 15, which starves a run next to any other job on the machine
+    else:  # Ray nices its workers to 15, which starves a run next to any other job on the machine; and it SIGKILLs a
+        # dead worker's children, where a run stopped by a forced cancel must get SIGTERM (die_with_worker) and say so
         os.environ.setdefault("RAY_worker_niceness", "0")
+        os.environ.setdefault("RAY_kill_child_processes_on_worker_exit", "0")
         ray.init(num_cpus=jobs, num_gpus=None if gpus_per_run else 0, include_dashboard=False, log_to_driver=False,
                  object_store_memory=100 * 2**20)
 
     def execute(argv, cwd, log):  # in a Ray worker; a nested function, so Ray ships it by value
-        """Run the CLI, its output appended to the run's log; returns (exit code, the last lines it printed). The
-        lines come from this process, not from the log, which another launcher may be writing to at the same time."""
-        import collections
+        """Run the CLI, its output appended to the run's log; returns (exit code, the last lines it printed, read
+        back from where this attempt's output starts). The CLI writes to the log itself, not through a pipe to this
+        worker: if the worker dies (a forced cancel), the CLI still has somewhere to write while it stops."""
         import ctypes
+        import os
         import signal
         import subprocess
+        import time
 
         def die_with_worker():  # Linux: the CLI gets SIGTERM if this worker dies (Ray may SIGKILL it first; either
             # way no run outlives its launcher, and a rerun resumes it from its last save)
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        last = collections.deque(maxlen=15)
         with open(log, "a") as f:
             f.write(f"$ {' '.join(argv)}\n")
             f.flush()
-            proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                    errors="replace", preexec_fn=die_with_worker)
+            start = f.tell()
+            proc = subprocess.Popen(argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=die_with_worker)
             try:
-                for line in proc.stdout:
-                    f.write(line)
-                    f.flush()
-                    last.append(line.rstrip("\n").split("\r")[-1])
-                return proc.wait(), "\n".join(last)
-            except BaseException:  # ray.cancel (KeyboardInterrupt here): stop the CLI this task started, by its handle
+                while proc.poll() is None:
+                    time.sleep(0.2)  # ray.cancel's KeyboardInterrupt is raised here, between two looks
+            except BaseException:  # ray.cancel: stop the CLI this task started, by its handle
                 proc.terminate()
                 proc.wait()
                 raise
+        with open(log, "rb") as f:
+            f.seek(max(start, os.path.getsize(log) - 65536))
+            lines = f.read().decode(errors="replace").splitlines()
+        return proc.returncode, "\n".join(line.split("\r")[-1] for line in lines[-15:])
 
     task = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=1)(execute)  # max_retries: the worker died
     log_dir, tries, pending = ROOT / "runs" / profile / "logs", {}, {}
@@ -774,10 +778,11 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
         if stop:
-            stopped = stop_runs(pending)
+            held = stop_runs(pending)
             bar.close()
-            print(f"interrupted ({signal.Signals(stop[0]).name}): {stopped} run(s) in flight stopped at their last save "
-                  f"(status 'interrupted'); rerun the same command to resume them", file=sys.stderr)
+            print(f"interrupted ({signal.Signals(stop[0]).name}): {len(pending) - len(held)} run(s) in flight stopped "
+                  f"at their last save (status 'interrupted'); rerun the same command to resume them"
+                  + "".join(f"; {r.name} still holds its folder" for r in held), file=sys.stderr)
             raise SystemExit(128 + stop[0])
     finally:
         bar.close()
@@ -787,22 +792,30 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     return status
 
 
-def stop_runs(pending: dict, timeout: float = 120.0) -> int:
+def stop_runs(pending: dict, timeout: float = 120.0, grace: float = 15.0) -> list:
     """Stop the runs in flight through their Ray tasks, never by a PID read from a file: ray.cancel interrupts each
     task, which sends SIGTERM to the CLI it started through its Popen handle (execute); the CLI writes its
-    "interrupted" summary and exits 143. Then wait until every folder is let go. On a cluster the same call reaches
-    the task on its node. Returns how many were stopped."""
+    "interrupted" summary and exits 143. A task still holding its folder after `grace` seconds (a cancel that did
+    not reach it: seen on a loaded machine) is cancelled with force, which kills its worker, and the CLI gets
+    SIGTERM from its parent's death (die_with_worker) and ends the same way. Then wait until every folder is let go.
+    On a cluster the same calls reach the task on its node. Returns the runs that still hold their folder."""
     import time
 
     import ray
 
     for ref in pending:
         ray.cancel(ref)
-    runs = [r for r, _ in pending.values()]
-    deadline = time.time() + timeout
-    while time.time() < deadline and any(record.folder_in_use(r.out) for r in runs):
+    start = time.time()
+    while time.time() < start + grace and any(record.folder_in_use(r.out) for r, _ in pending.values()):
         time.sleep(0.1)
-    return len(runs)
+    for ref, (r, _) in pending.items():
+        if record.folder_in_use(r.out):
+            ray.cancel(ref, force=True)
+    held = [r for r, _ in pending.values()]
+    while time.time() < start + timeout and held:
+        time.sleep(0.1)
+        held = [r for r in held if record.folder_in_use(r.out)]
+    return held
 
 
 # ---------------------------------------------------------------------------------------------

@@ -239,12 +239,21 @@ ex.make_datasets = lambda profile, runs: None
 ex.aggregate_run = lambda profile, r: None
 ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_test", 0, data, argv, out)])
 """
+# a cancel that never reaches its task (seen once on a loaded machine): only the forced one is delivered
+LOST_CANCEL = """
+import ray
+cancel = ray.cancel
+ray.cancel = lambda ref, force=False, **kw: cancel(ref, force=True, **kw) if force else None
+""" + LAUNCHER
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_dataset, tmp_path, sig):
+@pytest.mark.parametrize("sig, launcher_code", [("SIGINT", LAUNCHER), ("SIGTERM", LAUNCHER), ("SIGTERM", LOST_CANCEL)],
+                         ids=["SIGINT", "SIGTERM", "SIGTERM-cancel-lost"])
+def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_dataset, tmp_path, sig, launcher_code):
     """Ctrl-C or SIGTERM of the launcher: it stops the run in flight through its Ray task (never a PID read from a
-    file), the run ends with its "interrupted" summary, no process is left writing its folder, the launcher says so in one line and exits 130 / 143, and the run resumes from there."""
+    file; where the cancel does not reach the task, a forced one kills its worker and the CLI gets SIGTERM from its
+    parent's death), the run ends with its "interrupted" summary, no process is left writing its folder, the launcher
+    says so in one line and exits 130 / 143, and the run resumes from there."""
     import signal
     import time
 
@@ -252,7 +261,7 @@ def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_d
 
     out = tmp_path / "run"
     argv = [*RESUMABLE, "--iterations", "100000"]
-    launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(out), str(tiny_dataset), *argv], cwd=ROOT,
+    launcher = subprocess.Popen([sys.executable, "-c", launcher_code, str(out), str(tiny_dataset), *argv], cwd=ROOT,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         wait_for(lambda: n_rows(out) >= 2 or launcher.poll() is not None, timeout=180)
