@@ -186,7 +186,7 @@ def fig7() -> str:
         beats = [f"{m} ({said(f'^{f} expert data: SMILE beats {re.escape(m)} on {{t}}$')})"
                  for m in ("RIL-Co", "BC", "SMILE w/o filtering")]
         stable = said(f"^Fig. 7: SMILE is more stable than RIL-Co, {f} expert data, {{t}}$")
-        out.append(f"With {f} expert data SMILE beats {', '.join(beats)}; it is more stable than RIL-Co ({stable})")
+        out.append(f"With {f} expert data SMILE beats {', '.join(beats)}; more stable than RIL-Co ({stable})")
     return ". ".join(out) + "."
 
 
