@@ -630,6 +630,29 @@ def say(line: str):
               file=sys.stderr)
 
 
+class GoesOnWhenClosed:
+    """stderr for the command line: when its reader goes away too (`2>&1 | head`), the write that finds the pipe
+    closed points it at /dev/null, and the run goes on (tqdm's bar and the notes write here)."""
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text):
+        try:
+            return self.stream.write(text)
+        except BrokenPipeError:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self.stream.fileno())
+            return len(text)
+
+    def flush(self):
+        try:
+            self.stream.flush()
+        except BrokenPipeError:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self.stream.fileno())
+
+    def __getattr__(self, name):  # fileno, isatty, encoding: the stream's own
+        return getattr(self.stream, name)
+
+
 # --- The data set: collect_demos.py's .npz, checked before anything is written ------------------------
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
 LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")  # per trajectory, if a data set has them: SMILE reads none
@@ -1255,4 +1278,5 @@ def main(args: Args, restore_signals: bool = True) -> dict:
 
 
 if __name__ == "__main__":
+    sys.stderr = GoesOnWhenClosed(sys.stderr)
     main(parse_args(), restore_signals=False)

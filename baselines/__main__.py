@@ -1,3 +1,7 @@
-from baselines.methods import main, parse_args
+import sys
 
+from baselines.methods import main, parse_args
+from smile import GoesOnWhenClosed
+
+sys.stderr = GoesOnWhenClosed(sys.stderr)
 main(parse_args(), restore_signals=False)

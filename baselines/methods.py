@@ -151,8 +151,8 @@ class RunLog:
         self.evals[samples] = (iteration, returns)
         self.rows.append(smile.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
                                                self.wall_s()))
-        print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
-              f"  trajectories {n_traj}")
+        smile.say(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
+                  f"  trajectories {n_traj}")  # a closed stdout (`| head`) leaves the run going, as smile.py's
         return returns
 
     def files(self, model=None) -> dict:

@@ -6,6 +6,8 @@ import errno
 import json
 import os
 import re
+import subprocess
+import sys
 import time
 import zipfile
 from pathlib import Path
@@ -15,7 +17,7 @@ import pytest
 import torch
 
 import smile
-from conftest import RESUMABLE, TINY, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
+from conftest import ROOT, RESUMABLE, TINY, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
 from plumbing import record
 from reproduction import replay
 
@@ -543,6 +545,25 @@ def test_a_closed_stdout_is_one_note_and_the_run_goes_on(tiny_dataset, tmp_path)
     proc.stdout.close()
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0 and "Traceback" not in err and "note: stdout is closed" in err, err[-1500:]
+    assert strict_load(out / "summary.json")["status"] == "finished"
+
+
+@pytest.mark.parametrize("script", ["smile.py", "baselines"])
+def test_a_closed_stderr_too_leaves_the_run_going(tiny_dataset, tmp_path, script):
+    """`python smile.py ... 2>&1 | head -n 1`: stdout and stderr are one pipe whose reader goes away after the first
+    line (a note); the next write to stderr (tqdm's bar) must not end the run: it finishes with its summary, exit 0."""
+    from conftest import command
+
+    out = tmp_path / "r"
+    extra = ["--algo", "bc", "--num-samples", "2560", "--eval-every-samples", "1280", "--eval-episodes", "2",
+             "--max-episode-steps", "15"] if script == "baselines" else TINY
+    proc = subprocess.Popen([*command("smile.py"), "--dataset", str(tiny_dataset), "--out", str(out), *extra]
+                            if script == "smile.py" else [sys.executable, "-m", "baselines", "--dataset",
+                                                          str(tiny_dataset), "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    proc.stdout.readline()
+    proc.stdout.close()
+    assert proc.wait(timeout=180) == 0
     assert strict_load(out / "summary.json")["status"] == "finished"
 
 
