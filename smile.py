@@ -620,12 +620,17 @@ def fail(message: str, code: int = 1):
     raise SystemExit(code)
 
 
+def to_devnull(stream):
+    """Point a stream whose reader has gone at /dev/null: nothing more reaches the closed pipe."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+
+
 def say(line: str):
     """A line on stdout; when stdout is closed (`| head`), one note on stderr and the run goes on without it."""
     try:
         print(line, flush=True)
     except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more reaches the closed pipe
+        to_devnull(sys.stdout)
         print("note: stdout is closed; the run goes on (its progress is in its folder's progress.csv)",
               file=sys.stderr)
 
@@ -640,14 +645,14 @@ class GoesOnWhenClosed:
         try:
             return self.stream.write(text)
         except BrokenPipeError:
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self.stream.fileno())
+            to_devnull(self.stream)
             return len(text)
 
     def flush(self):
         try:
             self.stream.flush()
         except BrokenPipeError:
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self.stream.fileno())
+            to_devnull(self.stream)
 
     def __getattr__(self, name):  # fileno, isatty, encoding: the stream's own
         return getattr(self.stream, name)

@@ -361,7 +361,8 @@ def budget_of(agg: dict) -> tuple:
 
 def ran_to(agg: dict) -> float:
     """The samples an offline run trained for: its budget, or fewer where it ended by its own rule."""
-    return min(budget_of(agg)[1], float(agg["summary"].get("samples") or budget_of(agg)[1]))
+    given = budget_of(agg)[1]
+    return min(given, float(agg["summary"].get("samples") or given))
 
 
 def cut_at(agg: dict, samples: float) -> dict:
@@ -374,7 +375,8 @@ def cut_at(agg: dict, samples: float) -> dict:
 def matched(runs: list, rivals: list) -> list:
     """`runs`, each cut at the samples its rival ran where the rival ran fewer: the rival of the same seed, else the
     rivals' median (two methods are compared at the samples both ran, over the same window)."""
-    by_seed, median = {r.get("seed"): ran_to(r) for r in rivals}, float(np.median([ran_to(r) for r in rivals]))
+    ran = [ran_to(r) for r in rivals]
+    by_seed, median = dict(zip((r.get("seed") for r in rivals), ran)), float(np.median(ran))
     out = []
     for r in runs:
         cut = by_seed.get(r.get("seed"), median)
