@@ -778,10 +778,12 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
             bar.update(1)
             bar.write(f"{r.name}: {status[r.name].splitlines()[0]}")
         if stop:
+            started = sum(record.folder_in_use(r.out) for r, _ in pending.values())  # the rest wait in Ray's queue
             held = stop_runs(pending)
             bar.close()
-            print(f"interrupted ({signal.Signals(stop[0]).name}): {len(pending) - len(held)} run(s) in flight stopped "
-                  f"at their last save (status 'interrupted'); rerun the same command to resume them"
+            print(f"interrupted ({signal.Signals(stop[0]).name}): {started - len(held)} run(s) in flight stopped "
+                  f"at their last save (status 'interrupted'), {len(pending) - started} not started; rerun the same "
+                  f"command to resume them"
                   + "".join(f"; {r.name} still holds its folder" for r in held), file=sys.stderr)
             raise SystemExit(128 + stop[0])
     finally:

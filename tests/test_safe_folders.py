@@ -237,7 +237,10 @@ out, data = Path(sys.argv[1]), sys.argv[2]
 argv = [sys.executable, str(ex.ROOT / "smile.py"), "--dataset", data, "--out", str(out), *sys.argv[3:]]
 ex.make_datasets = lambda profile, runs: None
 ex.aggregate_run = lambda profile, r: None
-ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_test", 0, data, argv, out)])
+queued = out.with_name("queued")  # one CPU: this run waits in Ray's queue behind the first
+ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_test", 0, data, argv, out),
+                                     ex.Run("main", "HalfCheetah-v4", "signal_test", 1, data,
+                                            [*argv[:5], str(queued), *sys.argv[3:]], queued)])
 """
 # a cancel that never reaches its task (seen once on a loaded machine): only the forced one is delivered
 LOST_CANCEL = """
@@ -272,6 +275,8 @@ def test_a_launcher_stopped_by_a_signal_stops_its_runs_at_their_last_save(tiny_d
         launcher.kill()
     assert launcher.returncode == 128 + getattr(signal, sig), err[-2000:]
     assert "Traceback" not in err and len([line for line in err.splitlines() if line.startswith("interrupted")]) == 1
+    assert "1 run(s) in flight stopped at their last save (status 'interrupted'), 1 not started" in err, err[-2000:]
+    assert not (tmp_path / "queued").exists()
     assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
     time.sleep(0.5)
     assert not record.folder_in_use(out)  # no orphan writes on
