@@ -104,6 +104,9 @@ def findings() -> str:
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
         f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
         f"**RIL-Co does not reach it on Humanoid** ({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}).",
+        f"- **Fig. 6, checkpoints**: SMILE does not reach the expert on "
+        f"{listing(where('^Fig. 6: SMILE reaches the expert from checkpoint demonstrations on {t}$', 'does not hold'))}"
+        f". Against the online baselines: {checkpoints(('GAIL', 'RIL-Co'))}",
         f"- **The filter** drops noisier demonstrations than it keeps on "
         f"{listing(where('^Fig. 3: the filter drops noisier demonstrations than it keeps on {t}$', 'holds'))}, but "
         f"ends without a noise-free one on "
@@ -215,10 +218,10 @@ def ceiling() -> str:
                       "|---|---|" + "---|" * len(names)] + rows)
 
 
-def checkpoints() -> str:
+def checkpoints(methods=("SMILE w/o filtering", "BC", "ILEED", "COIL", "GAIL", "RIL-Co")) -> str:
     """The checkpoint setup's comparisons, a sentence per baseline: on which tasks each verdict."""
     out = []
-    for m in ("SMILE w/o filtering", "BC", "ILEED", "COIL", "GAIL", "RIL-Co"):
+    for m in methods:
         v = by_verdict(f"^Checkpoint setup: SMILE beats {re.escape(m)} on {{t}}$")
         if any(v.values()):
             out.append(f"SMILE beats {m}: " + "; ".join(f"{x} on {listing(ts)}" for x, ts in v.items() if ts) + ".")
