@@ -104,7 +104,8 @@ def findings() -> str:
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
         f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
         f"**RIL-Co does not reach it on Humanoid** ({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}).",
-        f"- **Fig. 6, checkpoints**: SMILE does not reach the expert on "
+        f"- **Fig. 6, checkpoints** (the paper: SMILE learns the expert and beats the others on most tasks): it does "
+        f"not reach the expert on "
         f"{listing(where('^Fig. 6: SMILE reaches the expert from checkpoint demonstrations on {t}$', 'does not hold'))}"
         f". Against the online baselines: {checkpoints(('GAIL', 'RIL-Co'))}",
         f"- **The filter** drops noisier demonstrations than it keeps on "
