@@ -622,7 +622,9 @@ def fail(message: str, code: int = 1):
 
 def to_devnull(stream):
     """Point a stream whose reader has gone at /dev/null: nothing more reaches the closed pipe."""
-    os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, stream.fileno())
+    os.close(null)
 
 
 def say(line: str):

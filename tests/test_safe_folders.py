@@ -234,13 +234,12 @@ import sys
 from pathlib import Path
 from reproduction import experiments as ex
 out, data = Path(sys.argv[1]), sys.argv[2]
-argv = [sys.executable, str(ex.ROOT / "smile.py"), "--dataset", data, "--out", str(out), *sys.argv[3:]]
+cli = lambda o: [sys.executable, str(ex.ROOT / "smile.py"), "--dataset", data, "--out", str(o), *sys.argv[3:]]
 ex.make_datasets = lambda profile, runs: None
 ex.aggregate_run = lambda profile, r: None
 queued = out.with_name("queued")  # one CPU: this run waits in Ray's queue behind the first
-ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_test", 0, data, argv, out),
-                                     ex.Run("main", "HalfCheetah-v4", "signal_test", 1, data,
-                                            [*argv[:5], str(queued), *sys.argv[3:]], queued)])
+ex.run_profile("smoke", jobs=1, runs=[ex.Run("main", "HalfCheetah-v4", "signal_test", seed, data, cli(o), o)
+                                     for seed, o in enumerate((out, queued))])
 """
 # a cancel that never reaches its task (seen once on a loaded machine): only the forced one is delivered
 LOST_CANCEL = """
