@@ -99,8 +99,8 @@ def findings() -> str:
         f"- **SMILE reaches the expert** on {listing(reach['holds'])}; not on {listing(reach['does not hold'])}; "
         f"inconclusive on {listing(reach['inconclusive'])} "
         f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
-        f"- **Tab. 2**: {table2_reading()} SMILE at the same samples beats the fixed rule on "
-        f"{listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}.",
+        f"- **Tab. 2**: SMILE at the same samples beats the fixed rule on "
+        f"{listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}. {table2_reading()}",
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
         f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
         f"**RIL-Co does not reach it on Humanoid** ({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}).",
@@ -298,9 +298,11 @@ def table2_reading() -> str:
         smile_there.append(f"{t}: SMILE at the same samples {r['ours'].split('(')[1].split(' vs')[0]}, "
                            f"{score(r)}, {r['verdict']}")
     median = where("^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}", "holds")
+    early = (f" The rows of {listing(budgets['2e6'])} at 2e6 stop with most of D left: they do not test a collapse "
+             f"until their runs to an empty D or 2e7 land." if "2e6" in budgets else "")
     return (f"The fixed rule ({'; '.join(f'{b} samples on {listing(ts)}' for b, ts in budgets.items())}) is near random "
             f"on {listing(near)}" + (f" ({'; '.join(smile_there)})" if smile_there else "")
-            + f"; our median rule at 2e7 is near random on {listing(median)}.")
+            + f"; our median rule at 2e7 is near random on {listing(median)}.{early}")
 
 
 def secondary() -> str:
