@@ -564,6 +564,28 @@ def test_a_hand_edited_block_is_caught(tmp_path):
     assert doc.read_text() == good
 
 
+def test_the_tab2_caveat_on_rows_short_of_the_protocol_goes_when_the_last_task_lands(tmp_path, monkeypatch):
+    """The sentence that Tab. 2's rows at 2e6 do not test a collapse names exactly the tasks still at 2e6, and is
+    gone once every task's fixed-rule rows ran to an empty D or 2e7."""
+    from reproduction import render_docs
+
+    fixed = "Tab. 2: naive SPL (fixed rule, the paper's)"
+    committed = render_docs.MAIN.joinpath("claims.md").read_text()
+    at_2e6 = sorted(t.removesuffix("-v4") for t in render_docs.TASKS for line in committed.splitlines()
+                    if line.startswith(f"| {fixed} collapses to near random on {t}") and "| 2e+06 samples |" in line)
+    reading = render_docs.table2_reading()
+    assert ("at 2e6 stop with most of D left" in reading) == bool(at_2e6)
+    for t in at_2e6:
+        assert t in reading.split("The rows of ")[1].split(" at 2e6")[0]
+    landed = tmp_path / "claims.md"  # the same table with every fixed-rule row at 2e7
+    landed.write_text("\n".join(line.replace("| 2e+06 samples |", "| 2e+07 samples |") if line.startswith(f"| {fixed}")
+                                else line for line in committed.splitlines()))
+    monkeypatch.setattr(render_docs, "claims", lambda: render_docs._claims(landed, 0))
+    reading = render_docs.table2_reading()
+    assert "2e6" not in reading and reading.startswith("The fixed rule (2e7 samples on Hopper, Walker2d, HalfCheetah, Ant, "
+                                                       "Humanoid, Reacher)")
+
+
 # Decimals the prose may carry: the rule's constants and the paper's hyperparameters, a version and an arXiv id
 RULE_CONSTANTS = {"0.95", "0.02", "-0.02", "±0.02", "0.25", "0.01", "0.05", "0.5", "0.995", "0.6", "3.11", "2310.15815"}
 
