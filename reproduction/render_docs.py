@@ -99,8 +99,9 @@ def findings() -> str:
         f"- **SMILE reaches the expert** on {listing(reach['holds'])}; not on {listing(reach['does not hold'])}; "
         f"inconclusive on {listing(reach['inconclusive'])} "
         f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
-        f"- **Tab. 2**: SMILE at the same samples beats the fixed rule on "
-        f"{listing(where(f'^Tab. 2: SMILE beats {fixed} on {{t}}', 'holds'))}. {table2_reading()}",
+        f"- **Tab. 2**: SMILE at the same samples beats the fixed rule: " + "; ".join(
+            f"{v} on {listing(ts)}" for v, ts in by_verdict(f"^Tab. 2: SMILE beats {fixed} on {{t}}").items() if ts)
+        + f". {table2_reading()}",
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "
         f"{listing(where('^Fig. 2: ILEED falls short of the expert on {t}$', 'does not hold'))}. "
         f"**RIL-Co does not reach it on Humanoid** ({score(c['Fig. 2: RIL-Co reaches the expert on Humanoid-v4'])}).",
