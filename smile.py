@@ -22,6 +22,7 @@ command line, the data set, the evaluation, the run folder, and main, a run top 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import errno
@@ -1106,6 +1107,22 @@ def ignore_signals():
         signal.signal(s, signal.SIG_IGN)
 
 
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT or SIGTERM inside the block is raised at its end, by the handler it found. Blocking the signals in the
+    main thread is not enough: another thread of the process may take one, and its handler then runs in the main
+    thread anyway, wherever that is."""
+    held = []
+    found = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in found.items():
+            signal.signal(s, handler)
+        if held and callable(found[held[0]]):
+            found[held[0]](held[0], None)
+
+
 def seed_everything(seed: int):
     """random, numpy and torch's global generators (torch's draws the initial weights)."""
     random.seed(seed)
@@ -1233,10 +1250,9 @@ def main(args: Args, restore_signals: bool = True) -> dict:
             if board is not None:
                 board.write(state.progress)
 
-        signal.pthread_sigmask(signal.SIG_BLOCK, handlers)  # a signal inside tqdm's constructor leaves half a bar
-        bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
-                   mininterval=2, smoothing=0.02)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, handlers)  # one that came meanwhile is raised here
+        with signals_held():  # a signal inside tqdm's constructor would leave half a bar
+            bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
+                       mininterval=2, smoothing=0.02)
         advice = "the last finite weights are kept; check the data's scale or try a lower --lr"
         hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
                       log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr))

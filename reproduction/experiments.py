@@ -705,14 +705,15 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
         import subprocess
         import time
 
-        def die_with_worker():  # Linux: the CLI gets SIGTERM if this worker dies (Ray may SIGKILL it first; either
-            # way no run outlives its launcher, and a rerun resumes it from its last save)
+        def die_with_worker():  # Linux: the CLI gets SIGTERM if this worker dies, so no run outlives its launcher;
+            # in a session of its own, Ray's SIGKILL of the dead worker's process group does not cut its stop short
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
         with open(log, "a") as f:
             f.write(f"$ {' '.join(argv)}\n")
             f.flush()
             start = f.tell()
-            proc = subprocess.Popen(argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=die_with_worker)
+            proc = subprocess.Popen(argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=die_with_worker,
+                                    start_new_session=True)
             try:
                 while proc.poll() is None:
                     time.sleep(0.2)  # ray.cancel's KeyboardInterrupt is raised here, between two looks

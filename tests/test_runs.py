@@ -74,6 +74,29 @@ def test_sigterm_during_the_first_evaluation_then_resume(tiny_dataset, tmp_path)
     assert strict_load(out / "summary.json")["status"] == "finished"
 
 
+def test_a_signal_that_another_thread_takes_while_the_bar_is_built_is_raised_after_it():
+    """The case that left half a tqdm bar (and a traceback at exit): SIGTERM reaches a thread other than the main
+    one, whose handler then runs in the main thread; inside signals_held it waits for the block's end."""
+    import os
+    import threading
+
+    import smile
+
+    handlers, reached = smile.stop_on_signals(), False
+    try:
+        with pytest.raises(smile.Interrupted, match="SIGTERM"):
+            with smile.signals_held():
+                sender = threading.Thread(target=os.kill, args=(os.getpid(), signal.SIGTERM))
+                sender.start(), sender.join()
+                for _ in range(100):  # bytecodes at which the main thread runs the handler
+                    time.sleep(0.001)
+                reached = True
+        assert reached
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+
+
 def test_two_signals_in_a_row_stop_the_run_once_and_cleanly(tiny_dataset, tmp_path):
     out = tmp_path / "twice"
     proc = start("smile.py", "--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE[:1], "100000", *RESUMABLE[2:])
