@@ -87,7 +87,8 @@ def test_a_signal_that_another_thread_takes_while_the_bar_is_built_is_raised_aft
         with pytest.raises(smile.Interrupted, match="SIGTERM"):
             with smile.signals_held():
                 sender = threading.Thread(target=os.kill, args=(os.getpid(), signal.SIGTERM))
-                sender.start(), sender.join()
+                sender.start()
+                sender.join()
                 for _ in range(100):  # bytecodes at which the main thread runs the handler
                     time.sleep(0.001)
                 reached = True
