@@ -564,26 +564,38 @@ def test_a_hand_edited_block_is_caught(tmp_path):
     assert doc.read_text() == good
 
 
-def test_the_tab2_caveat_on_rows_short_of_the_protocol_goes_when_the_last_task_lands(tmp_path, monkeypatch):
-    """The sentence that Tab. 2's rows at 2e6 do not test a collapse names exactly the tasks still at 2e6, and is
-    gone once every task's fixed-rule rows ran to an empty D or 2e7."""
+def test_the_tab2_reading_names_the_tasks_still_at_2e6_and_where_d_empties(tmp_path, monkeypatch):
+    """Tab. 2's reading says that the rows at 2e6 do not test a collapse, naming exactly the tasks still at 2e6, and
+    says it no more once every task's fixed-rule rows ran to an empty D or 2e7; it names the tasks where D emptied and
+    where the paper's naive SPL is near random."""
+    import re
+
     from reproduction import render_docs
 
-    fixed = "Tab. 2: naive SPL (fixed rule, the paper's)"
-    committed = render_docs.MAIN.joinpath("claims.md").read_text()
-    at_2e6 = sorted(t.removesuffix("-v4") for t in render_docs.TASKS for line in committed.splitlines()
-                    if line.startswith(f"| {fixed} collapses to near random on {t}") and "| 2e+06 samples |" in line)
-    reading = render_docs.table2_reading()
-    assert ("at 2e6 stop with most of D left" in reading) == bool(at_2e6)
-    for t in at_2e6:
-        assert t in reading.split("The rows of ")[1].split(" at 2e6")[0]
-    landed = tmp_path / "claims.md"  # the same table with every fixed-rule row at 2e7
-    landed.write_text("\n".join(line.replace("| 2e+06 samples |", "| 2e+07 samples |") if line.startswith(f"| {fixed}")
-                                else line for line in committed.splitlines()))
-    monkeypatch.setattr(render_docs, "claims", lambda: render_docs._claims(landed, 0))
-    reading = render_docs.table2_reading()
-    assert "2e6" not in reading and reading.startswith("The fixed rule (2e7 samples on Hopper, Walker2d, HalfCheetah, Ant, "
-                                                       "Humanoid, Reacher)")
+    fixed = "| Tab. 2: naive SPL (fixed rule, the paper's)"
+    committed = render_docs.MAIN.joinpath("claims.md").read_text().splitlines()
+
+    def reading(early):  # the reading of the committed table with the fixed rule's rows of the tasks `early` at 2e6
+        path = tmp_path / f"claims_{len(early)}.md"
+        path.write_text("\n".join(
+            re.sub(r"\| 2e\+0[67] samples", "| 2e+06 samples" if any(f" on {t}" in line.split(" | ")[0] for t in early)
+                   else "| 2e+07 samples", line, count=1) if line.startswith(fixed) else line for line in committed))
+        monkeypatch.setattr(render_docs, "claims", lambda: render_docs._claims(path, 0))
+        return render_docs.table2_reading()
+
+    landed = reading([])
+    assert "2e6" not in landed and landed.startswith("The fixed rule (2e7 samples on Hopper, Walker2d, HalfCheetah, Ant, "
+                                                     "Humanoid, Reacher) empties D on ")
+    early = reading(["Ant-v4", "Humanoid-v4"])
+    assert "2e6 samples on Ant, Humanoid)" in early
+    assert "The rows of Ant, Humanoid at 2e6 stop with most of D left" in early
+    emptied = [t.removesuffix("-v4") for t in render_docs.TASKS for line in committed  # runs that stopped early
+               if line.startswith(f"{fixed} collapses to near random on {t}") and " ran " in line.split(" | ")[2]]
+    assert f"empties D on {', '.join(emptied) or 'no task'} (" in landed
+    paper_near = [t.removesuffix("-v4") for t in render_docs.TASKS for line in committed  # the paper's, of its SMILE
+                  if line.startswith(f"{fixed} collapses to near random on {t}")
+                  and float(line.rstrip(" |").split(" | ")[-1].split(" of ")[0]) < 0.25]
+    assert f"the paper's naive SPL is near random on {', '.join(paper_near)};" in landed
 
 
 # Decimals the prose may carry: the rule's constants and the paper's hyperparameters, a version and an arXiv id
