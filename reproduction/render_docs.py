@@ -290,10 +290,13 @@ def table2_reading() -> str:
     near = where(f"^Tab. 2: {re.escape(fixed)} collapses to near random on {{t}}", "holds")
     rows = {t: c.get(f"Tab. 2: {fixed} collapses to near random on {t}") or
             c.get(f"Tab. 2: {fixed} collapses to near random on {t} (second draw)") for t in TASKS}
-    budgets = {}  # given budget -> tasks
+    budgets, empty = {}, []  # given budget -> tasks; the tasks whose runs stopped early, D empty
     for t, r in rows.items():
         if r is not None:
-            budgets.setdefault(spl_budget(r).split(" (")[0], []).append(t.removesuffix("-v4"))
+            given, _, ran = spl_budget(r).partition(" (ran ")
+            budgets.setdefault(given, []).append(t.removesuffix("-v4"))
+            if ran:
+                empty.append(t.removesuffix("-v4"))
     smile_there = []
     for t in near:
         r = c.get(f"Tab. 2: SMILE beats {fixed} on {t}-v4") or c.get(f"Tab. 2: SMILE beats {fixed} on {t}-v4 (second draw)")
@@ -302,12 +305,12 @@ def table2_reading() -> str:
     median = where("^Tab. 2: naive SPL .median rule, ours. collapses to near random on {t}", "holds")
     early = (f" The rows of {listing(budgets['2e6'])} at 2e6 stop with most of D left: they do not test a collapse "
              f"until their runs to an empty D or 2e7 land." if "2e6" in budgets else "")
-    empty = [t.removesuffix("-v4") for t, r in rows.items() if r is not None and "(ran " in spl_budget(r)]  # stopped early
     kept = [v for t, v in d_left().items() if t.removesuffix("-v4") not in empty]  # the share of D left at the end
     paper_near = [t.removesuffix("-v4") for t, r in rows.items()  # the paper's naive SPL on the scale of its SMILE
                   if r is not None and float(r["paper"].split(" of ")[0]) < 0.25]
     return (f"The fixed rule ({'; '.join(f'{b} samples on {listing(ts)}' for b, ts in budgets.items())}) empties D on "
-            f"{listing(empty)}" + (f" ({min(kept):.0%}-{max(kept):.0%} of it left{' on the others' * bool(empty)})" if kept else "")
+            f"{listing(empty)}"
+            + (f" ({min(kept):.0%}-{max(kept):.0%} of it left{' on the others' * bool(empty)})" if kept else "")
             + f" and is near random on {listing(near)}" + (f" ({'; '.join(smile_there)})" if smile_there else "")
             + f"; the paper's naive SPL is near random on {listing(paper_near)}"
             + f"; our median rule at 2e7 is near random on {listing(median)}.{early}")
