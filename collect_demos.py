@@ -84,6 +84,9 @@ class Args:
                                "uses 10000 on MuJoCo)", ">=0")
     n_checkpoints: int = arg(10, "checkpoints saved by --train-expert; --setup checkpoints draws this many, evenly "
                              "spread over the training", ">=1")
+    checkpoint_steps: tuple = arg((), "--setup checkpoints: exactly these checkpoints (training steps), in place of "
+                                  "--n-checkpoints spread evenly; e.g. a D4RL-style medium-expert set: one medium "
+                                  "checkpoint and the expert's, --n-per-level trajectories each")
     eval_episodes: int = arg(10, "episodes of evaluate_policy for the expert card", ">=1")
     import_run: str | None = arg(None, "folder of SB3 SAC zips (sac_<steps>_steps.zip) to ship as this env's expert "
                                  "(actor only)")
@@ -362,21 +365,23 @@ def import_run(args: Args) -> None:
         raise SystemExit(f"error: no sac_<steps>_steps.zip in {args.import_run}")
     out_dir = Path(args.expert_dir) / args.env
     (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    returns = {}  # each checkpoint's return, for the card: a mixture of these is a data set of real policies
     for z in zips:
         model = SAC.load(z, device="cpu")
         if model.observation_space.shape != env.observation_space.shape:
             raise SystemExit(f"error: {z} does not match {args.env}'s observation space")
         model.actor.save(str(out_dir / "checkpoints" / f"actor_{z.stem.split('_')[1]}.pt"))
+        mean, std = evaluate_actor(model.actor, args.env, args.eval_episodes)  # the last one's is the expert's
+        returns[int(z.stem.split("_")[1])] = round(mean, 1)
     model.actor.save(str(out_dir / "expert.pt"))
     old = Path(args.import_run) / "card.json"
     old = json.loads(old.read_text()) if old.exists() else {}
-    mean, std = evaluate_actor(model.actor, args.env, args.eval_episodes)
     print(f"{args.env} expert (imported, {model.num_timesteps} steps): {mean:.1f} +- {std:.1f}")
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=old.get("seed"), wall_s=old.get("wall_s", 0.0),
                mean=mean, std=std, episodes=args.eval_episodes,
                source=f"python collect_demos.py --env {args.env} --import-run <SB3 SAC run made with "
                       f"SB3 defaults, seed {old.get('seed')}, on a 2-core machine>",
-               note="imported from an SB3-defaults SAC run; wall_s unknown (0)")
+               note="imported from an SB3-defaults SAC run; wall_s unknown (0)", checkpoint_returns=returns)
 
 
 def sb3_policy_state(path: Path) -> tuple[dict, str]:
@@ -445,7 +450,8 @@ def import_sb3(args: Args) -> None:
                algorithm=f"SB3 SAC, MlpPolicy {hidden} (imported)")
 
 
-def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, source, note=None, algorithm=None):
+def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, source, note=None, algorithm=None,
+               checkpoint_returns=None):
     ckpts = sorted((out_dir / "checkpoints").glob("actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     card = {"env_id": env_id, "algorithm": algorithm or "SB3 SAC, MlpPolicy, SB3 defaults", "steps_trained": steps,
             "seed": seed, "wall_s": round(wall_s, 1), "eval_return_mean": round(mean, 2),
@@ -453,6 +459,8 @@ def write_card(out_dir: Path, env_id, steps, seed, wall_s, mean, std, episodes, 
             "eval": "evaluate_policy(deterministic=True) on a Monitor env, reset seed 2026",
             "torch_threads": 1, **library_versions(), "made_by": source,
             "checkpoints": [int(p.stem.split("_")[1]) for p in ckpts]}
+    if checkpoint_returns:
+        card["checkpoint_returns"] = {str(k): v for k, v in checkpoint_returns.items()}
     if note:
         card["note"] = note
     (out_dir / "card.json").write_text(json.dumps(card, indent=1) + "\n")
@@ -552,8 +560,15 @@ def collect(args: Args) -> Path:
     else:
         if args.expert_fraction is not None:
             raise SystemExit("error: --expert-fraction applies to --setup noise only")
-        ckpts = spread(sorted((expert_path(args).parent / "checkpoints").glob("actor_*.pt"),
-                              key=lambda p: int(p.stem.split("_")[1])), args.n_checkpoints)
+        ckpts = sorted((expert_path(args).parent / "checkpoints").glob("actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+        if args.checkpoint_steps:
+            have = {int(p.stem.split("_")[1]): p for p in ckpts}
+            if missing := [f"{s:g}" for s in args.checkpoint_steps if s not in have]:
+                raise SystemExit(f"error: --checkpoint-steps {', '.join(missing)}: not in "
+                                 f"{record.repo_path(expert_path(args).parent / 'checkpoints')} (there are: {', '.join(map(str, have))})")
+            ckpts = [have[s] for s in sorted(set(args.checkpoint_steps))]
+        else:
+            ckpts = spread(ckpts, args.n_checkpoints)
         if not ckpts:
             raise SystemExit(f"error: no checkpoints in {expert_path(args).parent / 'checkpoints'}")
         loaded = [load_actor(p, env) for p in ckpts]
