@@ -91,6 +91,9 @@ class Args:
     t0_candidate: bool = arg(True, "let t(tau) be 0: the candidate t' = 0, sigma_0 = 0 (Sec. 3.3)",
                              hidden_aliases=("zero-sigma",))
     min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)", ">=1")
+    filter_confidence: float | None = arg(None, "ours, off by default: drop a trajectory only when its decision "
+                                          "t(tau) <= threshold stands this many standard errors clear of a tie (2 is "
+                                          "the mixture study's guard: results/mixtures)", ">=0", group="ablations")
     freeze_denoiser: bool = arg(True, "stop training eps_theta once filtering stops (the authors' code)")
     # evaluation
     eval_every: int = arg(2500, "iterations between evaluations, each followed by a save (the authors' 2500)", ">=1")
@@ -303,19 +306,48 @@ def predicted_steps(Q, traj_id, n_traj, t0_candidate=True):
     return Q_traj[:, 1:].argmax(1) + 1  # t(tau) without the sigma_0 candidate (authors' default)
 
 
+def decision_z(Q, traj_id, n_traj, threshold: int = 1, t0_candidate=True, block: int = 25):
+    """How clearly each trajectory's mean Q curve decides t(tau) <= threshold: the mean over its samples of
+    Q_low - Q_high (its curve's best t' <= threshold, best t' > threshold) over its standard error, by batch means of
+    `block` consecutive samples (each sample alone when it has fewer than two blocks). (n_traj,); NaN for none.
+    Not in the paper: the mixture study's guard and the filter's diagnostic (rows of a trajectory are consecutive)."""
+    Q_traj = torch.zeros(n_traj, Q.shape[1], device=Q.device).index_add_(0, traj_id, Q)
+    if not t0_candidate:
+        Q_traj[:, 0] = -float("inf")
+    low, high = Q_traj[:, : threshold + 1].argmax(1), Q_traj[:, threshold + 1:].argmax(1) + threshold + 1
+    diff = (Q.gather(1, low[traj_id, None]) - Q.gather(1, high[traj_id, None])).squeeze(1).double()  # (N,)
+    _, counts = torch.unique_consecutive(traj_id, return_counts=True)
+    pos = torch.arange(len(diff), device=Q.device) - torch.repeat_interleave(counts.cumsum(0) - counts, counts)
+    size = torch.where(counts >= 2 * block, block, 1).repeat_interleave(counts)  # samples per batch
+    full = pos < (counts.repeat_interleave(counts) // size) * size  # the last, partial batch is left out
+    key = (traj_id * len(diff) + pos // size)[full]
+    _, batch, batch_n = torch.unique_consecutive(key, return_inverse=True, return_counts=True)
+    batch_mean = torch.zeros(len(batch_n), dtype=torch.float64, device=Q.device).index_add_(0, batch, diff[full]) / batch_n
+    batch_traj = torch.zeros(len(batch_n), dtype=torch.long, device=Q.device).index_put_((batch,), traj_id[full])
+    n_b = torch.bincount(batch_traj, minlength=n_traj).double()
+    centre = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, batch_traj, batch_mean) / n_b
+    var = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, batch_traj, (batch_mean - centre[batch_traj]) ** 2)
+    se = (var / (n_b - 1) / n_b).sqrt()
+    mean = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, traj_id, diff) / torch.bincount(
+        traj_id, minlength=n_traj)
+    return mean / se
+
+
 def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas, threshold: int = 1,
-                          min_trajectories: int = 10, t0_candidate: bool = True):
+                          min_trajectories: int = 10, t0_candidate: bool = True, confidence: float | None = None):
     """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep
     those with t(tau) > threshold (App.: drop when t(tau) <= 1). If fewer than min_trajectories (10)
-    would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3).
-    Returns (t_tau, new D, stop)."""
+    would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3). NOTE: --filter-confidence
+    (ours, off by default) drops only where decision_z says the data decide. Returns (t_tau, new D, stop, z)."""
     in_d = kept_traj[traj_id]  # (N,) bool: the samples of D
     act_pi = policy(obs[in_d])  # a^{pi_phi}(s), deterministic (Alg. 2; the EMA policy needs no gradient)
     Q = conditioned_q(denoiser, obs[in_d], act[in_d], act_pi, sigmas)  # Eq. 13: Q_t'(a | a^pi, s)
     t_tau = predicted_steps(Q, traj_id[in_d], len(kept_traj), t0_candidate)  # t(tau), (n_traj,)
-    keep = kept_traj & (t_tau > threshold)  # Alg. 2: keep the better demonstrations
+    z = decision_z(Q, traj_id[in_d], len(kept_traj), threshold, t0_candidate)  # not in the paper: how clear each call is
+    drop = (t_tau <= threshold) if confidence is None else (t_tau <= threshold) & (z >= confidence)
+    keep = kept_traj & ~drop  # Alg. 2: keep the better demonstrations
     stop = int(keep.sum()) < min_trajectories  # Sec. 4.3: the minimum ends filtering
-    return t_tau, (kept_traj if stop else keep), stop
+    return t_tau, (kept_traj if stop else keep), stop, z
 
 
 # --- The appendix's ablations: naive self-paced learning (Tab. 2) and naive reverse (Fig. 4) ----------
@@ -439,16 +471,25 @@ def update_emas(state: TrainState, start: int, decay: float):
     ema_step(state.ema_policy, state.policy, state.iteration, start, decay)
 
 
-def self_motivated_step(state: TrainState, actor, obs_all, act_all, traj_id, args: Args):
+def self_motivated_step(state: TrainState, actor, obs_all, act_all, traj_id, args: Args) -> str | None:
     """One filter pass of SMILE (Alg. 2) on D, logged per trajectory of D. When it stops filtering (Sec. 4.3),
-    eps_theta and its EMA copy freeze (the authors' code; --no-freeze-denoiser keeps them training)."""
+    eps_theta and its EMA copy freeze (the authors' code; --no-freeze-denoiser keeps them training). Returns a
+    note when most of D's decisions lie within their own noise (|z| < 2): the filter then decides on little."""
     before = torch.nonzero(state.kept_traj).flatten().tolist()
-    t_tau, kept, stop = self_motivated_filter(state.ema_denoiser, actor, obs_all, act_all, traj_id, state.kept_traj,
-                                              state.sigmas, args.filter_threshold, args.min_trajectories, args.t0_candidate)
+    t_tau, kept, stop, z = self_motivated_filter(state.ema_denoiser, actor, obs_all, act_all, traj_id, state.kept_traj,
+                                                 state.sigmas, args.filter_threshold, args.min_trajectories,
+                                                 args.t0_candidate, args.filter_confidence)
     state.filter_log += [[state.iteration, k, int(t_tau[k]), int(bool(kept[k])), int(not stop)] for k in before]
     state.kept_traj.copy_(kept)
     if stop:
         state.filter_active, state.train_denoiser = False, not args.freeze_denoiser
+    unclear = int((~(z[before].abs() >= 2)).sum())  # NaN (too short to tell) counts as unclear
+    if 2 * unclear > len(before):
+        return (f"filter pass at iteration {state.iteration}: for {unclear} of the {len(before)} trajectories in D the "
+                f"decision t(tau) <= {args.filter_threshold} lies within 2 standard errors of its own noise, so the "
+                f"filter decides on little here" + (" (--filter-confidence 2 drops only what the data decide)"
+                                                     if args.filter_confidence is None else ""))
+    return None
 
 
 def naive_spl_step(state: TrainState, actor, obs_all, act_all, traj_id, args: Args):
@@ -462,6 +503,7 @@ def naive_spl_step(state: TrainState, actor, obs_all, act_all, traj_id, args: Ar
     state.filter_log += [[state.iteration, k, "", int(bool(alive[k])), 1] for k in before]
     state.kept_traj.copy_(alive)
     state.filter_active = bool(state.kept_rows.any())
+    return None
 
 
 # --- Alg. 1: the loop ------------------------------------------------------------------------------
@@ -472,11 +514,13 @@ class Hooks:
         save(state)     persist the whole state: after each evaluation and the filter pass of the same iteration
         tick()          one iteration is done (a progress bar)
         log(line)       a line for the user (divergence)
+        note(line)      the filter's diagnostic: its decisions lie within their own noise
     The defaults do nothing (an evaluation returns NaN), for tests and notebooks."""
     evaluate: Callable = lambda state, actor: np.full(1, np.nan)
     save: Callable = lambda state: None
     tick: Callable = lambda: None
     log: Callable = lambda line: None
+    note: Callable = lambda line: None
 
 
 def record_evaluation(state: TrainState, hooks: Hooks, actor, args: Args, traj_id, clock: float):
@@ -529,7 +573,8 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
             record_evaluation(state, hooks, actor, args, traj_id, clock)
         # Alg. 1 filters every 2500 iterations; as in the authors' code, not at step 0 and not after the last step
         if state.filter_active and it % args.filter_every == 0 and it < args.iterations:
-            filter_step(state, actor, obs_all, act_all, traj_id, args)  # Alg. 2
+            if note := filter_step(state, actor, obs_all, act_all, traj_id, args):  # Alg. 2
+                hooks.note(note)
             rows_of_d = samples_of_d(state, traj_id)
         if evaluated:
             hooks.save(state)
@@ -1254,8 +1299,14 @@ def main(args: Args, restore_signals: bool = True) -> dict:
             bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
                        mininterval=2, smoothing=0.02)
         advice = "the last finite weights are kept; check the data's scale or try a lower --lr"
+        noted = []  # the filter's diagnostic, once: its first pass is what a user needs to see
+
+        def note_once(line):
+            if not noted:
+                noted.append(bar.write(f"note: {line}", file=sys.stderr))
+
         hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
-                      log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr))
+                      log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr), note=note_once)
         status = train(args, state, obs_all, act_all, traj_id, hooks)  # 5. Alg. 1
         ignore_signals()  # the run is over: what is left is its summary
         if status == "diverged":

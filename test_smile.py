@@ -231,7 +231,7 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
     policy = lambda s: clean_policy(s) + BIAS  # noqa: E731
     kept = torch.ones(len(better), dtype=torch.bool)
     kw = filter_kw(min_trajectories=4)
-    t_tau, keep, stop = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas, **kw)
+    t_tau, keep, stop, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas, **kw)
     assert not stop
     assert keep[better].all(), t_tau  # better than the policy: kept
     if kind == "ideal":
@@ -242,11 +242,11 @@ def test_filter_keeps_better_and_drops_worse_trajectories(kind):
         # the policy look like their noised version. We check the order, not the exact cut.
         assert t_tau[~better].float().mean() < t_tau[better].float().mean() - 1, t_tau
     # the minimum: with min_trajectories above what would remain, nothing is applied (Sec. 4.3)
-    _, keep2, stop2 = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas,
+    _, keep2, stop2, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, kept, sigmas,
                                                   **filter_kw(min_trajectories=int(keep.sum()) + 1))
     assert stop2 and keep2.all()  # D unchanged
     # a filtered-out trajectory never comes back (progressive filtering)
-    _, keep3, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, keep.clone(), sigmas, **kw)
+    _, keep3, _, _ = smile.self_motivated_filter(den, policy, obs, act, traj_id, keep.clone(), sigmas, **kw)
     assert not (keep3 & ~keep).any()
 
 
@@ -308,8 +308,8 @@ def test_the_step_functions_default_to_the_papers_settings():
     torch.testing.assert_close(smile.diffusion_schedule(a.T, a.beta_start, a.beta_end)[1], sigmas)
     # Alg. 2: 10 trajectories at t(tau) = 2, one at 1, one at 0: keep the 10 (> 1), which is the minimum (10)
     obs, act, traj_id, sigmas = steps_data([2] * 10 + [1, 0])
-    t_tau, keep, stop = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,
-                                                    torch.ones(12, dtype=torch.bool), sigmas)
+    t_tau, keep, stop, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,
+                                                       torch.ones(12, dtype=torch.bool), sigmas)
     assert t_tau.tolist() == [2] * 10 + [1, 0] and keep.tolist() == [True] * 10 + [False, False] and not stop
     # the updates: the same losses and the same weights as with the defaults spelled out
     args = smile.Args(batch_size=16, hidden=16)
@@ -630,7 +630,7 @@ def test_filter_keeps_exactly_the_trajectories_above_the_threshold(threshold, ke
     """Alg. 2 on trajectories whose t(tau) is known (0, 1, 2, 3, 9): keep t(tau) > threshold."""
     obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
     all_kept = torch.ones(5, dtype=torch.bool)
-    t_tau, keep, stop = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, all_kept,
+    t_tau, keep, stop, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, all_kept,
                                                     sigmas, **filter_kw(filter_threshold=threshold, min_trajectories=1))
     assert t_tau.tolist() == [0, 1, 2, 3, 9]
     assert torch.nonzero(keep).flatten().tolist() == kept and not stop
@@ -640,7 +640,7 @@ def test_filter_minimum_at_equality_and_t0_candidate():
     obs, act, traj_id, sigmas = steps_data([0, 1, 2, 3, 9])
     all_kept = torch.ones(5, dtype=torch.bool)
     run = lambda **kw: smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,  # noqa: E731
-                                                   all_kept, sigmas, **filter_kw(**kw))
+                                                   all_kept, sigmas, **filter_kw(**kw))[:3]
     _, keep, stop = run(min_trajectories=3)  # exactly 3 remain: applied
     assert not stop and keep.tolist() == [False, False, True, True, True]
     _, keep, stop = run(min_trajectories=4)  # 3 would remain: D unchanged, filtering stops
@@ -649,13 +649,77 @@ def test_filter_minimum_at_equality_and_t0_candidate():
     assert t_tau.tolist() == [1, 1, 2, 3, 9]
     # only the trajectories still in D are scored and can be kept
     part = torch.tensor([False, True, True, False, True])
-    t_tau, keep, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
+    t_tau, keep, _, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
                                                  **filter_kw(min_trajectories=1))
     assert keep.tolist() == [False, False, True, False, True]
     # a trajectory outside D stays out, also where every t(tau) of D passes (t'=0 left out, threshold 0)
-    _, keep, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
+    _, keep, _, _ = smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, part, sigmas,
                                              **filter_kw(min_trajectories=1, t0_candidate=False, filter_threshold=0))
     assert keep.tolist() == part.tolist()
+
+
+def reference_decision_z(Q, traj_id, threshold=1, block=25):
+    """decision_z by a plain loop: per trajectory, d_i = Q_i[best t' <= thr] - Q_i[best t' > thr] (of its mean
+    curve), then mean(d) / (std of the means of its full batches of `block` / sqrt(batches)); single samples as
+    batches when it has fewer than two full batches."""
+    out = []
+    for k in range(int(traj_id.max()) + 1):
+        q = Q[traj_id == k].double().numpy()
+        curve = q.mean(0)
+        d = q[:, curve[: threshold + 1].argmax()] - q[:, threshold + 1 + curve[threshold + 1:].argmax()]
+        nb = len(d) // block
+        means = d[: nb * block].reshape(nb, block).mean(1) if nb >= 2 else d
+        out.append(d.mean() / (means.std(ddof=1) / np.sqrt(len(means))))
+    return np.array(out)
+
+
+def test_decision_z_is_the_mean_decision_over_its_batch_means_error():
+    """The mixture study's statistic against a loop: its sign is the paper's decision (> 0: t(tau) <= threshold),
+    its size the decision over its standard error by batch means (a trajectory of 30 samples: each sample alone)."""
+    gen = torch.Generator().manual_seed(0)
+    lengths = [120, 30, 75, 200]
+    traj_id = torch.repeat_interleave(torch.arange(4), torch.tensor(lengths))
+    Q = torch.randn(sum(lengths), 11, generator=gen)
+    Q[traj_id == 0, 1] += 1.0  # trajectory 0 leans to t' = 1 (dropped), trajectory 3 to t' = 6 (kept)
+    Q[traj_id == 3, 6] += 1.0
+    z = smile.decision_z(Q, traj_id, 4)
+    np.testing.assert_allclose(z.numpy(), reference_decision_z(Q, traj_id), rtol=1e-6)
+    t_tau = smile.predicted_steps(Q, traj_id, 4)
+    assert ((z > 0) == (t_tau <= 1)).all() and z[0] > 2 and z[3] < -2
+    np.testing.assert_allclose(smile.decision_z(Q, traj_id, 4, threshold=3).numpy(),
+                               reference_decision_z(Q, traj_id, threshold=3), rtol=1e-6)
+    # correlated samples: the same decision read 25 times over is no more certain than once (batch means see it)
+    Q_rep = Q[traj_id == 0].repeat_interleave(25, 0)
+    z_rep = smile.decision_z(Q_rep, torch.zeros(len(Q_rep), dtype=torch.long), 1)
+    naive = reference_decision_z(Q_rep, torch.zeros(len(Q_rep), dtype=torch.long), block=1)
+    assert abs(float(z_rep[0])) < abs(naive[0]) / 3
+
+
+def test_the_confidence_guard_drops_only_clear_decisions(monkeypatch):
+    """--filter-confidence Z: a trajectory at t(tau) <= 1 is dropped only when its decision_z >= Z; off (None, the
+    paper's rule) every t(tau) <= 1 goes, whatever its z."""
+    obs, act, traj_id, sigmas = steps_data([0, 1, 0, 1, 3, 4])
+    monkeypatch.setattr(smile, "decision_z", lambda *a, **kw: torch.tensor([5.0, 1.9, 2.0, float("nan"), -9, -9]))
+    run = lambda conf: smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id,  # noqa: E731
+                                                   torch.ones(6, dtype=torch.bool), sigmas, 1, 1, True, conf)
+    assert run(None)[1].tolist() == [False, False, False, False, True, True]
+    assert run(2.0)[1].tolist() == [False, True, False, True, True, True]  # 1.9 and NaN (unclear) stay
+    assert run(0.0)[1].tolist() == [False, False, False, True, True, True]
+    assert smile.Args().filter_confidence is None  # off by default: the paper's rule
+
+
+def test_the_filter_notes_when_it_decides_on_little(monkeypatch):
+    """self_motivated_step returns a one-line note when more than half of D's decisions lie within 2 standard errors
+    of a tie, and nothing otherwise; the note changes nothing in the state."""
+    obs, act, traj_id, _ = steps_data([0, 3, 3, 3, 3])
+    args = smile.Args(batch_size=16, hidden=16, min_trajectories=1)
+    state = smile.TrainState(args, OBS_DIM, ACT_DIM, 5, len(obs), torch.device("cpu"))
+    for z, noted in [([9, -9, -9, -9, -9], False), ([9, -1, 1.5, -9, -9], False), ([9, -1, 1.5, 0.2, -9], True)]:
+        monkeypatch.setattr(smile, "decision_z", lambda *a, z=z, **kw: torch.tensor(z, dtype=torch.float64))
+        state.kept_traj[:] = True
+        note = smile.self_motivated_step(state, zero_policy, obs, act, traj_id, args)
+        assert (note is not None) == noted and (not noted or "3 of the 5 trajectories" in note)
+        assert state.kept_traj.tolist() == [False, True, True, True, True]
 
 
 def test_naive_spl_filter_drops_the_samples_the_policy_fits():
@@ -735,7 +799,7 @@ def test_the_loop_samples_only_from_the_current_data_set(monkeypatch):
     seen = []
     monkeypatch.setattr(smile, "self_motivated_filter",
                         lambda den, pol, obs, act, traj_id, kept, sigmas, *rest: (
-                            torch.full((4,), 5), kept & torch.tensor([True, False, True, False]), False))
+                            torch.full((4,), 5), kept & torch.tensor([True, False, True, False]), False, torch.full((4,), 9.0)))
     run_train(monkeypatch, lambda st, o: seen.append((st.iteration, set(o[:, 0].int().tolist()))),
               iterations=40, filter_every=20)
     before = set().union(*[s for it, s in seen if it < 20])
@@ -1046,7 +1110,7 @@ def test_the_loop_passes_the_configuration_to_each_step(monkeypatch):
     state = smile.TrainState(args, OBS_DIM, ACT_DIM, 4, len(obs), torch.device("cpu"))
     smile.train(args, state, obs, act, traj_id, smile.Hooks(evaluate=lambda st, f: acting.append(f) or np.zeros(1)))
     assert seen["update_denoiser"][3:] == (3, "l2") and seen["update_policy"][3:] == (True, "action")
-    assert seen["self_motivated_filter"][7:] == (2, 1, False)
+    assert seen["self_motivated_filter"][7:] == (2, 1, False, None)
     reverse = seen["self_motivated_filter"][1]
     assert reverse is not state.ema_policy and all(f is reverse for f in acting) and len(acting) == 3
     state.gen_reverse.manual_seed(0)
@@ -1093,8 +1157,8 @@ def test_naive_spl_keeps_a_trajectory_while_one_of_its_samples_remains(monkeypat
 def test_filter_log_records_each_pass_decision(monkeypatch):
     """filter.csv's rows: (iteration, trajectory, t(tau), kept, applied) for the trajectories in D before the pass;
     kept is the new D when applied, and everything stays (applied 0) on the pass that stops filtering."""
-    decisions = iter([(torch.tensor([3, 0, 5, 1]), torch.tensor([True, False, True, False]), False),
-                      (torch.tensor([0, 9, 0, 9]), torch.tensor([True, False, True, False]), True)])
+    decisions = iter([(torch.tensor([3, 0, 5, 1]), torch.tensor([True, False, True, False]), False, torch.full((4,), 9.0)),
+                      (torch.tensor([0, 9, 0, 9]), torch.tensor([True, False, True, False]), True, torch.full((4,), 9.0))])
     monkeypatch.setattr(smile, "self_motivated_filter", lambda *a, **kw: next(decisions))
     state, *_ = train_with(iterations=30, filter_every=10)
     assert state.filter_log == [[10, 0, 3, 1, 1], [10, 1, 0, 0, 1], [10, 2, 5, 1, 1], [10, 3, 1, 0, 1],

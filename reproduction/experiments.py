@@ -22,6 +22,7 @@ Profiles:
   online5e6 GAIL and RIL-Co on HalfCheetah at 5e6 env steps, 3 seeds (where their 1e6 numbers are heading)
   main5     the verdicts at the paper's 5 seeds and equal budgets, six tasks, the checkpoint setup and Fig. 7 (MAIN5)
   shortfall SMILE with one choice changed on Humanoid, Ant and Reacher, 3 seeds at 2e7; stage 2 for an arm that passes
+  mixtures  the mixture study: SMILE's confidence guard on mixtures of real policies and on the noise sets, 5 seeds
   custom    your own demonstrations (--source ENV=DATASET): SMILE, w/o filtering and BC, 3 seeds
   paper     six tasks, five seeds, 2e7 samples / 1e6 env steps, every method on every setup (a Ray cluster:
             python -m reproduction.experiments --profile paper --address auto)
@@ -53,7 +54,8 @@ from plumbing.record import ROOT  # noqa: E402  (the repository)
 TASKS = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Reacher-v4"]  # paper's order
 SMILE_VARIANTS = {"smile": [], "smile_no_filter": ["--no-filter"], "naive_spl": ["--naive-spl"],
                   "naive_spl_median": ["--naive-spl", "--spl-rule", "median"],  # ours: the median loss at the 1st pass
-                  "naive_reverse": ["--naive-reverse"]}
+                  "naive_reverse": ["--naive-reverse"],
+                  "smile_confident": ["--filter-confidence", "2"]}  # the mixture study's remedy (results/mixtures)
 # The SMILE-vs-BC ablation (why SMILE trails BC early on): SMILE with one of BC's choices at a time
 SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_denoiser": ["--no-freeze-denoiser"],
                    "smile_action_target": ["--policy-target", "action"], "smile_batch256": ["--batch-size", "256"],
@@ -62,6 +64,11 @@ SMILE_ABLATIONS = {"smile_normalize_obs": ["--normalize-obs"], "smile_trained_de
 # fixed before the runs)
 SHORTFALL_ARMS = {"smile_hidden256": ["--hidden", "256"], "smile_batch256_full": ["--batch-size", "256"],
                   "smile_tanh": ["--activation", "tanh"], "smile_passes5": ["--denoiser-passes", "5"]}
+# The mixture study's data sets of real policies beyond Fig. 6's (results/mixtures/PREREGISTRATION.md): the stem of
+# data/<env>/<stem>.npz -> collect_demos.py's flags, and the folder of the experts it is drawn from
+MIXTURES = {"independent_sac": (["--setup", "checkpoints", "--expert-dir", "experts/independent_sac"], "experts/independent_sac"),
+            "medium_expert": (["--setup", "checkpoints", "--checkpoint-steps", "150000", "500000", "--n-per-level", "20"],
+                              "experts")}
 BASELINES = ["bc", "gail", "rilco", "ileed", "coil"]
 ONLINE = {"gail", "rilco"}
 
@@ -105,6 +112,8 @@ class Profile:
     # naive SPL (fixed rule) runs until its D is empty or the default budget, `seeds` each, task by task: "" the main
     # draw (SMILE's main runs are its comparison) or "table2" the second draw (SMILE runs beside it there)
     ckpt_online: list = field(default_factory=list)  # online baselines in the checkpoint setup (Fig. 6), `seeds` each
+    mixtures: list = field(default_factory=list)  # groups "mix_<stem>[_<draw>]": (env, data set stem, draw, methods),
+    # `seeds` each, set by set: the stem is checkpoints, noise or one of MIXTURES, the draw "" or "table2" (dataset_path)
 
 
 SMOKE_EVAL = ["--eval-episodes", "2", "--max-episode-steps", "30"]
@@ -209,6 +218,22 @@ PROFILES = {
         fraction_methods=[], long_runs=[], fig5_task="Humanoid-v4", smile_budget=[], baseline_budget=[], online_budget=[],
         fraction_online_budget=[], data_flags=[], data_dir=None, adopt="main5",
         stage2_tasks=["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"]),
+    # MIXTURES: the mixture study (results/mixtures/PREREGISTRATION.md): SMILE with its confidence guard at 2e7
+    # samples, 5 seeds, on Fig. 6's checkpoint sets (main5's rows are the comparisons there), on two new mixtures of
+    # real policies (every comparison runs beside it) and on the noise sets (against SMILE on the same draw: main5's
+    # main runs on Hopper, its spl runs on the second draw of HalfCheetah and Walker2d)
+    "mixtures": Profile(
+        tasks=[], seeds=[0, 1, 2, 3, 4], offline=[], online=[], online_tasks=[], online_seeds=[], reverse_tasks=[],
+        ckpt_tasks=[], ckpt_methods=[], fraction_tasks=[], fraction_methods=[], long_runs=[], fig5_task="",
+        smile_budget=[], baseline_budget=[], online_budget=[], fraction_online_budget=[], data_flags=[], data_dir=None,
+        mixtures=[("HalfCheetah-v4", "checkpoints", "", ["smile_confident"]),
+                  ("Hopper-v4", "checkpoints", "", ["smile_confident"]),
+                  ("Walker2d-v4", "checkpoints", "", ["smile_confident"]),
+                  ("Hopper-v4", "noise", "", ["smile_confident"]),
+                  ("HalfCheetah-v4", "noise", "table2", ["smile_confident"]),
+                  ("Walker2d-v4", "noise", "table2", ["smile_confident"]),
+                  ("HalfCheetah-v4", "independent_sac", "", ["smile_confident", "smile", "smile_no_filter", "bc", "ileed"]),
+                  ("Hopper-v4", "medium_expert", "", ["smile_confident", "smile", "smile_no_filter", "bc", "ileed"])]),
     # CUSTOM: your own demonstrations, `--source ENV=minari:<id>` (or a D4RL .hdf5 / an .npz), one per task:
     # SMILE, SMILE w/o filtering and BC, 3 seeds, at the default budget
     "custom": Profile(
@@ -327,6 +352,10 @@ def plan(profile: str) -> list[Run]:
     for env, draw in p.spl.items():  # task by task, so that a task's five seeds land together
         runs += [make_run(profile, "spl", env, m, seed, dataset_path(profile, env, draw=draw))
                  for seed in p.seeds for m in ["naive_spl"] + ["smile"] * bool(draw)]
+    for env, stem, draw, methods_ in p.mixtures:  # set by set, so that a set's five seeds land together
+        group = f"mix_{stem}" + (f"_{draw}" if draw else "")  # one group per data set: a task has several
+        runs += [make_run(profile, group, env, m, seed, dataset_path(profile, env, stem, draw=draw))
+                 for seed in p.seeds for m in methods_]
     runs += [make_run(profile, "long", env, m, 0, dataset_path(profile, env)) for env, m in p.long_runs]
     for seed in p.seeds if p.ablation_tasks else []:
         runs += [make_run(profile, f"ablation_{setup}", env, m, seed, dataset_path(profile, env, setup))
@@ -350,8 +379,12 @@ def datasets(profile: str) -> list[tuple[Path, list]]:
         if r.dataset in seen or external(r.dataset) or r.dataset in map(str, PROFILES[profile].sources.values()):
             continue  # the user's own data set: nothing to make
         env, stem = Path(r.dataset).parent.name, Path(r.dataset).stem
+        if stem in MIXTURES:
+            seen[r.dataset] = (Path(r.dataset), [sys.executable, "collect_demos.py", "--env", env, *MIXTURES[stem][0],
+                                                 "--out", str(r.dataset)])
+            continue
         setup = "checkpoints" if stem == "checkpoints" else "noise"
-        fraction = float(stem.split("_expert")[1]) if "_expert" in stem else None
+        fraction = float(stem.split("_expert")[1]) if stem.startswith("noise_expert") else None
         seen[r.dataset] = (Path(r.dataset), dataset_command(profile, env, setup, fraction, Path(r.dataset)))
     return list(seen.values())
 
@@ -496,7 +529,7 @@ def from_old_expert(profile: str, run: Run) -> bool:
         made_from = json.loads((results_dir(profile) / "runs" / f"{run.name}.json").read_text())["expert_return"]
     except (OSError, ValueError, KeyError, TypeError):
         return False  # no aggregate
-    return replaced_expert(run.env, made_from)
+    return replaced_expert(run.env, made_from, run.dataset)
 
 
 def up_to_date(profile: str, run: Run) -> bool:
@@ -525,10 +558,12 @@ def log_tail(log: Path, lines: int = 15) -> str:
         return "(no log)"
 
 
-def replaced_expert(env: str, made_from) -> bool:
-    """An expert return recorded by a data set or a run is not the shipped card's: that expert was replaced."""
+def replaced_expert(env: str, made_from, dataset=None) -> bool:
+    """An expert return recorded by a data set or a run is not the shipped card's: that expert was replaced. The card
+    is experts/<env>/card.json, or that of the folder a MIXTURES data set is drawn from."""
+    expert_dir = MIXTURES.get(Path(str(dataset)).stem, (None, "experts"))[1] if dataset else "experts"
     try:
-        now = json.loads((ROOT / "experts" / env / "card.json").read_text())["eval_return_mean"]
+        now = json.loads((ROOT / expert_dir / env / "card.json").read_text())["eval_return_mean"]
     except (OSError, KeyError, ValueError):
         return False  # no card to compare with (a custom expert dir)
     return made_from is not None and not np.isclose(float(made_from), now, rtol=0, atol=0.01)
@@ -540,7 +575,7 @@ def stale(path: Path) -> bool:
         made_from = np.load(path)["expert_return"]
     except (OSError, KeyError, ValueError):
         return False  # a file smile.py will report
-    return replaced_expert(path.parent.name, made_from)
+    return replaced_expert(path.parent.name, made_from, path)
 
 
 def make_datasets(profile: str, runs: list) -> None:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import smile
 from conftest import TINY, run_cli
 from reproduction import filter_probe
 from reproduction import replay
@@ -170,3 +171,52 @@ def test_early_stop_verdict_over_seeds(tmp_path):
     on_disk = json.loads((tmp_path / "results" / "holdout" / "Reacher-v4_early_stop_verdict.json").read_text())
     assert on_disk["verdict"] == written["verdict"] == "holds" and on_disk["command"].startswith(
         "python -m reproduction.holdout --verdict") and on_disk["p"] == pytest.approx(0.1)  # 3 vs 3: the floor
+
+
+# --- The mixture study's mechanism probe (reproduction/mechanism_probe.py) ----------------------------
+def test_the_mechanism_probe_measures_the_runs_own_passes(labelled, tmp_path):
+    """It replays smile.py's passes (its t(tau) is checked against the filter's own inside) and writes, per pass and
+    trajectory of D, the measures the pre-registration names; --judge renders the verdicts from them."""
+    from reproduction import mechanism_probe
+
+    r = mechanism_probe.main(["--dataset", str(labelled), *TINY, "--root", str(tmp_path), "--name", "m"])
+    (p,) = r["passes"]
+    assert p["iteration"] == 20 and sorted(p["traj_index"]) == [0, 1, 2, 3]
+    assert set(p) >= {"t_tau", "t_cont", "resolved", "decide_z", "dist_bc", "fit", "policy_gap"}
+    assert all(abs(c - t) <= 0.5 for c, t in zip(p["t_cont"], p["t_tau"]))  # the peak between steps, near the argmax
+    assert [z > 0 for z in p["decide_z"]] == [t <= 1 for t in p["t_tau"]]  # its sign is the paper's decision
+    assert min(p["dist_bc"]) >= 0 and 0 <= min(r["trajectories"]["saturation"]) <= max(r["trajectories"]["saturation"]) <= 1
+    v = mechanism_probe.main(["--judge", "--root", str(tmp_path)])
+    assert set(v) == {"m"} and set(v["m"]) >= {"a", "b", "c", "d"}
+    assert (tmp_path / "results" / "mixtures" / "mechanism.md").read_text().count("| a |") == 1
+
+
+def test_the_probes_decision_statistic_is_the_guards():
+    """The probe's decide_z (batch means by block_se) is what smile.py's --filter-confidence thresholds."""
+    from reproduction import mechanism_probe
+
+    gen = torch.Generator().manual_seed(1)
+    lengths = torch.tensor([80, 30, 130])
+    tid = torch.repeat_interleave(torch.arange(3), lengths)
+    Q = torch.randn(int(lengths.sum()), 11, generator=gen)
+    Q_traj = torch.zeros(3, 11).index_add_(0, tid, Q) / lengths[:, None]
+    low, high = Q_traj[:, :2].argmax(1), Q_traj[:, 2:].argmax(1) + 2
+    decide = Q.gather(1, low[tid][:, None]).squeeze(1) - Q.gather(1, high[tid][:, None]).squeeze(1)
+    mean, se = mechanism_probe.block_se(decide, tid, 3)
+    np.testing.assert_allclose((mean / se).numpy(), smile.decision_z(Q, tid, 3).numpy(), rtol=1e-6)
+
+
+def test_the_judge_applies_the_preregistered_rule():
+    """A prediction holds on a probe at more than half of its passes; one on the late drops is n/a without them."""
+    from reproduction import mechanism_probe
+
+    ret = [1.0, 2.0, 3.0, 4.0]
+    probe = {"name": "x", "trajectories": {"return": ret, "saturation": [0.4, 0.3, 0.2, 0.1], "checkpoint": [1, 2, 3, 4]},
+             "passes": [{"iteration": it, "traj_index": [0, 1, 2, 3], "t_tau": [2, 3, 4, 5], "t_cont": [2, 3, 4, 5],
+                         "resolved": [3, 3, 3, 3], "decide_z": [-3, -3, -3, -3], "dist_bc": [4, 3, 2, 1],
+                         "fit": [1, 2, 3, 4]} for it in (2500, 5000, 7500)]}
+    v = mechanism_probe.judge([probe])["x"]
+    assert v["a"]["most late drops are undecided"] is None  # nothing dropped late
+    assert v["a"]["a finer t(tau) does not rank by return"] is False  # here it ranks them exactly
+    assert v["b"]["t falls with the distance to BC"] and v["c"]["t falls with saturation"]
+    assert not v["c"]["better checkpoints saturate more"] and not v["d"]["t falls with the fit loss"]

@@ -7,6 +7,7 @@ import re
 import shutil
 import sys
 import time
+from pathlib import Path
 
 import nbformat
 import numpy as np
@@ -66,13 +67,13 @@ def test_notebook_smoke_profile(monkeypatch):
 
 
 def test_plans_cover_every_figure_with_distinct_folders():
-    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5", "shortfall", "custom")]:
+    for profile in [p for p in ex.PROFILES if p not in ("ablation", "online5e6", "main5", "shortfall", "custom", "mixtures")]:
         plan = ex.plan(profile)
         assert len({r.out for r in plan}) == len(plan), profile  # no two runs share a folder
         groups = {r.group for r in plan}
         assert {"main", "reverse", "checkpoints", "fraction0.05", "fraction0.14"} <= groups, profile
         methods = {r.method for r in plan if r.group == "main"} | {r.method for r in plan if r.group == "long"}
-        assert set(ex.SMILE_VARIANTS) - {"naive_reverse"} <= methods and set(ex.BASELINES) <= methods, profile
+        assert set(ex.SMILE_VARIANTS) - {"naive_reverse", "smile_confident"} <= methods and set(ex.BASELINES) <= methods, profile
     paper = ex.plan("paper")
     assert {r.env for r in paper} == set(ex.TASKS) and {r.seed for r in paper} == {0, 1, 2, 3, 4}
     smile_runs = [r for r in paper if r.method == "smile" and r.group == "main"]
@@ -117,6 +118,32 @@ def test_plans_cover_every_figure_with_distinct_folders():
     shortfall = ex.plan("shortfall")  # one choice changed per arm, the defaults' runs adopted from main5
     arms = {r.method: r.argv[r.argv.index("--out") + 2:] for r in shortfall}
     assert arms == {"smile": [], **ex.SHORTFALL_ARMS} and {r.env for r in shortfall} == {"Humanoid-v4", "Ant-v4", "Reacher-v4"}
+
+
+def test_mixtures_plan_is_the_preregistered_one():
+    """The mixture study (results/mixtures/PREREGISTRATION.md): the guard on eight sets at 2e7 samples and 5 seeds, the
+    comparisons beside it on the two new mixtures, each data set made by its recipe and checked against its expert."""
+    runs = ex.plan("mixtures")
+    assert len({r.out for r in runs}) == len(runs) == 80 and {r.seed for r in runs} == {0, 1, 2, 3, 4}
+    assert all(ex.budget_of(r) == 2e7 and not {"--num-samples", "--iterations"} & set(r.argv) for r in runs)
+    guard = [r for r in runs if r.method == "smile_confident"]
+    assert len(guard) == 40 and all(r.argv[-2:] == ["--filter-confidence", "2"] for r in guard)
+    sets = {(r.group, r.env): Path(r.dataset).relative_to(ex.ROOT).as_posix() for r in runs}
+    assert sets[("mix_independent_sac", "HalfCheetah-v4")] == "data/HalfCheetah-v4/independent_sac.npz"
+    assert sets[("mix_noise_table2", "Walker2d-v4")] == "data/table2/Walker2d-v4/noise.npz"
+    assert {r.method for r in runs if r.group == "mix_medium_expert"} == {"smile_confident", "smile", "smile_no_filter",
+                                                                           "bc", "ileed"}
+    assert [g for k, g in enumerate(r.group for r in runs) if k == 0 or runs[k - 1].group != g][:2] == [
+        "mix_checkpoints", "mix_noise"]  # the checkpoint sets first, then the noise sets
+    made = {Path(p).relative_to(ex.ROOT).as_posix(): cmd for p, cmd in ex.datasets("mixtures")}
+    cmd = made["data/Hopper-v4/medium_expert.npz"]
+    assert cmd[cmd.index("--checkpoint-steps") + 1:cmd.index("--checkpoint-steps") + 3] == ["150000", "500000"]
+    assert "experts/independent_sac" in made["data/HalfCheetah-v4/independent_sac.npz"]
+    # the independent run's data set is checked against its own card, not the shipped HalfCheetah expert's
+    card = json.loads((ex.ROOT / "experts" / "independent_sac" / "HalfCheetah-v4" / "card.json").read_text())
+    indep = ex.ROOT / "data" / "HalfCheetah-v4" / "independent_sac.npz"
+    assert not ex.replaced_expert("HalfCheetah-v4", card["eval_return_mean"], indep)
+    assert ex.replaced_expert("HalfCheetah-v4", card["eval_return_mean"])
 
 
 def test_online5e6_plan():
