@@ -629,13 +629,13 @@ def to_minari(args: Args) -> None:
             id=k, observations=np.concatenate([obs, obs[-1:]]), actions=data["actions"][a:b],
             rewards=data["rewards"][a:b].tolist(), terminations=data["terminals"][a:b].tolist(),
             truncations=data["timeouts"][a:b].tolist(),
-            infos={key: np.full(b - a + 1, data[key][k]) for key in smile.LABELS if key in data}))
+            infos={key: np.full(b - a + 1, data[key][k]) for key in record.LABELS if key in data}))
     env_id = str(data["env_id"]) if "env_id" in data else args.env
     try:
         minari.create_dataset_from_buffers(
             args.to_minari, buffers, env=env_id, algorithm_name="collect_demos.py",
             description=f"{record.repo_path(src)} of the SMILE reference implementation: {len(buffers)} trajectories "
-                        f"(labels in the step infos: {', '.join(k for k in smile.LABELS if k in data)}); each episode's last "
+                        f"(labels in the step infos: {', '.join(k for k in record.LABELS if k in data)}); each episode's last "
                         f"observation is stored twice (the .npz keeps no state after the last step)")
     except ValueError as e:  # a malformed id, or one the store already holds
         raise SystemExit(f"error: --to-minari {args.to_minari}: {e}")

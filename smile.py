@@ -13,10 +13,11 @@ the current policy, and the demonstrations that are not better than the policy a
     python smile.py --dataset d.npz --naive-spl      # ablation: naive self-paced learning (Tab. 2)
 
 Needs torch, numpy, gymnasium[mujoco] and tqdm, and an .npz of demonstrations (collect_demos.py's format).
-Top to bottom: the hyperparameters (Args); the schedule and q_sample (Eq. 6-7); eps_theta and its loss
-(Eq. 8); pi_phi and its loss (Eq. 9-10); the conditioned Q-function, t(tau) and the filter (Eq. 13,
-Alg. 2); the appendix's ablations; TrainState and train (Alg. 1). Then what the paper leaves out: the
-command line, the data set, the evaluation, the run folder, and main, a run top to bottom.
+Top to bottom: the hyperparameters (Args); the schedule and q_sample (Eq. 6-7); the networks eps_theta and
+pi_phi (Sec. 3.2); their losses (Eq. 8, Eq. 10) and the EMA; the conditioned Q-function, t(tau) and the
+filter (Eq. 13, Alg. 2); the appendix's ablations; TrainState, Alg. 1's steps and train. Then what the paper
+leaves out: the command line, the data set, the evaluation, the run folder, the signals, what a run records,
+and main, a run top to bottom.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import argparse
 import contextlib
 import copy
 import csv
-import errno
 import fcntl
 import hashlib
 import io
@@ -58,10 +58,11 @@ EVAL_SEED = 100_000  # evaluation episode k starts from env seed 100_000 + k (co
 
 
 # --- Hyperparameters: the paper's defaults, each citing its source --------------------------------
-def arg(default, help, valid=None, choices=None, group="paper", hidden_aliases=()):
-    """A field of Args that is also a flag --name: `valid` names its range (RANGES), `group` its --help section."""
+def arg(default, help, valid=None, choices=None, group="paper", flag=None):
+    """A field of Args that is also a flag --name (or --flag): `valid` names its range (RANGES), `group` its --help
+    section."""
     return field(default=default, metadata={"help": help, "valid": valid, "choices": choices, "group": group,
-                                            "hidden_aliases": hidden_aliases})
+                                            "flag": flag or None})
 
 
 @dataclass
@@ -70,26 +71,24 @@ class Args:
     T: int = arg(10, "T, number of diffusion steps (App.: 10)", ">=1")
     beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)", ">0")
     beta_end: float = arg(0.6, "beta_T (App.: to 0.6)", ">0")
-    denoiser_loss: str = arg("l1", "'l1': mean |.| over the action dimensions (App.: 'l1-norm performs better'), or "
-                             "'l2': the sum of squares of Eq. 8", choices=("l1", "l2"))
-    hidden: int = arg(128, "hidden width of eps_theta and pi_phi (the authors' code)", ">=1")
+    denoiser_loss: str = arg("l1", "Eq. 8's norm: 'l1', the mean |.| over the action dimensions (App.: 'l1-norm "
+                             "performs better'), or 'l2'", choices=("l1", "l2"))
+    hidden: int = arg(128, "hidden width of eps_theta and pi_phi (the authors' code: 128)", ">=1")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
-    lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 1e-3)", ">0")
-    denoiser_passes: int = arg(10, "loss passes of eps_theta per iteration, accumulated, then one step (App., Alg. 1)",
-                               ">=1")
-    ema_decay: float = arg(0.995, "EMA decay of both networks (the authors' code; the paper gives none)", "[0,1)")
+    lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 0.001)", ">0")
+    denoiser_passes: int = arg(10, "passes of Eq. 8 per iteration, accumulated into one Adam step (Alg. 1; App.: "
+                               "10 additional steps)", ">=1")
+    ema_decay: float = arg(0.995, "EMA decay of both networks (the authors' 0.995; the paper gives none)", "[0,1)")
     ema_every: int = arg(10, "iterations between EMA updates (Alg. 1's update_ema_every; the authors' 10)", ">=1")
-    ema_start: int = arg(1000, "before this iteration the EMA copy is reset to the live weights (the authors' code)",
-                         ">=0")
-    num_samples: float = arg(2e7, "budget in samples = iterations x batch size (Alg. 1: 2e7, i.e. 156,250 iterations "
-                             "of 128; about 20 min (HalfCheetah) to 85 min (Humanoid) of one CPU core)", ">0")
+    ema_start: int = arg(1000, "before this iteration the EMA copies follow the live weights (the authors' 1000)", ">=0")
+    num_samples: float = arg(2e7, "budget in samples, iterations x batch size (Alg. 1: 2e+07, 156,250 iterations: "
+                             "20 to 85 min of one core)", ">0")
     iterations: int | None = arg(None, "iterations, in place of --num-samples", ">=1")
     # self-motivated filtering (Sec. 3.3, Alg. 2)
     filter_every: int = arg(2500, "iterations between filter passes, the first at 2500 (Sec. 4.3: 2500)", ">=1")
     filter_threshold: int = arg(1, "drop a trajectory when its predicted step t(tau) <= this (App.: 1)", ">=0")
-    t0_candidate: bool = arg(True, "let t(tau) be 0: the candidate t' = 0, sigma_0 = 0 (Sec. 3.3)",
-                             hidden_aliases=("zero-sigma",))
+    t0_candidate: bool = arg(True, "let t(tau) be 0: the candidate t' = 0, sigma_0 = 0 (Sec. 3.3)")
     min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)", ">=1")
     filter_confidence: float | None = arg(None, "ours, off by default: drop a trajectory only when its decision "
                                           "t(tau) <= threshold stands this many standard errors clear of a tie (2 is "
@@ -101,7 +100,7 @@ class Args:
     max_episode_steps: int = arg(1000, "episode length limit of an evaluation (capped by the task's own)", ">=1")
     # the paper's ablations, and choices the paper leaves open
     filtering: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)",
-                          group="ablations", hidden_aliases=("filter",))
+                          group="ablations", flag="filter")
     naive_reverse: bool = arg(False, "act by T steps of denoising with eps_theta instead of pi_phi (App., Fig. 4)",
                               group="ablations")
     naive_spl: bool = arg(False, "naive self-paced learning: drop the samples whose loss is below the threshold "
@@ -131,6 +130,7 @@ class Args:
     out: str | None = arg(None, "run folder (unset: runs/<env>/<method>/seed<k>, and _<iterations>it when the "
                           "budget is not the default one)", group="run")
     force: bool = arg(False, "start --out over, also a finished run or one of another configuration", group="run")
+    allow_env_mismatch: bool = arg(False, "train on a data set that records another task than --env", group="run")
     device: str = arg("auto", "'auto' (cuda if there is one), 'cpu' or 'cuda'", group="run")
     threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1", group="run")
     tensorboard: str | None = arg(None, "also write progress.csv's scalars as TensorBoard events to this folder "
@@ -279,8 +279,8 @@ def ema_step(ema: nn.Module, model: nn.Module, iteration: int, start: int, decay
 # --- Self-motivated filtering (Sec. 3.3, Eq. 13, Alg. 2) --------------------------------------------
 def conditioned_q(denoiser, obs, act, act_tilde, sigmas, chunk=8192):
     """Q_{t'}(a | a~, s) = -|| a - (a~ - sigma_t' eps_theta(s, a~, t')) ||^2 for t' = 0..T: how well a~ denoised
-    by t' steps lands on a. NOTE: this is the form the text gives after Eq. 13 (eps_theta rescaled by sigma_t'
-    into the one-shot estimate of a_0), not Eq. 13 as printed. Returns (N, T+1); column 0 uses sigma_0 = 0."""
+    by t' steps lands on a. NOTE: Eq. 13 without its factor 1/(2 sigma_t'^2), as the text after it rewrites it (the
+    factor would dominate, and is undefined at sigma_0 = 0). Returns (N, T+1); column 0 uses sigma_0 = 0."""
     with torch.no_grad():
         N, T = len(obs), len(sigmas) - 1
         Q = torch.empty(N, T + 1, device=obs.device)
@@ -335,9 +335,9 @@ def decision_z(Q, traj_id, n_traj, threshold: int = 1, t0_candidate=True, block:
 
 def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas, threshold: int = 1,
                           min_trajectories: int = 10, t0_candidate: bool = True, confidence: float | None = None):
-    """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep
-    those with t(tau) > threshold (App.: drop when t(tau) <= 1). If fewer than min_trajectories (10)
-    would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3). NOTE: --filter-confidence
+    """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep those with
+    t(tau) > threshold (Alg. 2 keeps t(tau) > 0; the App.'s threshold 1 is the default). If fewer than
+    min_trajectories (10) would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3). NOTE: --filter-confidence
     (ours, off by default) drops only where decision_z says the data decide. Returns (t_tau, new D, stop, z)."""
     in_d = kept_traj[traj_id]  # (N,) bool: the samples of D
     act_pi = policy(obs[in_d])  # a^{pi_phi}(s), deterministic (Alg. 2; the EMA policy needs no gradient)
@@ -437,6 +437,13 @@ def acting_policy(state: TrainState, naive_reverse: bool = False):
 
 
 # --- Alg. 1's steps --------------------------------------------------------------------------------
+def sample_batch(state: TrainState, rows_of_d, obs_all, act_all, batch_size: int):
+    """Alg. 1: a batch of (s, a) drawn uniformly, with replacement, from the samples of D."""
+    batch = rows_of_d.index_select(0, torch.randint(len(rows_of_d), (batch_size,), generator=state.gen,
+                                                   device=rows_of_d.device))
+    return obs_all.index_select(0, batch), act_all.index_select(0, batch)  # (B, obs_dim), (B, act_dim)
+
+
 def step_if_finite(opt, loss):
     """Backward and one Adam step, unless the loss is NaN/inf (the run then stops as diverged)."""
     if torch.isfinite(loss):
@@ -514,7 +521,7 @@ class Hooks:
         save(state)     persist the whole state: after each evaluation and the filter pass of the same iteration
         tick()          one iteration is done (a progress bar)
         log(line)       a line for the user (divergence)
-        note(line)      the filter's diagnostic: its decisions lie within their own noise
+        note(line)      after each filter pass: its diagnostic (its decisions lie within their noise), or None
     The defaults do nothing (an evaluation returns NaN), for tests and notebooks."""
     evaluate: Callable = lambda state, actor: np.full(1, np.nan)
     save: Callable = lambda state: None
@@ -552,9 +559,7 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
                 hooks.save(state)
             return "stopped: naive SPL dropped every sample"
         t_iter = time.perf_counter()
-        batch = rows_of_d.index_select(0, torch.randint(len(rows_of_d), (args.batch_size,), generator=state.gen,
-                                                       device=rows_of_d.device))
-        obs, act_0 = obs_all.index_select(0, batch), act_all.index_select(0, batch)  # Alg. 1: (s, a) ~ D
+        obs, act_0 = sample_batch(state, rows_of_d, obs_all, act_all, args.batch_size)  # Alg. 1: (s, a) ~ D
         d_loss = (update_denoiser(state, obs, act_0, args.denoiser_passes, args.denoiser_loss)  # Alg. 1: Eq. 8
                   if state.train_denoiser else torch.tensor(float("nan")))
         p_loss = update_policy(state, obs, act_0, args.posterior_weight, args.policy_target)  # Alg. 1: Eq. 10
@@ -573,8 +578,7 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
             record_evaluation(state, hooks, actor, args, traj_id, clock)
         # Alg. 1 filters every 2500 iterations; as in the authors' code, not at step 0 and not after the last step
         if state.filter_active and it % args.filter_every == 0 and it < args.iterations:
-            if note := filter_step(state, actor, obs_all, act_all, traj_id, args):  # Alg. 2
-                hooks.note(note)
+            hooks.note(filter_step(state, actor, obs_all, act_all, traj_id, args))  # Alg. 2 (and a note, or None)
             rows_of_d = samples_of_d(state, traj_id)
         if evaluated:
             hooks.save(state)
@@ -587,6 +591,10 @@ GROUPS = {"paper": "the paper's hyperparameters", "ablations": "the paper's abla
 RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf,
           ">=1": lambda v: v >= 1, "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1,
           "seed": lambda v: 0 <= v < 2**32}
+EXAMPLES = """examples:
+  python smile.py --env HalfCheetah-v4                    # the paper's defaults on data/HalfCheetah-v4/noise.npz
+  python smile.py --env HalfCheetah-v4 --iterations 5000  # a first look: two evaluations, one filter pass
+  python smile.py --dataset d.npz --no-filter --seed 1    # the ablation SMILE w/o filtering, on your data set"""
 
 
 def check_ranges(obj):
@@ -612,11 +620,9 @@ def check_args(args: Args):
 def check_env_id(env_id: str | None, what: str = "--env"):
     """A plain task id Name-vN (never 'module:Name', which would make gymnasium import the module); pre-v4 MuJoCo
     ids are refused before gymnasium's own (confusing) error about gymnasium-robotics."""
-    if env_id is None:
-        return
-    if not re.fullmatch(r"[A-Za-z][\w.\-/]*-v\d+", env_id):
+    if env_id is not None and not re.fullmatch(r"[A-Za-z][\w.\-/]*-v\d+", env_id):
         raise ValueError(f"{what} {env_id!r} is not a task id of the form Name-vN (e.g. {ENVS[0]})")
-    m = re.fullmatch(r"(.+)-v([0-3])", env_id)
+    m = re.fullmatch(r"(.+)-v([0-3])", env_id or "")
     if m and m.group(1) in {e.split("-")[0] for e in ENVS}:
         raise ValueError(f"{what} {env_id}: this implementation uses the MuJoCo -v4 tasks (try {m.group(1)}-v4)")
 
@@ -628,31 +634,32 @@ def check_device(device: str):
         raise ValueError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
 
 
-def parse_args(argv=None, cls=None, description=None, groups=GROUPS):
-    """argparse built from the dataclass `cls` (default Args), one flag per field in its group's section: a boolean
-    on by default is --flag/--no-flag, one off by default is --flag. A ValueError from cls.__post_init__ (a value
-    out of range) is a usage error: exit 2."""
-    cls = cls or Args
-    parser = argparse.ArgumentParser(description=description or __doc__.split("\n\n")[1].replace("\n", " "),
-                                     usage="%(prog)s [--dataset D.npz] [--env ENV] [options]" if cls is Args else None)
+def parse_args(argv=None, cls=None, description=None, groups=GROUPS, epilog=None):
+    """argparse from the dataclass `cls` (default Args), one flag per field in its group's section: a boolean on by
+    default is --flag/--no-flag (metadata "flag" may name it), one off by default is --flag. A ValueError from
+    cls.__post_init__ (a value out of range) is a usage error: exit 2."""
+    cls, width = cls or Args, shutil.get_terminal_size((120, 24)).columns
+    parser = argparse.ArgumentParser(
+        description=description or " ".join(__doc__.split("\n\n")[1].split(". ")[1].split()) + ".",
+        epilog=epilog or (EXAMPLES if cls is Args else None), usage="%(prog)s [--dataset D.npz] [--env ENV] [options]"
+        if cls is Args else None, formatter_class=lambda prog: argparse.RawDescriptionHelpFormatter(
+            prog, max_help_position=34, width=width))
     sections = {key: parser.add_argument_group(title) for key, title in groups.items()}
     for f in fields(cls):
-        flag, hidden = f"--{f.name.replace('_', '-')}", [f"--{a}" for a in f.metadata.get("hidden_aliases", ())]
-        group, kw = sections[f.metadata.get("group", "paper")], {"default": f.default, "dest": f.name}
-        shown = f.metadata["help"].replace("%", "%%") + ("" if f.default in (None, False) else f" (default: {f.default:g})"
-                                                          if isinstance(f.default, float) else f" (default: {f.default})")
-        if f.type == "bool" and f.default:
-            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=shown, **kw)
-            for alias in hidden:  # an older spelling, accepted but not listed
-                parser.add_argument(alias, f"--no-{alias[2:]}", action=argparse.BooleanOptionalAction,
-                                    dest=f.name, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-        elif f.type == "bool":
-            group.add_argument(flag, *hidden, action="store_true", help=shown, **kw)
+        flag = f"--{(f.metadata.get('flag') or f.name).replace('_', '-')}"
+        group = sections[f.metadata.get("group", "paper")]
+        shown = f"{f.default:g}" if isinstance(f.default, float) else str(f.default)
+        default = "" if f.default is None or f.default is False or f"{shown})" in f.metadata["help"] else \
+            f" (default: {shown})"  # each default shown once: where the help cites it, not again
+        kw = {"default": f.default, "dest": f.name, "help": f.metadata["help"].replace("%", "%%") + default}
+        if f.type == "bool":
+            group.add_argument(flag, action=argparse.BooleanOptionalAction if f.default else "store_true", **kw)
         elif f.type == "tuple":
-            group.add_argument(flag, *hidden, type=float, nargs="+", help=shown, **kw)
+            group.add_argument(flag, type=float, nargs="+", metavar="X", **kw)
         else:
-            typ = {"int": int, "float": float, "str": str}[f.type.split(" ")[0]]
-            group.add_argument(flag, *hidden, type=typ, choices=f.metadata.get("choices"), help=shown, **kw)
+            kind = f.type.split(" ")[0]
+            group.add_argument(flag, type={"int": int, "float": float, "str": str}[kind], choices=f.metadata.get("choices"),
+                               metavar=None if f.metadata.get("choices") else {"int": "N", "float": "X"}.get(kind, "S"), **kw)
     try:
         return cls(**vars(parser.parse_args(argv)))
     except ValueError as e:
@@ -679,8 +686,7 @@ def say(line: str):
         print(line, flush=True)
     except BrokenPipeError:
         to_devnull(sys.stdout)
-        print("note: stdout is closed; the run goes on (its progress is in its folder's progress.csv)",
-              file=sys.stderr)
+        print("note: stdout is closed; the run goes on (its progress is in its folder's progress.csv)", file=sys.stderr)
 
 
 class GoesOnWhenClosed:
@@ -708,81 +714,63 @@ class GoesOnWhenClosed:
 
 # --- The data set: collect_demos.py's .npz, checked before anything is written ------------------------
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
-LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")  # per trajectory, if a data set has them: SMILE reads none
+IMPLAUSIBLE = 1e6  # an observation beyond this is a glitch or another unit: no MuJoCo task's state reaches it
 
 
 def open_data(args, extra=()) -> tuple:
-    """Step 1 of a run: the data set and its task, both checked; resolves --env, --dataset and --out."""
-    if args.dataset is None:
-        if args.env is None:
-            fail("pass --dataset D.npz (made by: python collect_demos.py --env ENV), or --env ENV to read "
-                 "data/ENV/noise.npz", 2)
-        args.dataset = str(Path("data") / args.env / "noise.npz")
+    """Step 1 of a run: the data set and its task, both checked; resolves --env, --dataset and --out. `extra`: the
+    per-trajectory keys a caller reads besides (the baselines' labels)."""
+    if args.dataset is None and args.env is None:
+        fail("pass --dataset D.npz (made by: python collect_demos.py --env ENV), or --env ENV to read "
+             "data/ENV/noise.npz", 2)
     env = make_env(args.env) if args.env else None  # a task that cannot be made: said before the data is read
+    if args.dataset is None:
+        args.dataset = str(Path("data") / args.env / "noise.npz")
+        maker = Path(__file__).resolve().parent / "collect_demos.py"
+        if not Path(args.dataset).exists() and maker.is_file():  # in the repository: made first, as the README says
+            print(f"no data set at {args.dataset}: making it with python collect_demos.py --env {args.env}",
+                  file=sys.stderr)
+            if subprocess.run([sys.executable, str(maker), "--env", args.env, "--out", args.dataset]).returncode:
+                fail(f"collect_demos.py could not make {args.dataset} (its error is above)")
     if not (str(args.dataset).startswith("minari:") or Path(args.dataset).suffix in (".hdf5", ".h5")
             or Path(args.dataset).is_file()):
         fail(f"no data set at {args.dataset}: make one with python collect_demos.py --env {args.env or 'ENV'}, or "
              f"pass --dataset PATH")
-    data = read_demonstrations(args.dataset)
+    data = read_demonstrations(args.dataset, extra)
     data_env = recorded_env(data, args.dataset)
     args.env = args.env or data_env
     if args.env is None:
         fail(f"--dataset {args.dataset} records no env id: pass --env", 2)
+    if data_env and data_env.rsplit("-v", 1)[0] != args.env.rsplit("-v", 1)[0] and not args.allow_env_mismatch:
+        fail(f"{args.dataset} was made for {data_env}, not {args.env}: pass --env {data_env}, or --allow-env-mismatch "
+             f"to train on it anyway")
     default_budget = args.iterations == math.ceil(type(args).num_samples / args.batch_size)
     args.out = args.out or str(Path("runs") / args.env / args.variant /
                                f"seed{args.seed}{'' if default_budget else f'_{args.iterations}it'}")
     env = env or make_env(args.env)
-    return env, check_demonstrations(data, env, args.dataset, data_env, extra)
+    return env, {**dict.fromkeys(extra), **check_demonstrations(data, env, args.dataset, data_env)}
 
 
-def read_demonstrations(source) -> dict:
-    """The arrays of an .npz data set (no pickles); a Minari id or a D4RL .hdf5 through the repository's
-    plumbing/formats.py, imported only for them. Any problem: one line, exit 1."""
-    if str(source).startswith("minari:") or Path(source).suffix in (".hdf5", ".h5"):
-        try:
-            from plumbing import formats
-        except ImportError:
-            fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/formats.py of the repository; "
-                 f"this file alone reads .npz files", 2)
-        try:
-            return formats.read(source, LABELS)
-        except ValueError as e:
-            fail(str(e))
+def read_demonstrations(source, extra=()) -> dict:
+    """The arrays of a data set, no pickles. In the repository plumbing/below/formats.py reads it (.npz headers checked
+    before any array is read; Minari ids and D4RL .hdf5 files); alone, np.load reads an .npz. Any problem: one line."""
+    keys = (*DATA_KEYS, "env_id", "expert_return", *extra)
     try:
-        with zipfile.ZipFile(source) as z:
-            members = {i.filename.removesuffix(".npy"): i for i in z.infolist() if i.filename.endswith(".npy")}
-            members = {k: i for k, i in members.items() if k in (*DATA_KEYS, *LABELS, "env_id", "expert_return")}
-            headers = {k: npy_header(z, info, source) for k, info in members.items()}  # before any array is read
-            rows = {k: headers[k][0][:1] for k in DATA_KEYS[:5] if k in headers}
-            if len(set(rows.values())) > 1:
-                fail(f"{source}: {', '.join(f'{k} {headers[k][0]}' for k in rows)} do not have one row per step")
-            data = {}
-            for k, info in members.items():
-                with z.open(info) as f:
-                    data[k] = np.lib.format.read_array(f, allow_pickle=False)
-            return data
+        from plumbing.below import formats
+    except ImportError:
+        formats = None
+    if formats is None and (str(source).startswith("minari:") or Path(source).suffix in (".hdf5", ".h5")):
+        fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/below/formats.py of the repository; this "
+             f"file alone reads .npz files", 2)
+    try:
+        if formats is not None:
+            return formats.read(source, keys)
+        raw = read_regular(source, follow=True)  # one read: the hash is of the bytes the arrays come from
+        with np.load(io.BytesIO(raw), allow_pickle=False) as f:
+            return {**{k: f[k] for k in f.files if k in keys}, "sha256": hashlib.sha256(raw).hexdigest()}
     except (OSError, ValueError, EOFError, KeyError, MemoryError, zipfile.BadZipFile, zlib.error) as e:
-        message = str(e)[:200].splitlines()[0] if str(e) else ""
-        fail(f"cannot read {source}: not a complete .npz data set ({type(e).__name__}: {message})")
-
-
-def npy_header(z: zipfile.ZipFile, info: zipfile.ZipInfo, source) -> tuple:
-    """(shape, dtype) of one .npz member from its .npy header, refused (one line) when it declares more bytes than the
-    member holds, or holds more than its compressed bytes can (deflate expands at most 1032-fold): a small file never
-    asks for more memory than its data."""
-    with z.open(info) as f:
-        version = np.lib.format.read_magic(f)
-        if version not in ((1, 0), (2, 0)):
-            fail(f"cannot read {source}: {info.filename} has .npy format {version}")
-        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, _, dtype = read_header(f)
-    declared = math.prod(shape) * dtype.itemsize  # Python integers: no overflow
-    stored = info.compress_type == zipfile.ZIP_STORED and info.file_size == info.compress_size
-    deflated = info.compress_type == zipfile.ZIP_DEFLATED and info.file_size <= 1032 * info.compress_size + 1024
-    if dtype.hasobject or declared > info.file_size or not (stored or deflated):
-        fail(f"{source}: {info.filename} declares {shape} of {dtype} ({declared:,} bytes) in {info.compress_size:,} "
-             f"bytes of the file: not an array it holds")
-    return shape, dtype
+        fail(f"cannot read {source}: not a complete data set ({type(e).__name__}: "
+             f"{str(e)[:200].splitlines()[0] if str(e) else ''})")
 
 
 def recorded_env(data: dict, source) -> str | None:
@@ -799,9 +787,9 @@ def recorded_env(data: dict, source) -> str | None:
     return str(env_id)
 
 
-def check_demonstrations(data, env, source, data_env=None, extra=()) -> dict:
-    """The arrays checked against env's spaces, floats as float32; `extra` names per-trajectory keys a caller needs
-    (the baselines), None where absent. A problem is one line and exit 1."""
+def check_demonstrations(data, env, source, data_env=None) -> dict:
+    """The arrays checked against env's spaces: shapes, whole lengths that sum to the rows, finite float32 values of a
+    plausible scale. Returns them with env_id and expert_return (None if absent); a problem is one line, exit 1."""
     if missing := [k for k in DATA_KEYS if k not in data]:
         fail(f"{source} lacks {missing}; expected the collect_demos.py format")
     env_id, (obs, act, lengths) = env.spec.id, (data[k] for k in ("observations", "actions", "traj_lengths"))
@@ -809,35 +797,29 @@ def check_demonstrations(data, env, source, data_env=None, extra=()) -> dict:
     if obs.shape != (N, obs_dim) or act.shape != (N, act_dim):
         fail(f"{source} has observations {obs.shape} and actions {act.shape}, but {env_id} needs (N, {obs_dim}) "
              f"and (N, {act_dim})" + (f" (the file was made for {data_env})" if data_env else ""))
-    for k in ("rewards", "terminals", "timeouts"):
-        if data[k].shape != (N,):
-            fail(f"{source}: {k} has shape {data[k].shape}, expected ({N},)")
-    if lengths.ndim != 1 or len(lengths) == 0:
-        fail(f"{source} holds no trajectory (traj_lengths has shape {lengths.shape})")
-    if not np.issubdtype(lengths.dtype, np.number) or not np.all(np.isfinite(lengths)) or np.any(lengths != np.round(lengths)):
-        fail(f"{source}: traj_lengths must be whole numbers")
+    if bad := [k for k in ("rewards", "terminals", "timeouts") if data[k].shape != (N,)]:
+        fail(f"{source}: {bad[0]} has shape {data[bad[0]].shape}, expected ({N},)")
+    if lengths.ndim != 1 or len(lengths) == 0 or lengths.dtype.kind not in "biuf" or not np.all(np.isfinite(lengths)) \
+            or np.any(lengths != np.round(lengths)):
+        fail(f"{source}: traj_lengths must be whole numbers, one per trajectory (got {lengths.dtype} {lengths.shape})")
     whole = [int(n) for n in lengths.tolist()]  # Python ints: a sum that cannot overflow
-    if min(whole) < 1 or sum(whole) != N:
-        fail(f"{source}: traj_lengths sum to {sum(whole)} (min {min(whole)}), not N = {N} transitions of >= 1 step")
-    data["traj_lengths"] = np.array(whole, dtype=np.int64)
+    if min(whole) < 1 or sum(whole) != N or N < 2:
+        fail(f"{source}: traj_lengths sum to {sum(whole)} (min {min(whole)}), not N = {N} >= 2 transitions of >= 1 step")
+    data = {**data, "traj_lengths": np.array(whole, dtype=np.int64)}
     for k in ("observations", "actions", "rewards"):
-        if not (np.issubdtype(data[k].dtype, np.integer) or np.issubdtype(data[k].dtype, np.floating)):
+        if data[k].dtype.kind not in "biuf":
             fail(f"{source}: {k} is not real-valued ({data[k].dtype})")
         with np.errstate(over="ignore"):
             data[k] = data[k].astype(np.float32, copy=False)  # what the networks see: checked after the cast
         if bad := int(np.size(data[k]) - np.isfinite(data[k]).sum()):
             fail(f"{source}: {k} holds {bad} values that are not finite in float32 (NaN, inf, or beyond +-3.4e38)")
-    if N < 2:
-        fail(f"{source} holds {N} transition: the observations' standard deviation needs at least 2")
-    for k in extra:  # the labels a baseline reads: numbers, one per trajectory
-        if k in data and (data[k].shape != (len(whole),) or data[k].dtype.kind not in "biuf"):
-            fail(f"{source}: {k} holds {data[k].dtype} of shape {data[k].shape}, expected one number per trajectory "
-                 f"({len(whole)},)")
+    if rows := int((np.abs(data["observations"]) > IMPLAUSIBLE).any(1).sum()):
+        fail(f"{source}: {rows} rows hold observations beyond +-{IMPLAUSIBLE:g}, no plausible scale for {env_id}: "
+             f"they would set the standardisation of every row; fix or drop them")
     expert = data.get("expert_return")
     if expert is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
         fail(f"{source}: expert_return must be one number, not {np.asarray(expert).dtype} of shape {np.shape(expert)}")
-    return {**{k: data[k] for k in DATA_KEYS}, **{k: data.get(k) for k in extra}, "env_id": data_env,
-            "expert_return": float(expert) if expert is not None and np.isfinite(expert) else None}
+    return {**data, "env_id": data_env, "expert_return": float(expert) if expert is not None and np.isfinite(expert) else None}
 
 
 def as_tensors(data: dict, device):
@@ -849,13 +831,8 @@ def as_tensors(data: dict, device):
 
 # --- The task and its evaluation: deterministic episodes, the same start states at every evaluation ------
 def make_env(env_id: str, **kwargs):
-    """gym.make of a flat continuous (Box) task, or one line and exit 2. MuJoCo's warnings about a task's XML
-    ('settotalmass') become one note instead of one per env."""
+    """gym.make of a flat continuous (Box) task, or one line and exit 2."""
     warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
-    import mujoco  # gymnasium[mujoco]
-
-    mujoco.set_mju_user_warning(lambda message: note(f"MuJoCo: {message.split(':')[0]} (harmless here: it concerns how "
-                                                     "the task's XML is written, the compiled model is the task's own)"))
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:
@@ -866,16 +843,6 @@ def make_env(env_id: str, **kwargs):
         fail(f"--env {env_id} has observations {env.observation_space} and actions {env.action_space}; these methods "
              f"need flat continuous (Box) spaces, as the MuJoCo tasks have: try one of {', '.join(ENVS)}", 2)
     return env
-
-
-_told = set()
-
-
-def note(line: str):
-    """A note on stderr, once per process."""
-    if line not in _told:
-        _told.add(line)
-        print(f"note: {line}", file=sys.stderr)
 
 
 def episode_limit(env_id: str, max_steps: int) -> int:
@@ -912,7 +879,6 @@ def evaluate(policy, envs: list, device, seed: int = EVAL_SEED) -> np.ndarray:
 PROGRESS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
             "denoiser_loss", "policy_loss", "wall_s"]  # one row per evaluation, every method
 FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]  # one row per trajectory per filter pass
-FULL = {errno.ENOSPC: "the disk is full", errno.EDQUOT: "the disk quota is used up", errno.EFBIG: "a file is too large"}
 
 
 def progress_row(iteration, samples, returns, n_traj, n_trans, d_loss, p_loss, wall_s) -> list:
@@ -964,10 +930,10 @@ def load_torch(raw: bytes, name: str):
         raise ValueError(f"{name} does not load as weights ({type(e).__name__}: {str(e)[:120].splitlines()[0]})") from None
 
 
-def read_regular(path, dir_fd=None) -> bytes:
-    """A regular file's bytes (no link followed, no wait on a pipe or a device); ValueError otherwise."""
+def read_regular(path, dir_fd=None, follow=False) -> bytes:
+    """A regular file's bytes (no link followed unless `follow`, no wait on a pipe or a device); ValueError else."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=dir_fd)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | (0 if follow else os.O_NOFOLLOW), dir_fd=dir_fd)
     except OSError as e:
         raise ValueError(f"{path} cannot be read ({e.strerror})") from None
     if not stat.S_ISREG(os.fstat(fd).st_mode):
@@ -984,36 +950,27 @@ class RunFolder:
     written last at every save, the other files are rendered from it. A finished run is never overwritten without
     --force, nor an unfinished run of another configuration; an unfinished run of the same one is resumed."""
 
-    FILES = ("config.json", "progress.csv", "filter.csv", "eval.npz", "model.pt", "state.pt", "summary.json",
-             "checksums.json")  # checksums.json: the record of earlier versions, ignored and cleared with --force
+    FILES = ("config.json", "progress.csv", "filter.csv", "eval.npz", "model.pt", "state.pt", "summary.json")
     IGNORED = {"out", "device", "threads", "force", "tensorboard"}  # config keys that do not change the computation
 
     def __init__(self, out, config: dict, force: bool = False, extra_files=()):
         self.out, self.resume, self.files = Path(out), False, (*self.FILES, *extra_files)
         made = not self.out.exists()
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            self.fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
-        except OSError as e:
-            fail(f"cannot use --out {out}: {e.strerror or e}", 2)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
         try:
             self.lock()
-        except BaseException:  # another run's folder, or no locks: left as it is
-            self.close()
-            raise
-        try:
             self.open(config, force)
         except BaseException:
-            if made:  # a folder this start made and could not use (a full disk): removed if empty, under the lock
-                try:
+            if made:  # a folder this start made and could not use: removed if empty
+                with contextlib.suppress(OSError):
                     os.rmdir(self.out)
-                except OSError:
-                    pass
             self.close()
             raise
 
     def lock(self):
-        """The exclusive flock, retried for half a second (the launcher's look, a shared lock given back at once)."""
+        """The exclusive flock, retried for half a second: a look by another process (a shared lock, given back at
+        once) must not refuse the run."""
         for _ in range(10):
             try:
                 return fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -1082,8 +1039,8 @@ class RunFolder:
             return None
 
     def write(self, name, data: bytes | str):
-        """data into `name`, whole: a temporary in the folder, then os.replace. A full disk, a used-up quota or a file
-        too large: one line, exit 1, the files as the last whole save left them."""
+        """data into `name`, whole: a temporary in the folder, then os.replace; an OSError (a full disk) leaves the
+        files as the last whole save left them."""
         tmp, raw = f".tmp-{name}", data.encode() if isinstance(data, str) else data
         try:
             self.remove(tmp)  # one writer: a temporary here is a leftover of a killed one, or something planted
@@ -1093,14 +1050,9 @@ class RunFolder:
             if self.kind(name) == "other":
                 self.remove(name)  # a folder or a link where the run keeps its file: the run's file replaces it
             os.replace(tmp, name, src_dir_fd=self.fd, dst_dir_fd=self.fd)
-        except BaseException as e:
-            try:
+        except BaseException:
+            with contextlib.suppress(OSError):
                 os.unlink(tmp, dir_fd=self.fd)
-            except OSError:
-                pass
-            if isinstance(e, OSError) and e.errno in FULL:
-                fail(f"{FULL[e.errno]} while saving {name} in {self.out}; the last save is whole: make room and rerun "
-                     f"the same command to resume")
             raise
 
     def load_state(self):
@@ -1130,6 +1082,7 @@ def rendered_files(saved: dict, args: Args, obs_dim: int, act_dim: int) -> dict:
                                      "obs_dim": obs_dim, "act_dim": act_dim, "args": asdict(args)})}
 
 
+# --- Signals: SIGINT and SIGTERM end a run as an interruption, at its last save -----------------------------
 class Interrupted(BaseException):
     """SIGINT or SIGTERM, raised in the main thread (a BaseException: no library's `except Exception` takes it)."""
 
@@ -1168,6 +1121,7 @@ def signals_held():
             found[held[0]](held[0], None)
 
 
+# --- What a run records of itself ---------------------------------------------------------------------------
 def seed_everything(seed: int):
     """random, numpy and torch's global generators (torch's draws the initial weights)."""
     random.seed(seed)
@@ -1179,56 +1133,33 @@ def pick_device(device: str):
     return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
 
 
-def git_commit() -> str:
-    """HEAD of the git checkout this file lies in, "-dirty" with uncommitted changes; "unknown" outside one."""
+def run_config(args, device, dataset_sha256: str, **extra) -> dict:
+    """config.json: every argument, the SHA-256 of the data set's bytes that were read, the command line; in the
+    repository also the code's commit and the versions (plumbing/below/provenance.py)."""
     try:
-        git = lambda *a: subprocess.run(["git", *a], cwd=Path(__file__).resolve().parent, capture_output=True,  # noqa: E731
-                                        text=True, timeout=5)
-        head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no").stdout.strip()
-        return head.stdout.strip() + ("-dirty" if dirty else "") if head.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        from plumbing.below import provenance
+    except ImportError:
+        provenance = None
+    return {**asdict(args), "dataset_sha256": dataset_sha256, "variant": args.variant, "argv": sys.argv,
+            **(provenance.record() if provenance else {}), "device_used": str(device), **extra}
 
 
-def file_sha256(path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
-
-
-def run_config(args, device, **extra) -> dict:
-    """config.json: every argument, the data set's SHA-256, the command line, the code's commit, the versions."""
-    if str(args.dataset).startswith("minari:"):
-        from plumbing import formats  # read_demonstrations has imported it already
-
-        sha = formats.source_sha256(args.dataset)
-    else:
-        sha = file_sha256(args.dataset)
-    versions = {"torch": torch.__version__, "gymnasium": gym.__version__, "numpy": np.__version__}
-    return {**asdict(args), "dataset_sha256": sha, "variant": args.variant, "argv": sys.argv,
-            "git_commit": git_commit(), "device_used": str(device), "versions": versions, **extra}
-
-
-def summary(args, status: str, evals: dict, iteration: int, samples: int, wall_s: float, train_s: float, **extra):
-    """summary.json's numbers (null where there is none yet); evals: {iteration: episode returns}."""
+def summary_of(args: Args, saved: dict | None, status: str, **extra) -> dict:
+    """summary.json from a TrainState.state_dict() (None: nothing was saved yet), or any method's evals and counts."""
+    saved = saved or {"evals": {}, "iteration": 0, "wall_s": 0.0, "train_s": 0.0, "kept_traj": None}
+    evals, kept = {it: np.asarray(r) for it, r in saved["evals"].items()}, saved.get("kept_traj")
     its = sorted(evals)
     means = [float(np.mean(evals[i])) for i in its]
     best = int(np.argmax(means)) if its else None
+    kept = None if kept is None else torch.nonzero(kept).flatten().tolist()
     return {"status": status, "variant": args.variant, "env": args.env, "seed": args.seed,
             "final_return_mean": means[-1] if its else None,
             "final_return_std": float(np.std(evals[its[-1]])) if its else None,
             "best_return_mean": means[best] if its else None, "best_iteration": its[best] if its else None,
-            "iterations": iteration, "samples": samples, "wall_s": wall_s,
-            "train_iterations_per_s": iteration / train_s if train_s > 0 else None, **extra}
-
-
-def summary_of(args: Args, saved: dict | None, status: str) -> dict:
-    """summary.json from a TrainState.state_dict() (None: nothing was saved yet)."""
-    saved = saved or {"evals": {}, "iteration": 0, "wall_s": 0.0, "train_s": 0.0, "kept_traj": None}
-    kept = None if saved["kept_traj"] is None else torch.nonzero(saved["kept_traj"]).flatten().tolist()
-    evals = {it: np.asarray(r) for it, r in saved["evals"].items()}
-    return summary(args, status, evals, saved["iteration"], saved["iteration"] * args.batch_size,
-                   saved["wall_s"], saved["train_s"], n_trajectories_final=None if kept is None else len(kept),
-                   kept_trajectories=kept, **({"spl_threshold": saved.get("spl_threshold")} if args.naive_spl else {}))
+            "iterations": saved["iteration"], "samples": saved.get("samples", saved["iteration"] * args.batch_size),
+            "wall_s": saved["wall_s"], "train_iterations_per_s": saved["iteration"] / saved["train_s"]
+            if saved["train_s"] > 0 else None, "n_trajectories_final": None if kept is None else len(kept),
+            "kept_trajectories": kept, **extra}
 
 
 def closing_line(result: dict, n_traj: int, expert_return: float | None, out) -> str:
@@ -1264,10 +1195,10 @@ def main(args: Args, restore_signals: bool = True) -> dict:
         fail(f"--tensorboard {args.tensorboard} is a file: it needs a folder (made if missing)", 2)
     if args.tensorboard:  # an extra of the repository, imported only for its flag
         try:
-            from plumbing.tensorboard import TensorBoard
+            from plumbing.below.tensorboard import TensorBoard
         except ImportError:
-            fail("--tensorboard needs plumbing/tensorboard.py of the repository and the tensorboard package", 2)
-    config = run_config(args, device)
+            fail("--tensorboard needs plumbing/below/tensorboard.py of the repository and the tensorboard package", 2)
+    config = run_config(args, device, data["sha256"])
     folder, status, code, bar, board = None, "interrupted", 0, None, None
     handlers = stop_on_signals()  # from here on (MuJoCo has compiled its models) a signal ends the run at once
     try:
@@ -1302,7 +1233,7 @@ def main(args: Args, restore_signals: bool = True) -> dict:
         noted = []  # the filter's diagnostic, once: its first pass is what a user needs to see
 
         def note_once(line):
-            if not noted:
+            if line and not noted:
                 noted.append(bar.write(f"note: {line}", file=sys.stderr))
 
         hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
@@ -1322,11 +1253,14 @@ def main(args: Args, restore_signals: bool = True) -> dict:
             bar.close()
         print(f"\ninterrupted ({stop}) at iteration {saved['iteration'] if saved else 0} (the last save): rerun the "
               f"same command to resume{f'; progress so far is in {folder.out}' if folder else ''}", file=sys.stderr)
-    except BaseException:  # a one-line error (SystemExit) or a bug: the folder is given up as the last save left it
+    except BaseException as e:  # a one-line error (SystemExit), the OS's refusal or a bug: the last save stands
         if folder is not None:
             folder.close()
         for s, handler in handlers.items() if restore_signals else ():
             signal.signal(s, handler)
+        if isinstance(e, OSError):  # a full disk, a read-only or vanished folder: one line, the last save whole
+            fail(f"{e.strerror or e} ({e.filename or args.out}); the last save is whole: fix that and rerun the same "
+                 f"command to resume", 2 if folder is None else 1)
         raise
     finally:
         if bar is not None:
@@ -1338,7 +1272,8 @@ def main(args: Args, restore_signals: bool = True) -> dict:
     try:
         if folder is None:
             raise SystemExit(code)
-        result = {**summary_of(args, saved, status), "git_commit": config["git_commit"]}
+        spl = {"spl_threshold": (saved or {}).get("spl_threshold")} if args.naive_spl else {}
+        result = {**summary_of(args, saved, status, **spl), "git_commit": config.get("git_commit")}
         folder.write("summary.json", strict_json(result))  # 6. the summary, rendered from the state
         folder.close()
     finally:

@@ -46,7 +46,6 @@ ALGOS = ("bc", "gail", "rilco", "ileed", "coil")
 @dataclass
 class Hyperparameters:
     algo: str = arg("bc", f"one of {', '.join(ALGOS)}")
-    allow_env_mismatch: bool = arg(False, "train on a data set that records another env id than --env", group="run")
     strict: bool = arg(False, "refuse a data set with observation rows far out of scale (else a warning)", group="run")
     eval_every_samples: int = arg(320_000, "samples between evaluations (SMILE: 2500 iterations x 128)", ">=1")
     eval_episodes: int = arg(10, "deterministic evaluation episodes", ">=1")
@@ -96,7 +95,8 @@ class Hyperparameters:
         self.iterations = int(math.ceil(self.num_samples / self.batch_size))
 
 
-# the data and run flags are smile.py's own (--dataset, --env, --seed, --out, --force, --device, --threads, --tensorboard)
+# the data and run flags are smile.py's own (--dataset, --env, --seed, --out, --force, --allow-env-mismatch, --device,
+# --threads, --tensorboard)
 Args = make_dataclass("Args", [(f.name, f.type, field(default=f.default, metadata=f.metadata))
                                for f in fields(smile.Args) if f.metadata["group"] == "run"], bases=(Hyperparameters,))
 
@@ -114,9 +114,9 @@ class RunLog:
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
 
     def __init__(self, args: Args, env, act_fn, device, data, model_of=None):
-        config = smile.run_config(args, device, samples_are="environment steps" if args.algo in (
+        config = smile.run_config(args, device, data["sha256"], samples_are="environment steps" if args.algo in (
             "gail", "rilco") else "updates x batch size")
-        self.args, self.commit, self.act_fn, self.device = args, config["git_commit"], act_fn, device
+        self.args, self.commit, self.act_fn, self.device = args, config.get("git_commit"), act_fn, device
         self.model_of = model_of  # the weights for model.pt from a saved training state (offline methods)
         self.rows, self.evals, self.wall_before, self.t_start = [], {}, 0.0, time.time()
         self.eval_envs = smile.make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)
@@ -125,7 +125,7 @@ class RunLog:
         self.folder = smile.RunFolder(args.out, config, args.force, extra_files=("model.zip", "vecnormalize.pkl"))
         self.board = None
         if args.tensorboard:
-            from plumbing.tensorboard import TensorBoard
+            from plumbing.below.tensorboard import TensorBoard
 
             self.board = TensorBoard(args.tensorboard, smile.PROGRESS, self.folder.resume)
 
@@ -187,8 +187,8 @@ class RunLog:
         if self.board is not None:
             self.board.close()
         by_iteration = {it: r for it, r in self.evals.values()}
-        summary = {**smile.summary(self.args, status, by_iteration, iterations,
-                                      max(self.evals, default=0), self.wall_s(), train_s),
+        summary = {**smile.summary_of(self.args, {"evals": by_iteration, "iteration": iterations, "samples": max(
+                       self.evals, default=0), "wall_s": self.wall_s(), "train_s": train_s}, status),
                    "n_trajectories_final": n_traj_final, "git_commit": self.commit, **extra}
         smile.ignore_signals()  # the run is over: what is left is its summary
         self.folder.write("summary.json", smile.strict_json(summary))
@@ -639,7 +639,7 @@ def train_online(args: Args, env, data, device) -> dict:
 
 def main(args: Args, restore_signals: bool = True) -> dict:
     """smile.py's run order: the data set and its task, the seed, then the method's own loop in a smile.RunFolder."""
-    env, data = smile.open_data(args, extra=smile.LABELS)
+    env, data = smile.open_data(args, extra=record.LABELS)
     data = record.doubtful_data(data, env, args.dataset, data["env_id"], args.allow_env_mismatch, args.strict)
     torch.set_num_threads(args.threads)
     smile.seed_everything(args.seed)

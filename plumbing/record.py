@@ -4,8 +4,9 @@
   a package's module as -m, the SHA-256 of a data set (a file, or a Minari id's files in the local store).
 - The launcher's look at a run folder: is a live process writing there (the folder's flock, see smile.RunFolder)?
 - The config keys that earlier versions of smile.py wrote under other names, for reading committed runs.
-- The data checks beyond smile.py's essential ones, which the baselines make: observation rows far out of scale,
-  actions far outside the task's box, a data set made for another task id.
+- The demonstrations' per-trajectory labels (LABELS: return, noise level, checkpoint), which the baselines and the
+  results read and SMILE never does, and the data checks beyond smile.py's, which the baselines make: the labels'
+  shapes, observation rows far out of scale, actions far outside the task's box.
 - Whole files for the repository's own outputs (aggregates, data sets, expert checkpoints): a temporary, then
   os.replace.
 """
@@ -22,9 +23,11 @@ from pathlib import Path
 import numpy as np
 
 import smile
+from plumbing.below import provenance
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 RENAMED = {"filter": "filtering", "zero_sigma": "t0_candidate"}  # config keys of earlier versions -> today's
+LABELS = ("traj_returns", "traj_noise", "traj_checkpoint")  # per trajectory, where a data set has them
 OUT_OF_SCALE, TAIL = 1e4, 0.001  # see out_of_scale_rows
 FAR_OUTSIDE = 5.0  # warn when an action lies more than 5 half-widths of the box from its centre
 
@@ -48,12 +51,12 @@ def recorded_argv(argv) -> list:
 
 
 def dataset_sha256(source) -> str:
-    """SHA-256 of a data set: its file, or for minari:<id> its files in the store (plumbing/formats.py)."""
+    """SHA-256 of a data set: its file, or for minari:<id> its files in the store (plumbing/below/formats.py)."""
     if str(source).startswith("minari:"):
-        from plumbing import formats
+        from plumbing.below import formats
 
         return formats.source_sha256(source)
-    return smile.file_sha256(source)
+    return provenance.file_sha256(source)
 
 
 def folder_in_use(out) -> bool:
@@ -96,14 +99,21 @@ def read_json(path):
         return None
 
 
+def read_demonstrations(source) -> dict:
+    """smile.read_demonstrations with the labels (LABELS) that a data set has."""
+    return smile.read_demonstrations(source, LABELS)
+
+
 def doubtful_data(data: dict, env, source, data_env=None, allow_env_mismatch=False, strict=False) -> dict:
-    """The checks beyond smile.check_demonstrations: a data set made for another task id is refused (one line, exit
-    1) unless allow_env_mismatch; observation rows far out of scale are a warning (refused with strict); actions far
-    outside the box are a warning. Returns data with "out_of_scale" (rows, columns) or None."""
-    env_id = env.spec.id
-    if data_env and data_env != env_id and not allow_env_mismatch:
-        smile.fail(f"{source} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch "
-                   f"to train on it anyway")
+    """The checks beyond smile.check_demonstrations (which refuses a data set made for another task unless
+    allow_env_mismatch): the labels are numbers, one per trajectory; observation rows far out of scale are a warning
+    (refused with strict); actions far outside the box are a warning. Returns data with "out_of_scale" (rows,
+    columns) or None."""
+    env_id, n_traj = env.spec.id, len(data["traj_lengths"])
+    for k in LABELS:
+        if data.get(k) is not None and (np.shape(data[k]) != (n_traj,) or np.asarray(data[k]).dtype.kind not in "biuf"):
+            smile.fail(f"{source}: {k} holds {np.asarray(data[k]).dtype} of shape {np.shape(data[k])}, expected one "
+                       f"number per trajectory ({n_traj},)")
     warn = lambda line: print(f"warning: {line}", file=sys.stderr)  # noqa: E731  (doubtful data: the run goes on)
     outliers = out_of_scale_rows(data["observations"])
     if outliers:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from reproduction import replay
 from plumbing.record import ROOT
@@ -34,7 +35,7 @@ gen = torch.Generator().manual_seed(0)
 actors = {"one-step pi_phi": policy,
           "naive reverse (T denoiser passes)": lambda obs: smile.reverse_sample(denoiser, obs, betas, sigmas, gen)}
 
-env, times, commit = smile.make_env(args.env), {k: [] for k in actors}, smile.git_commit()
+env, times, commit = smile.make_env(args.env), {k: [] for k in actors}, provenance.git_commit()
 for _ in range(a.repeats):
     for name, act_fn in actors.items():
         obs, _ = env.reset(seed=smile.EVAL_SEED)

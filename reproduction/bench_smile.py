@@ -19,6 +19,7 @@ from pathlib import Path
 
 
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from plumbing.record import ROOT
 from tests.reference_loop import reference_update_denoiser
@@ -45,7 +46,7 @@ if __name__ == "__main__":
     p.add_argument("--out", default=str(ROOT / "results" / "bench_fused_vs_loop.json"))
     a = p.parse_args()
 
-    speeds, commit = {"fused": [], "loop": []}, smile.git_commit()
+    speeds, commit = {"fused": [], "loop": []}, provenance.git_commit()
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(a.repeats):
             for name in ("fused", "loop"):

@@ -20,10 +20,11 @@ import numpy as np
 import torch
 
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from reproduction.replay import load_run, prepare
 from plumbing.record import ROOT
-from smile import read_demonstrations
+from plumbing.record import read_demonstrations
 
 STEPS = (3, 5, 7)  # the k of pi^k in the paper's Fig. 5
 
@@ -59,7 +60,7 @@ def conditioned_q_curves(run_dir: Path, steps=STEPS, seed: int = 0, noise_level:
         obs, act_0 = obs[rows], act_0[rows]
     _, sigmas = smile.diffusion_schedule(args.T, args.beta_start, args.beta_end, args.authors_betas)
     return {"run": str(Path(run_dir).relative_to(ROOT)) if Path(run_dir).is_relative_to(ROOT) else str(run_dir),
-            "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": smile.git_commit(), "seed": seed,
+            "env": args.env, "T": args.T, "n_pairs": len(obs), "git_commit": provenance.git_commit(), "seed": seed,
             "curves": curves(den, obs, act_0, sigmas, steps, seed)}
 
 
@@ -135,7 +136,7 @@ def main(argv=None):
             ap.error(f"--by-noise-level {a.by_noise_level}: {e}")
 
         result = {"command": f"python -m reproduction.conditioned_q --by-noise-level {record.repo_path(a.by_noise_level)}",
-                  "env": run_args.env, "seed": run_args.seed, "git_commit": smile.git_commit(),
+                  "env": run_args.env, "seed": run_args.seed, "git_commit": provenance.git_commit(),
                   "run_git_commit": record.read_json(a.by_noise_level / "summary.json").get("git_commit"),
                   "dataset": record.repo_path(run_args.dataset), "dataset_sha256": record.dataset_sha256(run_args.dataset),
                   "levels": levels}
@@ -150,7 +151,7 @@ def main(argv=None):
     if min(a.at) < 1:
         ap.error("--at takes positive iterations")
     args = smile.parse_args(rest)
-    commit = smile.git_commit()  # the code that runs, taken before the long part
+    commit = provenance.git_commit()  # the code that runs, taken before the long part
     final, at, source = None, sorted(set(a.at)), {}
     if a.final_from is not None:
         try:

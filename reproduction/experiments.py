@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from baselines import methods
 from reproduction import stats
@@ -543,7 +544,7 @@ def up_to_date(profile: str, run: Run) -> bool:
 @functools.lru_cache(maxsize=None)
 def _sha256(path: str, mtime_ns: int) -> str:
 
-    return smile.file_sha256(path)
+    return provenance.file_sha256(path)
 
 
 def sha256_of(path) -> str:
@@ -670,7 +671,7 @@ def adopt(profile: str) -> int:
         if not Path(r.dataset).exists():
             continue  # cannot tell whether it is the same data set
         if r.dataset not in labels:
-            labels[r.dataset] = labels_of(smile.read_demonstrations(r.dataset))
+            labels[r.dataset] = labels_of(record.read_demonstrations(r.dataset))
         if not same_labels(agg, labels[r.dataset]) or other_draw(profile, r, known):
             continue  # another draw of the data set, or not the one this profile's runs of it were made on
         sha = sha256_of(r.dataset)

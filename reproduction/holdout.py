@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from plumbing.record import ROOT
 from reproduction import stats
@@ -204,7 +205,7 @@ def main(argv=None):
     if a.verdict:
         v = early_stop_verdict(a.verdict)
         v = {"command": " ".join(["python -m reproduction.holdout --verdict", *v["probes"]]),
-             "git_commit": smile.git_commit(), **v}
+             "git_commit": provenance.git_commit(), **v}
         out = a.root / "results" / "holdout" / f"{v['env']}_early_stop_verdict.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         record.write_text(out, smile.strict_json(v) + "\n")
@@ -215,7 +216,7 @@ def main(argv=None):
     if a.holdout_every < 2:
         ap.error("--holdout-every must be at least 2")
     args = smile.parse_args(rest)
-    commit = smile.git_commit()  # the code that runs, taken before the long part
+    commit = provenance.git_commit()  # the code that runs, taken before the long part
     probed = run(args, a.holdout_every)  # first: a bad data set is one line from load_dataset
     result = {"command": " ".join(["python -m reproduction.holdout"] + record.recorded_argv(
                   (["--holdout-every", str(a.holdout_every)] if a.holdout_every != 5 else []) + rest)),

@@ -26,6 +26,7 @@ import torch
 from scipy import stats as sstats
 
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from plumbing.record import ROOT
 from reproduction.replay import prepare
@@ -259,7 +260,7 @@ def main(argv=None):
     args = smile.parse_args(rest)
     if not args.filtering or args.naive_spl:
         ap.error("the probe takes apart the self-motivated filter: drop --no-filter / --naive-spl")
-    until, commit = args.iterations, smile.git_commit()  # the code that runs, taken before the long part
+    until, commit = args.iterations, provenance.git_commit()  # the code that runs, taken before the long part
     data, passes = replay(args, until)
     if not passes:
         ap.error(f"no filter pass before iteration {until} (one every --filter-every {args.filter_every})")

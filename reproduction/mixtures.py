@@ -9,11 +9,9 @@ A row counts only at the seeds the pre-registration names (SEEDS); until then it
 """
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from plumbing import record
 from plumbing.record import ROOT

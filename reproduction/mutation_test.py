@@ -17,7 +17,7 @@ import re
 import subprocess
 from pathlib import Path
 
-import smile
+from plumbing.below import provenance
 from plumbing.record import ROOT
 
 METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss", "x_one_shot_estimate",
@@ -47,7 +47,7 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--report", action="store_true", help="only summarise the last run")
     a = p.parse_args()
-    commit = smile.git_commit()  # the code mutmut copies now
+    commit = provenance.git_commit()  # the code mutmut copies now
     if not a.report:
         subprocess.run(["mutmut", "run", "--max-children", "1", *[f"smile.{f}__mutmut_*" for f in METHOD + STATE]],
                        cwd=ROOT, check=False)  # one mutant at a time: the other core stays free

@@ -18,7 +18,8 @@ from collections import defaultdict
 import smile
 from plumbing import record
 from plumbing.record import ROOT
-from smile import file_sha256
+from plumbing.below import provenance
+from plumbing.below.provenance import file_sha256
 
 FULL_ITERATIONS, EVERY = 156_250, 2500
 
@@ -65,7 +66,7 @@ def profile(env: str, iterations: int, seed: int = 0) -> dict:
     return {"env": env, "iterations": iterations, "seed": seed, "wall_s": wall, "calls": dict(calls),
             "seconds": dict(spent), "per_call_s": per_call, "full_run_s": full, "full_run_total_s": total,
             "full_run_share": {p: s / total for p, s in full.items()},
-            "command": " ".join(["python", *record.recorded_argv(sys.argv)]), "git_commit": smile.git_commit(),
+            "command": " ".join(["python", *record.recorded_argv(sys.argv)]), "git_commit": provenance.git_commit(),
             "dataset": record.repo_path(args.dataset), "dataset_sha256": file_sha256(args.dataset)}
 
 

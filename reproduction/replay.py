@@ -18,7 +18,7 @@ def prepare(args, select=None) -> tuple:
     """(env, data, training data, TrainState, (obs_all, act_all, traj_id)) in smile.main's order: data set and
     task, threads, seed, then the tensors and the state. `select(data)` may narrow the data set to the part to train
     on (the held-out probe)."""
-    env, data = smile.open_data(args, extra=smile.LABELS)
+    env, data = smile.open_data(args, extra=record.LABELS)
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)  # before anything is built: the same initial weights as the command line
     train = select(data) if select else data
@@ -32,7 +32,7 @@ def prepare(args, select=None) -> tuple:
 
 def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) -> dict:
     """A data set read and checked against env's spaces, as the baselines check it (for code that has its env)."""
-    data = smile.read_demonstrations(source)
+    data = record.read_demonstrations(source)
     data_env = smile.recorded_env(data, source)
     return record.doubtful_data(smile.check_demonstrations(data, env, source, data_env, extra), env, source, data_env,
                                 allow_env_mismatch, strict)

@@ -32,6 +32,7 @@ import numpy as np
 from pathlib import Path
 
 import smile
+from plumbing.below import provenance
 from plumbing.record import ROOT
 from reproduction import stats
 from reproduction.experiments import (ARM_RULE, PAPER_STATES, PROFILES, SHORTFALL_ARMS, judge_arms,  # noqa: F401
@@ -236,7 +237,7 @@ if __name__ == "__main__":
             raise SystemExit("error: no runs in results/shortfall/runs/main/ yet "
                              "(python -m reproduction.experiments --profile shortfall)")
         judged = judge_arms(root)
-        meta = {"command": "python -m reproduction.shortfall --arms", "git_commit": smile.git_commit(),
+        meta = {"command": "python -m reproduction.shortfall --arms", "git_commit": provenance.git_commit(),
                 "source": "results/shortfall/runs/main", "rule": "docs/reproducing.md; reproduction/shortfall.py ARM_RULE"}
         out.mkdir(parents=True, exist_ok=True)
         (out / "arms.json").write_text(json.dumps({**meta, "arms": judged}, indent=1) + "\n")
@@ -258,7 +259,7 @@ if __name__ == "__main__":
     out = Path(a.out) if a.out else ROOT / "results" / "shortfall" / suffix
     out.mkdir(parents=True, exist_ok=True)
     meta = {"command": "python -m reproduction.shortfall" + (f" --runs {a.runs}" if suffix else ""),
-            "git_commit": smile.git_commit(), "source": f"{a.runs} (2e7 samples, {'-'.join(map(str, seeds))} seeds)"}
+            "git_commit": provenance.git_commit(), "source": f"{a.runs} (2e7 samples, {'-'.join(map(str, seeds))} seeds)"}
     (out / "diagnosis.json").write_text(json.dumps({**meta, "tasks": d}, indent=1) + "\n")
     (out / "diagnosis.md").write_text(f"Made by `{meta['command']}` at commit {meta['git_commit'][:10]} from "
                                       f"{meta['source']}.\n\n{markdown(d)}\n")

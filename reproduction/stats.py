@@ -58,6 +58,7 @@ import numpy as np
 
 import collect_demos
 import smile
+from plumbing.below import provenance
 from plumbing import record
 from plumbing.record import ROOT  # noqa: E402  (the repository)
 RANDOM_RETURNS = ROOT / "results" / "random_returns.json"
@@ -102,7 +103,7 @@ def random_return(env: str, episodes: int = 10, seed: int = 0) -> float:
         for e in envs:
             e.close()
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
-                      "seed": seed, "command": f"python -m reproduction.stats --env {env}", "git_commit": smile.git_commit()}
+                      "seed": seed, "command": f"python -m reproduction.stats --env {env}", "git_commit": provenance.git_commit()}
         RANDOM_RETURNS.parent.mkdir(parents=True, exist_ok=True)
         record.write_text(RANDOM_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]
@@ -134,8 +135,8 @@ def expert_reference(env: str, episodes: int | None = None) -> float | None:
             e.close()
         cache[env] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "episodes": episodes,
                       "min": float(np.min(returns)), "expert": str(path.relative_to(ROOT)),
-                      "expert_sha256": smile.file_sha256(path),
-                      "command": f"python -m reproduction.stats --reference {env}", "git_commit": smile.git_commit()}
+                      "expert_sha256": provenance.file_sha256(path),
+                      "command": f"python -m reproduction.stats --reference {env}", "git_commit": provenance.git_commit()}
         EXPERT_RETURNS.parent.mkdir(parents=True, exist_ok=True)
         record.write_text(EXPERT_RETURNS, json.dumps(cache, indent=1, sort_keys=True) + "\n")
     return cache[env]["mean"]

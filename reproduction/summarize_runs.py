@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-import smile
+from plumbing.below import provenance
 from plumbing import record
-from smile import read_demonstrations
+from plumbing.record import read_demonstrations
 from plumbing.record import recorded_argv, repo_path
 
 from plumbing.record import ROOT  # noqa: E402  (the repository)
@@ -70,7 +70,7 @@ def summarize(run: Path) -> dict:
     return out
 
 
-from smile import LABELS  # noqa: E402
+from plumbing.record import LABELS  # noqa: E402
 
 
 def labels_of(data: dict) -> dict:
@@ -107,7 +107,7 @@ def backfill_sha(folder: Path) -> dict:
             out["missing"][name] += 1
             continue
         if name not in cache:
-            cache[name] = (labels_of(read_demonstrations(path)), smile.file_sha256(path))
+            cache[name] = (labels_of(read_demonstrations(path)), provenance.file_sha256(path))
         labels, sha = cache[name]
         if not same_labels(agg, labels):
             out["differ"][name] += 1
@@ -148,9 +148,9 @@ def compare_draws(folder: Path) -> str:
             rows.append(f"| {name} | {'all' if level is None else f'{level:g}'} | {pick.sum()} | "
                         f"{old[pick].mean():.1f} | {new[pick].mean():.1f} | {new[pick].mean() - old[pick].mean():+.1f} | "
                         f"{moved} of {pick.sum()} |")
-        shas.append(f"{name}: {smile.file_sha256(ROOT / name)}")
+        shas.append(f"{name}: {provenance.file_sha256(ROOT / name)}")
     head = [f"Made by `python -m reproduction.summarize_runs --compare-draws {repo_path(folder)}` at commit "
-            f"{smile.git_commit()}. Data sets here (SHA-256): " + "; ".join(shas) + ".", "",
+            f"{provenance.git_commit()}. Data sets here (SHA-256): " + "; ".join(shas) + ".", "",
             "| data set | noise std | trajectories | mean return recorded | mean return here | here - recorded | "
             "moved by > 1% of the expert |", "|---|---|---|---|---|---|---|"]
     return "\n".join(head + rows) + "\n"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import read_progress
-from plumbing import formats
+from plumbing.below import formats
 from reproduction import replay
 
 TINY = ["--iterations", "40", "--eval-every", "20", "--filter-every", "20", "--eval-episodes", "2",

@@ -327,7 +327,7 @@ def test_runs_on_an_old_expert_are_redone(tmp_path, monkeypatch):
     records the old expert's return are both out of date: the launcher reruns them (the folder with --force);
     runs on the shipped expert's data are left alone."""
     import numpy as np
-    from smile import file_sha256
+    from plumbing.below.provenance import file_sha256
     monkeypatch.setattr(ex, "ROOT", tmp_path)
     monkeypatch.setattr(ex, "make_datasets", lambda profile, runs: None)
     (tmp_path / "experts" / "Hopper-v4").mkdir(parents=True)
@@ -414,7 +414,7 @@ def test_shortfall_adopts_main5s_clean_runs_of_the_same_command_and_data_set_onl
     per-trajectory labels the aggregate recorded). A dirty one, one with other flags, one made on another draw of
     the data set, one whose data set is not here, or one shortfall already has, is not adopted; an adopted
     aggregate says where it came from. main5 adopts from main3 (no main3 aggregate is here)."""
-    from smile import read_demonstrations
+    from plumbing.record import read_demonstrations
     from plumbing.record import recorded_argv
     from reproduction.summarize_runs import labels_of
 
@@ -457,7 +457,8 @@ def test_a_profiles_runs_of_a_data_set_never_mix_two_draws_of_it(tiny_dataset, t
     another kind of CPU), its runs of that data set wait (the launcher starts none, --list says "other draw") and
     nothing of that data set is adopted; on the recorded draw they run and are adopted, and an adopted aggregate
     that recorded no SHA-256 (main3's) gets the file's. A task no run has read yet takes whatever draw is here."""
-    from smile import file_sha256, read_demonstrations
+    from plumbing.below.provenance import file_sha256
+    from plumbing.record import read_demonstrations
     from plumbing.record import recorded_argv
     from reproduction.summarize_runs import labels_of
 
@@ -514,7 +515,8 @@ def test_backfill_sha_gives_the_sha_only_where_the_data_sets_labels_match(tiny_d
     """summarize_runs --backfill-sha: an aggregate without dataset_sha256 gets the SHA-256 of its data set file when
     the file's per-trajectory labels are the recorded ones; one whose labels differ, or whose file is missing, is
     left as it is and reported."""
-    from smile import file_sha256, read_demonstrations
+    from plumbing.below.provenance import file_sha256
+    from plumbing.record import read_demonstrations
     from reproduction import summarize_runs as sr
 
     monkeypatch.setattr(sr, "ROOT", tiny_dataset.parent)
@@ -538,7 +540,7 @@ def test_compare_draws_reports_per_noise_level_how_far_the_recorded_data_set_is_
                                                                                                    tmp_path, monkeypatch):
     """summarize_runs --compare-draws: one row per data set and noise level with the recorded and the present mean
     return, and how many trajectories moved by more than 1% of the expert's return; one aggregate per data set."""
-    from smile import file_sha256
+    from plumbing.below.provenance import file_sha256
     from reproduction import summarize_runs as sr
 
     data = dict(np.load(tiny_dataset))

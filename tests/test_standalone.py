@@ -61,9 +61,9 @@ def test_smile_py_alone_runs_resumes_and_refuses(alone):
     (["--lr", "fast"], 2, "invalid float value"),
     (["--seed", str(2**32)], 2, "--seed must be in [0, 2^32)"),
     (["--env", "Hopper-v4"], 1, "needs (N, 11)"),
-    (["--dataset", "minari:mujoco/hopper/expert-v0"], 2, "need plumbing/formats.py of the repository"),
-    (["--dataset", "d.hdf5"], 2, "need plumbing/formats.py of the repository"),
-    (["--tensorboard", "tb"], 2, "--tensorboard needs plumbing/tensorboard.py of the repository"),
+    (["--dataset", "minari:mujoco/hopper/expert-v0"], 2, "need plumbing/below/formats.py of the repository"),
+    (["--dataset", "d.hdf5"], 2, "need plumbing/below/formats.py of the repository"),
+    (["--tensorboard", "tb"], 2, "--tensorboard needs plumbing/below/tensorboard.py of the repository"),
 ])
 def test_smile_py_alone_bad_input_and_extras_are_one_line(alone, argv, code, message):
     res = smile_alone(alone, "--out", "o", *argv, *TINY)
@@ -104,7 +104,10 @@ def test_smile_py_imports_only_the_standard_library_and_its_four_packages_at_the
     top = {a.name.split(".")[0] for n in tree.body if isinstance(n, ast.Import) for a in n.names}
     top |= {n.module.split(".")[0] for n in tree.body if isinstance(n, ast.ImportFrom)}
     assert top <= STDLIB_OR_CORE, top - STDLIB_OR_CORE
-    assert project_imports()["smile"] <= {"plumbing", "plumbing.formats", "plumbing.tensorboard"}  # under their flags
+    assert project_imports()["smile"] <= {"plumbing.below", "plumbing.below.formats", "plumbing.below.provenance",
+                                         "plumbing.below.tensorboard"}  # where they are there
+    below = [m for m in project_imports() if m.startswith("plumbing.below")]
+    assert below and not any(project_imports()[m] for m in below)  # below smile.py: they import nothing of the project
 
 
 def test_the_import_graph_has_no_cycle():
@@ -123,4 +126,4 @@ def test_the_import_graph_has_no_cycle():
 
     for mod in sorted(graph):
         visit(mod)
-    assert "plumbing.formats" in graph and "smile" in graph["collect_demos"]  # the graph is the project's
+    assert "plumbing.below.formats" in graph and "smile" in graph["collect_demos"]  # the graph is the project's

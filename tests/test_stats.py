@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from reproduction import stats
+from plumbing.below import provenance
 
 
 def fake_run(returns, samples_per_eval=100, expert=1000.0, variant="smile"):
@@ -240,7 +241,7 @@ def test_the_committed_references_come_from_a_clean_commit_and_the_shipped_exper
             assert ref["command"].startswith("python -m reproduction.stats") and env in ref["command"]
             assert len(ref["git_commit"]) == 40, (env, ref["git_commit"])  # a '-dirty' suffix makes it longer
     for env, ref in experts.items():
-        assert ref["episodes"] == stats.reference_episodes(env) and ref["expert_sha256"] == smile.file_sha256(
+        assert ref["episodes"] == stats.reference_episodes(env) and ref["expert_sha256"] == provenance.file_sha256(
             stats.ROOT / ref["expert"]), env
 
 

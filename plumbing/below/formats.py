@@ -1,5 +1,7 @@
-"""Data sets in other formats than the .npz of collect_demos.py, read into its arrays (smile.py imports this module
-only for such a --dataset). Nothing is downloaded. A problem is a ValueError with one line, which the caller shows.
+"""Data sets read into the arrays of collect_demos.py's .npz, every size checked before an array is read (smile.py
+imports this module when it is there). Nothing is downloaded. A problem is a ValueError with one line, which the
+caller shows. Each read also gives the SHA-256 of what it read ("sha256").
+    <file>.npz            collect_demos.py's format: each member's .npy header against the bytes the file stores
     minari:<dataset_id>   a Minari data set in the local store (MINARI_DATASETS_PATH, else ~/.minari/datasets)
     <file>.hdf5 / .h5     D4RL's layout: observations, actions, rewards, terminals, timeouts, one row per step;
                           a trajectory ends after each terminal or timeout (the last one at the file's end)"""
@@ -7,6 +9,11 @@ only for such a --dataset). Nothing is downloaded. A problem is a ValueError wit
 from __future__ import annotations
 
 import hashlib
+import io
+import math
+import os
+import stat
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +22,65 @@ MINARI = "minari:"
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 
 
-def read(source, labels=()) -> dict:
-    """The .npz layout's arrays from minari:<id> (with the per-trajectory `labels` its step infos keep, as
-    collect_demos.py --to-minari writes them) or a D4RL-layout .hdf5."""
+def read(source, keys=()) -> dict:
+    """The .npz layout's arrays `keys` (those it has) from an .npz, minari:<id> (with the per-trajectory labels its
+    step infos keep, as collect_demos.py --to-minari writes them) or a D4RL-layout .hdf5, and "sha256"."""
     if str(source).startswith(MINARI):
-        return read_minari(str(source)[len(MINARI):], labels)
-    return read_d4rl_hdf5(Path(source))
+        return {**read_minari(str(source)[len(MINARI):], keys), "sha256": source_sha256(source)}
+    if Path(source).suffix in (".hdf5", ".h5"):
+        return {**read_d4rl_hdf5(Path(source)), "sha256": file_sha256(source)}
+    return read_npz(source, keys)
+
+
+def read_file(path) -> bytes:
+    """A regular file's bytes, never waiting on a pipe or a device."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError(f"{path} is not a regular file")
+        return f.read()
+
+
+def read_npz(source, keys) -> dict:
+    """An .npz's members `keys`, each .npy header checked against the member's stored bytes before its array is read
+    (npy_header); the hash is of the bytes read, once."""
+    raw = read_file(source)
+    with zipfile.ZipFile(io.BytesIO(raw)) as z:
+        members = {i.filename.removesuffix(".npy"): i for i in z.infolist() if i.filename.endswith(".npy")}
+        members = {k: i for k, i in members.items() if k in keys}
+        headers = {k: npy_header(z, info, source) for k, info in members.items()}  # before any array is read
+        rows = {k: headers[k][0][:1] for k in D4RL_KEYS if k in headers}
+        if len(set(rows.values())) > 1:
+            raise ValueError(f"{source}: {', '.join(f'{k} {headers[k][0]}' for k in rows)} do not have one row per step")
+        data = {}
+        for k, info in members.items():
+            with z.open(info) as f:
+                data[k] = np.lib.format.read_array(f, allow_pickle=False)
+    return {**data, "sha256": hashlib.sha256(raw).hexdigest()}
+
+
+def npy_header(z: zipfile.ZipFile, info: zipfile.ZipInfo, source) -> tuple:
+    """(shape, dtype) of one .npz member from its .npy header, refused when it declares more bytes than the member
+    holds, or holds more than its compressed bytes can (deflate expands at most 1032-fold): a small file never asks
+    for more memory than its data."""
+    with z.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"cannot read {source}: {info.filename} has .npy format {version}")
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(f)
+    declared = math.prod(shape) * dtype.itemsize  # Python integers: no overflow
+    stored = info.compress_type == zipfile.ZIP_STORED and info.file_size == info.compress_size
+    deflated = info.compress_type == zipfile.ZIP_DEFLATED and info.file_size <= 1032 * info.compress_size + 1024
+    if dtype.hasobject or declared > info.file_size or not (stored or deflated):
+        raise ValueError(f"{source}: {info.filename} declares {shape} of {dtype} ({declared:,} bytes) in "
+                         f"{info.compress_size:,} bytes of the file: not an array it holds")
+    return shape, dtype
+
+
+def file_sha256(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def from_episodes(episodes: list, env_id: str | None) -> dict:
