@@ -49,8 +49,8 @@ def command(script: str) -> list:
     return [sys.executable, "-m", "baselines"] if script == "baselines" else [sys.executable, str(ROOT / script)]
 
 
-def run_cli(*argv, timeout=300, script="smile.py"):
-    return subprocess.run([*command(script), *argv], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+def run_cli(*argv, timeout=300, script="smile.py", env=None):
+    return subprocess.run([*command(script), *argv], capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
 
 
 def read_progress(out):

@@ -71,70 +71,62 @@ class Args:
     T: int = arg(10, "T, number of diffusion steps (App.: 10)", ">=1")
     beta_start: float = arg(0.05, "beta_1 (App.: linear from 0.05)", ">0")
     beta_end: float = arg(0.6, "beta_T (App.: to 0.6)", ">0")
-    denoiser_loss: str = arg("l1", "Eq. 8's norm: 'l1', the mean |.| over the action dimensions (App.: 'l1-norm "
-                             "performs better'), or 'l2'", choices=("l1", "l2"))
+    denoiser_loss: str = arg("l1", "Eq. 8's norm: 'l1', the mean |.| (App.: 'l1-norm performs better'), or 'l2'",
+                             choices=("l1", "l2"))
     hidden: int = arg(128, "hidden width of eps_theta and pi_phi (the authors' code: 128)", ">=1")
     # optimisation (App. "Hyperparameters", Alg. 1)
     batch_size: int = arg(128, "state-action pairs per iteration (App.: 128)", ">=1")
     lr: float = arg(1e-3, "Adam learning rate of eps_theta and pi_phi (App.: 0.001)", ">0")
-    denoiser_passes: int = arg(10, "passes of Eq. 8 per iteration, accumulated into one Adam step (Alg. 1; App.: "
-                               "10 additional steps)", ">=1")
+    denoiser_passes: int = arg(10, "passes of Eq. 8 accumulated into one step (Alg. 1; App.: 10 more steps)", ">=1")
     ema_decay: float = arg(0.995, "EMA decay of both networks (the authors' 0.995; the paper gives none)", "[0,1)")
     ema_every: int = arg(10, "iterations between EMA updates (Alg. 1's update_ema_every; the authors' 10)", ">=1")
     ema_start: int = arg(1000, "before this iteration the EMA copies follow the live weights (the authors' 1000)", ">=0")
-    num_samples: float = arg(2e7, "budget in samples, iterations x batch size (Alg. 1: 2e+07, 156,250 iterations: "
-                             "20 to 85 min of one core)", ">0")
+    num_samples: float = arg(2e7, "samples = iterations x batch size (Alg. 1: 2e+07; 20 to 85 min of one core)", ">0")
     iterations: int | None = arg(None, "iterations, in place of --num-samples", ">=1")
     # self-motivated filtering (Sec. 3.3, Alg. 2)
     filter_every: int = arg(2500, "iterations between filter passes, the first at 2500 (Sec. 4.3: 2500)", ">=1")
     filter_threshold: int = arg(1, "drop a trajectory when its predicted step t(tau) <= this (App.: 1)", ">=0")
     t0_candidate: bool = arg(True, "let t(tau) be 0: the candidate t' = 0, sigma_0 = 0 (Sec. 3.3)")
     min_trajectories: int = arg(10, "stop filtering when fewer would remain (Sec. 4.3: 10)", ">=1")
-    filter_confidence: float | None = arg(None, "ours, off by default: drop a trajectory only when its decision "
-                                          "t(tau) <= threshold stands this many standard errors clear of a tie (2 is "
-                                          "the mixture study's guard: results/mixtures)", ">=0", group="ablations")
+    filter_confidence: float | None = arg(None, "ours: drop only where t(tau) <= threshold stands this many standard "
+                                          "errors clear of a tie (results/mixtures: 2)", ">=0", group="ablations")
     freeze_denoiser: bool = arg(True, "stop training eps_theta once filtering stops (the authors' code)")
     # evaluation
     eval_every: int = arg(2500, "iterations between evaluations, each followed by a save (the authors' 2500)", ">=1")
     eval_episodes: int = arg(10, "deterministic episodes per evaluation, run side by side", ">=1")
     max_episode_steps: int = arg(1000, "episode length limit of an evaluation (capped by the task's own)", ">=1")
     # the paper's ablations, and choices the paper leaves open
-    filtering: bool = arg(True, "self-motivated filtering; --no-filter is the ablation SMILE w/o filtering (Sec. 4.1)",
+    filtering: bool = arg(True, "self-motivated filtering (--no-filter: the ablation SMILE w/o filtering, Sec. 4.1)",
                           group="ablations", flag="filter")
     naive_reverse: bool = arg(False, "act by T steps of denoising with eps_theta instead of pi_phi (App., Fig. 4)",
                               group="ablations")
-    naive_spl: bool = arg(False, "naive self-paced learning: drop the samples whose loss is below the threshold "
-                          "(App., Tab. 2)", group="ablations")
-    spl_threshold: float = arg(0.01, "naive SPL: the per-dimension squared error ||pi(s) - a||^2 / |A| under which a "
-                               "sample is dropped (ours: the paper gives no value)", ">=0", group="ablations")
-    spl_rule: str = arg("fixed", "naive SPL's threshold: 'fixed' (--spl-threshold) or 'median', the median loss over "
-                        "D at the first pass, then fixed (ours)", choices=("fixed", "median"), group="ablations")
+    naive_spl: bool = arg(False, "naive self-paced learning: drop the samples with a loss below a threshold (Tab. 2)",
+                          group="ablations")
+    spl_threshold: float = arg(0.01, "naive SPL's threshold on ||pi(s) - a||^2 / |A| (ours: the paper gives none)", ">=0",
+                               group="ablations")
+    spl_rule: str = arg("fixed", "'fixed' (--spl-threshold) or 'median', the median loss at the first pass (ours)",
+                        choices=("fixed", "median"), group="ablations")
     authors_betas: bool = arg(False, "the authors' arange(0.05, 0.6, 0.055), whose beta_T is 0.545",
                               group="ablations")
-    activation: str = arg("gelu", "eps_theta's activation between its blocks: 'gelu' (the authors' code) or 'tanh' "
-                          "(ours)", choices=("gelu", "tanh"), group="ablations")
-    posterior_weight: bool = arg(False, "Eq. 10 as printed: the distance of the posterior means, i.e. the weight "
-                                 "(beta_t^2 / sigma_t^2)^2", group="ablations")
-    policy_target: str = arg("one-shot", "what pi_phi regresses onto: 'one-shot' (Eq. 10: eps_theta's estimate of "
-                             "a_0) or 'action' (the demonstrated a_0, as BC does; ours)", choices=("one-shot", "action"),
-                             group="ablations")
-    normalize_obs: bool = arg(True, "standardise s with the data set's mean and std inside both networks (ours: the "
-                              "paper does not say; the authors' code feeds raw s, --no-normalize-obs)", group="ablations")
+    activation: str = arg("gelu", "eps_theta's activation: 'gelu' (the authors' code) or 'tanh' (ours)",
+                          choices=("gelu", "tanh"), group="ablations")
+    posterior_weight: bool = arg(False, "Eq. 10 as printed, with its weight (beta_t^2 / sigma_t^2)^2", group="ablations")
+    policy_target: str = arg("one-shot", "pi_phi's target: eps_theta's estimate of a_0 (Eq. 10) or the 'action' (ours)",
+                             choices=("one-shot", "action"), group="ablations")
+    normalize_obs: bool = arg(True, "standardise s in both networks (ours; the authors feed raw s: --no-normalize-obs)",
+                              group="ablations")
     # data and run
     dataset: str | None = arg(None, "the demonstrations: an .npz in collect_demos.py's format (unset: "
                               "data/<env>/noise.npz)", group="run")
-    env: str | None = arg(None, "gymnasium MuJoCo task id, -v4 as in the paper's tables or -v5 (unset: the id "
-                          "the data set records)", group="run")
-    seed: int = arg(0, "seed of the initial weights, of the batches, t and eps, and of naive reverse's a_T; the "
-                    "evaluation's start states are the same for every seed", "seed", group="run")
-    out: str | None = arg(None, "run folder (unset: runs/<env>/<method>/seed<k>, and _<iterations>it when the "
-                          "budget is not the default one)", group="run")
+    env: str | None = arg(None, "a MuJoCo task id, -v4 as in the paper or -v5 (unset: the data set's)", group="run")
+    seed: int = arg(0, "seed of the weights, batches, t, eps and naive reverse's a_T (not of the evaluation)", "seed",
+                    group="run")
+    out: str | None = arg(None, "run folder (unset: runs/<env>/<method>/seed<k>[_<iterations>it])", group="run")
     force: bool = arg(False, "start --out over, also a finished run or one of another configuration", group="run")
     allow_env_mismatch: bool = arg(False, "train on a data set that records another task than --env", group="run")
     device: str = arg("auto", "'auto' (cuda if there is one), 'cpu' or 'cuda'", group="run")
     threads: int = arg(1, "torch CPU threads (two 1-thread runs beat one 2-thread run)", ">=1", group="run")
-    tensorboard: str | None = arg(None, "also write progress.csv's scalars as TensorBoard events to this folder "
-                                  "(the tensorboard package)", group="run")
+    tensorboard: str | None = arg(None, "also write progress.csv's scalars as TensorBoard events here", group="run")
 
     def __post_init__(self):
         check_args(self)  # ranges and combinations (the command line, below)
@@ -326,7 +318,8 @@ def decision_z(Q, traj_id, n_traj, threshold: int = 1, t0_candidate=True, block:
     batch_traj = torch.zeros(len(batch_n), dtype=torch.long, device=Q.device).index_put_((batch,), traj_id[full])
     n_b = torch.bincount(batch_traj, minlength=n_traj).double()
     centre = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, batch_traj, batch_mean) / n_b
-    var = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, batch_traj, (batch_mean - centre[batch_traj]) ** 2)
+    var = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, batch_traj,
+                                                                               (batch_mean - centre[batch_traj]) ** 2)
     se = (var / (n_b - 1) / n_b).sqrt()
     mean = torch.zeros(n_traj, dtype=torch.float64, device=Q.device).index_add_(0, traj_id, diff) / torch.bincount(
         traj_id, minlength=n_traj)
@@ -337,8 +330,9 @@ def self_motivated_filter(denoiser, policy, obs, act, traj_id, kept_traj, sigmas
                           min_trajectories: int = 10, t0_candidate: bool = True, confidence: float | None = None):
     """Alg. 2 with the EMA models: score every trajectory of the current data set D by t(tau), keep those with
     t(tau) > threshold (Alg. 2 keeps t(tau) > 0; the App.'s threshold 1 is the default). If fewer than
-    min_trajectories (10) would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3). NOTE: --filter-confidence
-    (ours, off by default) drops only where decision_z says the data decide. Returns (t_tau, new D, stop, z)."""
+    min_trajectories (10) would remain, D stays as it is and `stop` is set: filtering ends for good (Sec. 4.3).
+    NOTE: --filter-confidence (ours, off by default) drops only where decision_z says the data decide.
+    Returns (t_tau, new D, stop, z)."""
     in_d = kept_traj[traj_id]  # (N,) bool: the samples of D
     act_pi = policy(obs[in_d])  # a^{pi_phi}(s), deterministic (Alg. 2; the EMA policy needs no gradient)
     Q = conditioned_q(denoiser, obs[in_d], act[in_d], act_pi, sigmas)  # Eq. 13: Q_t'(a | a^pi, s)
@@ -741,14 +735,20 @@ def open_data(args, extra=()) -> tuple:
     args.env = args.env or data_env
     if args.env is None:
         fail(f"--dataset {args.dataset} records no env id: pass --env", 2)
-    if data_env and data_env.rsplit("-v", 1)[0] != args.env.rsplit("-v", 1)[0] and not args.allow_env_mismatch:
-        fail(f"{args.dataset} was made for {data_env}, not {args.env}: pass --env {data_env}, or --allow-env-mismatch "
-             f"to train on it anyway")
+    check_task(data_env, args.env, args.dataset, args.allow_env_mismatch)
     default_budget = args.iterations == math.ceil(type(args).num_samples / args.batch_size)
     args.out = args.out or str(Path("runs") / args.env / args.variant /
                                f"seed{args.seed}{'' if default_budget else f'_{args.iterations}it'}")
     env = env or make_env(args.env)
     return env, {**dict.fromkeys(extra), **check_demonstrations(data, env, args.dataset, data_env)}
+
+
+def check_task(data_env: str | None, env_id: str, source, allow_env_mismatch: bool = False):
+    """A data set recorded for another task (another version of the same task is the same task) is refused, one line
+    and exit 1, unless allow_env_mismatch."""
+    if data_env and data_env.rsplit("-v", 1)[0] != env_id.rsplit("-v", 1)[0] and not allow_env_mismatch:
+        fail(f"{source} was made for {data_env}, not {env_id}: pass --env {data_env}, or --allow-env-mismatch to "
+             f"train on it anyway")
 
 
 def read_demonstrations(source, extra=()) -> dict:
@@ -768,9 +768,14 @@ def read_demonstrations(source, extra=()) -> dict:
         raw = read_regular(source, follow=True)  # one read: the hash is of the bytes the arrays come from
         with np.load(io.BytesIO(raw), allow_pickle=False) as f:
             return {**{k: f[k] for k in f.files if k in keys}, "sha256": hashlib.sha256(raw).hexdigest()}
-    except (OSError, ValueError, EOFError, KeyError, MemoryError, zipfile.BadZipFile, zlib.error) as e:
-        fail(f"cannot read {source}: not a complete data set ({type(e).__name__}: "
-             f"{str(e)[:200].splitlines()[0] if str(e) else ''})")
+    except ValueError as e:
+        if formats is not None and Path(source).suffix != ".npz":  # Minari's and HDF5's own line
+            fail(str(e))
+        error = e
+    except (OSError, EOFError, KeyError, MemoryError, zipfile.BadZipFile, zlib.error) as e:
+        error = e
+    fail(f"cannot read {source}: not a complete .npz data set ({type(error).__name__}: "
+         f"{str(error)[:200].splitlines()[0] if str(error) else ''})")
 
 
 def recorded_env(data: dict, source) -> str | None:
@@ -799,12 +804,15 @@ def check_demonstrations(data, env, source, data_env=None) -> dict:
              f"and (N, {act_dim})" + (f" (the file was made for {data_env})" if data_env else ""))
     if bad := [k for k in ("rewards", "terminals", "timeouts") if data[k].shape != (N,)]:
         fail(f"{source}: {bad[0]} has shape {data[bad[0]].shape}, expected ({N},)")
-    if lengths.ndim != 1 or len(lengths) == 0 or lengths.dtype.kind not in "biuf" or not np.all(np.isfinite(lengths)) \
-            or np.any(lengths != np.round(lengths)):
-        fail(f"{source}: traj_lengths must be whole numbers, one per trajectory (got {lengths.dtype} {lengths.shape})")
+    if lengths.ndim != 1 or len(lengths) == 0:
+        fail(f"{source} holds no trajectory (traj_lengths has shape {lengths.shape})")
+    if lengths.dtype.kind not in "biuf" or not np.all(np.isfinite(lengths)) or np.any(lengths != np.round(lengths)):
+        fail(f"{source}: traj_lengths must be whole numbers")
     whole = [int(n) for n in lengths.tolist()]  # Python ints: a sum that cannot overflow
-    if min(whole) < 1 or sum(whole) != N or N < 2:
-        fail(f"{source}: traj_lengths sum to {sum(whole)} (min {min(whole)}), not N = {N} >= 2 transitions of >= 1 step")
+    if min(whole) < 1 or sum(whole) != N:
+        fail(f"{source}: traj_lengths sum to {sum(whole)} (min {min(whole)}), not N = {N} transitions of >= 1 step")
+    if N < 2:
+        fail(f"{source} holds {N} transition: the observations' standard deviation needs at least 2")
     data = {**data, "traj_lengths": np.array(whole, dtype=np.int64)}
     for k in ("observations", "actions", "rewards"):
         if data[k].dtype.kind not in "biuf":
@@ -831,8 +839,13 @@ def as_tensors(data: dict, device):
 
 # --- The task and its evaluation: deterministic episodes, the same start states at every evaluation ------
 def make_env(env_id: str, **kwargs):
-    """gym.make of a flat continuous (Box) task, or one line and exit 2."""
+    """gym.make of a flat continuous (Box) task, or one line and exit 2. MuJoCo's warnings about a task's XML
+    ('settotalmass') become one note instead of one per env."""
     warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
+    import mujoco  # gymnasium[mujoco]
+
+    mujoco.set_mju_user_warning(lambda message: note(f"MuJoCo: {message.split(':')[0]} (harmless here: it concerns how "
+                                                     "the task's XML is written, the compiled model is the task's own)"))
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:
@@ -843,6 +856,13 @@ def make_env(env_id: str, **kwargs):
         fail(f"--env {env_id} has observations {env.observation_space} and actions {env.action_space}; these methods "
              f"need flat continuous (Box) spaces, as the MuJoCo tasks have: try one of {', '.join(ENVS)}", 2)
     return env
+
+
+def note(line: str, told=set()):
+    """A note on stderr, once per process."""
+    if line not in told:
+        told.add(line)
+        print(f"note: {line}", file=sys.stderr)
 
 
 def episode_limit(env_id: str, max_steps: int) -> int:
@@ -956,13 +976,20 @@ class RunFolder:
     def __init__(self, out, config: dict, force: bool = False, extra_files=()):
         self.out, self.resume, self.files = Path(out), False, (*self.FILES, *extra_files)
         made = not self.out.exists()
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError as e:
+            fail(f"cannot use --out {out}: {e.strerror or e}", 2)
         try:
             self.lock()
+        except BaseException:  # another run's folder, or no locks: left as it is
+            self.close()
+            raise
+        try:
             self.open(config, force)
         except BaseException:
-            if made:  # a folder this start made and could not use: removed if empty
+            if made:  # a folder this start made and could not use (a full disk): removed if empty, under the lock
                 with contextlib.suppress(OSError):
                     os.rmdir(self.out)
             self.close()
@@ -1050,9 +1077,11 @@ class RunFolder:
             if self.kind(name) == "other":
                 self.remove(name)  # a folder or a link where the run keeps its file: the run's file replaces it
             os.replace(tmp, name, src_dir_fd=self.fd, dst_dir_fd=self.fd)
-        except BaseException:
+        except BaseException as e:
             with contextlib.suppress(OSError):
                 os.unlink(tmp, dir_fd=self.fd)
+            if isinstance(e, OSError) and not e.filename:  # which file the OS refused, for main's one line
+                e.filename = str(self.out / name)
             raise
 
     def load_state(self):
@@ -1260,7 +1289,7 @@ def main(args: Args, restore_signals: bool = True) -> dict:
             signal.signal(s, handler)
         if isinstance(e, OSError):  # a full disk, a read-only or vanished folder: one line, the last save whole
             fail(f"{e.strerror or e} ({e.filename or args.out}); the last save is whole: fix that and rerun the same "
-                 f"command to resume", 2 if folder is None else 1)
+                 f"command to resume")
         raise
     finally:
         if bar is not None:

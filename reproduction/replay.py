@@ -34,8 +34,9 @@ def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) 
     """A data set read and checked against env's spaces, as the baselines check it (for code that has its env)."""
     data = record.read_demonstrations(source)
     data_env = smile.recorded_env(data, source)
-    return record.doubtful_data(smile.check_demonstrations(data, env, source, data_env, extra), env, source, data_env,
-                                allow_env_mismatch, strict)
+    smile.check_task(data_env, env.spec.id, source, allow_env_mismatch)
+    checked = {**dict.fromkeys(extra), **smile.check_demonstrations(data, env, source, data_env)}
+    return record.doubtful_data(checked, env, source, data_env, allow_env_mismatch, strict)
 
 
 def load_run(run_dir, device="cpu", allow_unfinished: bool = False) -> tuple:

@@ -169,6 +169,8 @@ def test_bad_input(demos, tmp_path):
     res = cli("--algo", "bc", "--env", "Nope-v4", "--dataset", str(demos))
     assert res.returncode != 0 and "unknown environment" in res.stderr
     res = cli("--algo", "bc", "--env", "Hopper-v4", "--dataset", str(demos))
+    assert res.returncode == 1 and "was made for HalfCheetah-v4, not Hopper-v4" in res.stderr
+    res = cli("--algo", "bc", "--env", "Hopper-v4", "--dataset", str(demos), "--allow-env-mismatch")
     assert res.returncode != 0 and "(N, 11)" in res.stderr
     res = cli("--algo", "bc", "--dataset", str(tmp_path / "missing.npz"))
     assert res.returncode != 0 and "collect_demos.py" in res.stderr

@@ -155,8 +155,10 @@ def test_missing_dataset_says_how_to_make_it(tmp_path):
 
 
 def test_mismatched_dataset(tiny_dataset):
-    res = run_cli("--env", "Hopper-v4", "--dataset", str(tiny_dataset), *TINY)
-    assert res.returncode != 0 and "(N, 11)" in res.stderr and "HalfCheetah-v4" in res.stderr
+    res = run_cli("--env", "Hopper-v4", "--dataset", str(tiny_dataset), *TINY)  # its recorded task: refused
+    assert res.returncode == 1 and "was made for HalfCheetah-v4, not Hopper-v4" in res.stderr
+    res = run_cli("--env", "Hopper-v4", "--dataset", str(tiny_dataset), "--allow-env-mismatch", *TINY)
+    assert res.returncode == 1 and "(N, 11)" in res.stderr and "HalfCheetah-v4" in res.stderr  # then the spaces
 
 
 def test_bad_flags():
@@ -168,26 +170,31 @@ def test_bad_flags():
 
 def test_help_lists_every_flag_once_in_its_group_with_its_default():
     """`--help` is the flag list (docs/running.md points to it): three groups, each field of Args once in its own with
-    its default once (none for a flag off by default or unset), no --no- form of a flag that is off by default, the
-    budget also as iterations, and no older spelling listed."""
+    its default once (in its help's own words, or as "(default: ...)"; none for a flag off by default or unset), no
+    --no- form of a flag that is off by default, an example, about a screen at 120 columns; every flag the README
+    gives smile.py is in it."""
+    import os
     import re
 
-    text = run_cli("--help").stdout
+    text = run_cli("--help", env={**os.environ, "COLUMNS": "120"}).stdout
     titles = [line[:-1] for line in text.splitlines() if line and not line.startswith(" ") and line.endswith(":")]
-    assert titles[1:] == list(smile.GROUPS.values()), titles
+    assert titles[1:-1] == list(smile.GROUPS.values()) and titles[-1] == "examples", titles
+    assert len(text.splitlines()) <= 75 and "python smile.py --env HalfCheetah-v4" in text
     entries = {}  # first flag of each option -> its help, whitespace collapsed
-    for chunk in re.split(r"\n(?=  -)", text[text.index("options:"):])[1:]:
+    for chunk in re.split(r"\n(?=  -)", text[text.index("options:"):text.index("examples:")])[1:]:
         entries[chunk.split()[0].rstrip(",")] = " ".join(chunk.split())
     for f in smile.fields(smile.Args):
-        help_ = entries["--" + f.name.replace("_", "-")].replace("- ", "-")  # argparse wraps at a hyphen
-        if f.default in (None, False):
-            assert "(default:" not in help_ and "--no-" not in help_, (f.name, help_)
+        help_ = entries["--" + (f.metadata["flag"] or f.name).replace("_", "-")].replace("- ", "-")  # wrapped at a hyphen
+        if f.default is None or f.default is False:
+            assert "(default:" not in help_ and "--no-" not in help_.split()[0], (f.name, help_)
         else:
             shown = f"{f.default:g}" if isinstance(f.default, float) else f"{f.default}"
-            assert help_.count("(default:") == 1 and f"(default: {shown})" in help_, (f.name, help_)
-    assert "156,250 iterations" in entries["--num-samples"] and "--zero-sigma" not in text and "--no-force" not in text
-    assert smile.parse_args(["--zero-sigma", "--no-filter"]).t0_candidate  # older spellings are still accepted
-    assert not smile.parse_args(["--no-zero-sigma"]).t0_candidate and not smile.parse_args(["--no-filter"]).filtering
+            assert help_.count(f"{shown})") == 1 and help_.count("(default:") <= 1, (f.name, help_)
+    assert "--no-force" not in text and "(default: 0)" in entries["--seed"]  # a default of 0 is a default
+    assert not smile.parse_args(["--no-filter"]).filtering and smile.parse_args([]).filtering
+    readme = (ROOT / "README.md").read_text()
+    flags = {f for line in re.findall(r"python smile\.py[^\n`]*", readme) for f in re.findall(r"--[a-z][a-z0-9-]*", line)}
+    assert flags and all(f in text for f in flags), flags - {f for f in flags if f in text}
 
 
 def test_evaluation_gives_sb3_evaluate_policys_numbers():

@@ -181,8 +181,8 @@ def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
 
 def test_default_paths_are_under_the_working_directory_and_printed_as_they_are(tmp_path):
     """Without --dataset and --out, smile.py reads data/<env>/noise.npz and writes runs/<env>/<method>/seed<k> (with
-    _<iterations>it for a budget that is not the default) under the working directory, and names them so; with no
-    data set there it says which command makes one, and writes nothing."""
+    _<iterations>it for a budget that is not the default) under the working directory, and names them so (with no
+    data set there it makes one first: tests/test_standalone.py)."""
     import smile
 
     def cli(*argv, script=ROOT / "smile.py"):
@@ -190,10 +190,6 @@ def test_default_paths_are_under_the_working_directory_and_printed_as_they_are(t
                               timeout=300)
     short = ["--env", "HalfCheetah-v4", "--iterations", "30", "--eval-every", "15", "--filter-every", "15",
              "--min-trajectories", "2", "--eval-episodes", "2", "--max-episode-steps", "20", "--batch-size", "16"]
-    res = cli(*short)
-    assert res.returncode == 1 and res.stderr.strip().splitlines()[-1] == (
-        "error: no data set at data/HalfCheetah-v4/noise.npz: make one with python collect_demos.py --env "
-        "HalfCheetah-v4, or pass --dataset PATH") and list(tmp_path.iterdir()) == []
     made = cli("--env", "HalfCheetah-v4", "--n-per-level", "1", "--max-steps", "20", "--out",
                "data/HalfCheetah-v4/noise.npz", script=ROOT / "collect_demos.py")
     assert made.returncode == 0, made.stderr[-1500:]

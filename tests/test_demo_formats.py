@@ -126,7 +126,7 @@ def test_load_dataset_refuses_bad_input_with_one_line(store, tmp_path, monkeypat
         for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
             f[k] = np.zeros((0,))
     source, env, message = {
-        "env mismatch": (f"minari:{DATASET_ID}", "HalfCheetah-v4", "was made for HalfCheetah-v5, not HalfCheetah-v4"),
+        "env mismatch": (f"minari:{DATASET_ID}", "Walker2d-v4", "was made for HalfCheetah-v5, not Walker2d-v4"),
         "wrong dims": (bad_dims, "HalfCheetah-v5", "needs (N, 17)"),
         "no steps": (empty, "HalfCheetah-v5", "holds no steps"),
         "no store": (f"minari:{DATASET_ID}", "HalfCheetah-v5", "in the local store"),

@@ -219,7 +219,7 @@ def test_observation_rows_far_out_of_scale_are_reported_or_refused(tiny_dataset,
     """2 of 100 rows at 1e30 in one column would set its std and squash the other 98 rows to 0 after
     standardisation: the baselines warn with the count, or exit 1 with --strict before anything is written."""
     data = dict(np.load(tiny_dataset))
-    data["observations"][[10, 60], 3] = 1e30
+    data["observations"][[10, 60], 3] = 1e5  # (beyond 1e6 smile.py itself refuses: tests/test_standalone.py)
     np.savez(tmp_path / "huge.npz", **data)
     from baselines import methods
 
@@ -338,11 +338,11 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
     assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
-@pytest.mark.parametrize("code, words", [(errno.ENOSPC, "the disk is full"), (errno.EDQUOT, "the disk quota is used up"),
-                                         (errno.EFBIG, "a file is too large")])
-def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp_path, monkeypatch, capsys, code, words):
-    """ENOSPC, EDQUOT or EFBIG while saving: exit 1 with one line; the files of the previous save are whole, no
-    temporary stays, and the rerun resumes from them to the numbers of an uninterrupted run."""
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS])
+def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp_path, monkeypatch, capsys, code):
+    """An OSError while saving (a full disk, a quota, a file too large, a read-only file system): exit 1 with one line
+    naming the file; the files of the previous save are whole, no temporary stays, and the rerun resumes from them
+    to the numbers of an uninterrupted run."""
     argv = ["--dataset", str(tiny_dataset), *TINY]
     smile.main(smile.parse_args([*argv, "--out", str(tmp_path / "ref")]))
     saves, real = [0], os.replace
@@ -361,7 +361,7 @@ def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp
     err = re.split(r"[\r\n]", capsys.readouterr().err)  # the progress bar's lines end in \r
     assert e.value.code == 1 and "Traceback" not in "\n".join(err) and no_temporary_files(out)
     assert [line for line in err if line.startswith("error")] == [
-        f"error: {words} while saving state.pt in {out}; the last save is whole: make room and rerun the same command "
+        f"error: {os.strerror(code)} ({out / 'state.pt'}); the last save is whole: fix that and rerun the same command "
         f"to resume"]
     assert torch.load(out / "state.pt", weights_only=False)["iteration"] == 20  # the second save, whole
     monkeypatch.setattr(os, "replace", real)
@@ -519,7 +519,7 @@ def test_a_disk_full_at_the_start_leaves_no_folder(tiny_dataset, tmp_path, monke
     out = tmp_path / "new" / "r"
     with pytest.raises(SystemExit) as e:
         smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
-    assert e.value.code == 1 and "the disk is full while saving config.json" in capsys.readouterr().err
+    assert e.value.code == 1 and f"{os.strerror(errno.ENOSPC)} ({out / 'config.json'})" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -60,7 +60,7 @@ def test_smile_py_alone_runs_resumes_and_refuses(alone):
 @pytest.mark.parametrize("argv, code, message", [
     (["--lr", "fast"], 2, "invalid float value"),
     (["--seed", str(2**32)], 2, "--seed must be in [0, 2^32)"),
-    (["--env", "Hopper-v4"], 1, "needs (N, 11)"),
+    (["--env", "Hopper-v4"], 1, "was made for HalfCheetah-v4, not Hopper-v4"),
     (["--dataset", "minari:mujoco/hopper/expert-v0"], 2, "need plumbing/below/formats.py of the repository"),
     (["--dataset", "d.hdf5"], 2, "need plumbing/below/formats.py of the repository"),
     (["--tensorboard", "tb"], 2, "--tensorboard needs plumbing/below/tensorboard.py of the repository"),
@@ -80,6 +80,43 @@ def test_smile_py_alone_without_a_data_set_names_what_it_needs(alone):
         "pass --dataset PATH")
     res = subprocess.run([sys.executable, "-I", "smile.py"], cwd=alone, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "pass --dataset D.npz" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_smile_py_alone_refuses_another_tasks_data_and_values_of_no_plausible_scale(alone, tiny_dataset):
+    """A data set recorded for another task (with the same spaces) is refused unless --allow-env-mismatch; another
+    version of the same task is not another task; 5 rows at 1e30 are refused by name; each a line, nothing written."""
+    import numpy as np
+
+    d = dict(np.load(tiny_dataset))
+    np.savez(alone / "walker.npz", **{**d, "env_id": np.array("Walker2d-v4")})  # 17 / 6 dimensions, as HalfCheetah
+    np.savez(alone / "v5.npz", **{**d, "env_id": np.array("HalfCheetah-v5")})
+    far = d["observations"].copy()
+    far[[3, 9, 20, 41, 77]] = 1e30
+    np.savez(alone / "far.npz", **{**d, "observations": far})
+    for argv, code, message in [(["--dataset", "walker.npz", "--env", "HalfCheetah-v4"], 1, "was made for Walker2d-v4, not HalfCheetah-v4"),
+                                (["--dataset", "far.npz"], 1, "5 rows hold observations beyond +-1e+06")]:
+        res = subprocess.run([sys.executable, "-I", "smile.py", *argv, "--out", "o", *TINY], cwd=alone, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == code and message in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert not (alone / "o").exists()
+    for argv in (["--dataset", "walker.npz", "--env", "HalfCheetah-v4", "--allow-env-mismatch"],
+                 ["--dataset", "v5.npz", "--env", "HalfCheetah-v4"]):
+        res = subprocess.run([sys.executable, "-I", "smile.py", *argv, "--out", "ok", "--force", *TINY], cwd=alone,
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-1500:]
+
+
+def test_the_default_data_set_is_made_first_where_collect_demos_py_is_beside(alone, tiny_dataset):
+    """`python smile.py --env ENV` with no data/ENV/noise.npz: beside collect_demos.py it runs it first (a process of
+    its own, one line says so), then trains on what it made; alone it names the command (the test above)."""
+    (alone / "collect_demos.py").write_text(  # a stand-in that writes the tiny data set where it is asked to
+        "import shutil, sys\nout = sys.argv[sys.argv.index('--out') + 1]\nimport os\n"
+        f"os.makedirs(os.path.dirname(out), exist_ok=True)\nshutil.copy({str(tiny_dataset)!r}, out)\n")
+    res = subprocess.run([sys.executable, "-I", "smile.py", "--env", "HalfCheetah-v4", "--out", "o", *TINY], cwd=alone,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-1500:]
+    assert "no data set at data/HalfCheetah-v4/noise.npz: making it with python collect_demos.py" in res.stderr
+    assert (alone / "data" / "HalfCheetah-v4" / "noise.npz").exists() and (alone / "o" / "summary.json").exists()
 
 
 def project_imports() -> dict:
