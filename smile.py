@@ -1022,6 +1022,9 @@ class RunFolder:
                 fail(f"{self.out} holds an unfinished run of another configuration (differs in: {', '.join(diff)}); "
                      f"pass --force to start it over or choose another --out", 2)
             self.resume = self.kind("state.pt") is not None
+            if not self.resume and (saved := sorted(set(names) - {"config.json", "summary.json"})):  # not their state
+                fail(f"{self.out} holds a run's files ({', '.join(saved)}) but no state.pt to resume from; pass --force "
+                     f"to start it over or choose another --out", 2)
         if not self.resume:
             self.write("config.json", strict_json(config))
 
@@ -1111,9 +1114,13 @@ def rendered_files(saved: dict, args: Args, obs_dim: int, act_dim: int) -> dict:
                                      "obs_dim": obs_dim, "act_dim": act_dim, "args": asdict(args)})}
 
 
-# --- Signals: SIGINT and SIGTERM end a run as an interruption, at its last save -----------------------------
+# --- Signals: each end a run as an interruption, at its last save ------------------------------------------
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1)  # Ctrl-C, kill, a closed
+# terminal or ssh session, Ctrl-\, a scheduler's warning
+
+
 class Interrupted(BaseException):
-    """SIGINT or SIGTERM, raised in the main thread (a BaseException: no library's `except Exception` takes it)."""
+    """One of SIGNALS, raised in the main thread (a BaseException: no library's `except Exception` takes it)."""
 
     def __init__(self, signum):
         super().__init__(signal.Signals(signum).name)
@@ -1121,26 +1128,26 @@ class Interrupted(BaseException):
 
 
 def stop_on_signals() -> dict:
-    """From now on SIGINT and SIGTERM raise Interrupted, once: the stop that follows is not interrupted again.
+    """From now on SIGNALS raise Interrupted, once: the stop that follows is not interrupted again.
     Returns the handlers it replaced, which main puts back at its end (a notebook keeps its Ctrl-C)."""
     def interrupt(signum, frame):
         ignore_signals()
         raise Interrupted(signum)
-    return {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    return {s: signal.signal(s, interrupt) for s in SIGNALS}
 
 
 def ignore_signals():
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in SIGNALS:
         signal.signal(s, signal.SIG_IGN)
 
 
 @contextlib.contextmanager
 def signals_held():
-    """SIGINT or SIGTERM inside the block is raised at its end, by the handler it found. Blocking the signals in the
+    """One of SIGNALS inside the block is raised at its end, by the handler it found. Blocking the signals in the
     main thread is not enough: another thread of the process may take one, and its handler then runs in the main
     thread anyway, wherever that is."""
     held = []
-    found = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    found = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in SIGNALS}
     try:
         yield
     finally:
@@ -1238,6 +1245,10 @@ def main(args: Args, restore_signals: bool = True) -> dict:
             except (ValueError, KeyError, RuntimeError, TypeError) as e:
                 fail(f"{folder.out}/state.pt: {str(e).splitlines()[0]}; pass --force to start over")
             print(f"resuming {folder.out} from iteration {state.iteration}", file=sys.stderr)
+            began = {k: (folder.read_json("config.json") or {}).get(k) for k in ("threads", "device_used")}
+            if began != {"threads": args.threads, "device_used": str(device)}:  # other arithmetic: other low digits
+                print(f"note: the run began with {began}, now threads {args.threads} on {device}: the rest of it will "
+                      f"not be bit-exact with an uninterrupted run", file=sys.stderr)
             folder.save(rendered_files(saved, args, *dims))  # the other files, as the state has them
         if args.tensorboard:
             board = TensorBoard(args.tensorboard, PROGRESS, folder.resume)

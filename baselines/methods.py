@@ -133,6 +133,9 @@ class RunLog:
         """The saved training state of an unfinished run of this configuration, or None; the other files are
         written again from it."""
         saved = self.folder.load_state() if self.folder.resume else None
+        if saved is not None and not {"log_rows", "log_wall_s", "log_evals"} <= set(saved):
+            smile.fail(f"{self.folder.out}/state.pt is not a training state of {self.args.algo} (it lacks "
+                       f"{sorted({'log_rows', 'log_wall_s', 'log_evals'} - set(saved))}); pass --force to start over")
         if saved is not None:
             self.restore_log(saved)
             print(f"resuming {self.folder.out} at {saved['log_rows'][-1][1]} samples", file=sys.stderr)

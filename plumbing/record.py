@@ -92,9 +92,9 @@ def write_text(path, text: str):
 
 
 def read_json(path):
-    """The parsed file, or None if it is missing, truncated or not JSON."""
+    """The parsed file, or None if it is missing, not a regular file (never waiting on a pipe), truncated or not JSON."""
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(smile.read_regular(path, follow=True))
     except (OSError, ValueError):
         return None
 

@@ -454,7 +454,7 @@ def run_state(out: Path) -> str:
     "running", or a file that does not parse: such a run is launched, and resumes from its last save), or
     'unreadable' (a summary whose status is not a string: launched the same way)."""
     try:
-        summary = json.loads((Path(out) / "summary.json").read_text())
+        summary = json.loads(smile.read_regular(Path(out) / "summary.json"))  # never waits on a pipe
     except (OSError, ValueError):
         return "unfinished"
     status = summary.get("status") if isinstance(summary, dict) else None
@@ -477,7 +477,7 @@ def data_changed(run: Run) -> bool:
     """The run folder's config.json records another data set than the file at run.dataset now (remade from a new
     expert): its results no longer belong to that data set, and the run is redone with --force."""
     try:
-        made_on = json.loads((run.out / "config.json").read_text())["dataset_sha256"]
+        made_on = json.loads(smile.read_regular(run.out / "config.json"))["dataset_sha256"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
     if str(run.dataset).startswith("minari:"):
@@ -509,7 +509,7 @@ def command_changed(run: Run) -> bool:
     if cli is None:
         return False
     try:
-        made = json.loads((run.out / "config.json").read_text())
+        made = json.loads(smile.read_regular(run.out / "config.json"))
     except (OSError, ValueError):
         return False
     if not isinstance(made, dict):

@@ -311,3 +311,20 @@ def test_methods_without_labels_ignore_the_noise_labels(algo, tmp_path):
     assert ra["final_return_mean"] == rb["final_return_mean"]
     strip = lambda p: [r[:-1] for r in csv.reader(open(p / "progress.csv"))]  # noqa: E731  (wall time aside)
     assert strip(tmp_path / "ra") == strip(tmp_path / "rb")
+
+
+def test_a_state_of_another_method_is_one_line_not_a_traceback(demos, tmp_path):
+    """BC resuming a folder whose state.pt holds another training state (smile.py's, with other keys): one line and
+    exit 1, never a KeyError; --force starts over."""
+    def cli(*argv):
+        return subprocess.run([sys.executable, "-m", "baselines", "--algo", "bc", "--dataset", str(demos), "--out",
+                               str(out), "--num-samples", "2560", "--eval-every-samples", "1280", *TINY_EVAL, *argv],
+                              capture_output=True, text=True, timeout=300, cwd=ROOT)
+    out = tmp_path / "r"
+    assert cli().returncode == 0
+    (out / "summary.json").unlink()  # an unfinished run of the same configuration, whose state.pt is smile.py's
+    smile_state = smile.TrainState(smile.Args(hidden=8), 17, 6, 1, 2, torch.device("cpu")).state_dict()
+    (out / "state.pt").write_bytes(smile.torch_bytes(smile_state))
+    res = cli()
+    assert res.returncode == 1 and "state.pt is not a training state of bc" in res.stderr, res.stderr[-1500:]
+    assert "Traceback" not in res.stderr and cli("--force").returncode == 0

@@ -157,3 +157,50 @@ def test_baselines_sigterm_is_clean(tiny_dataset, tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143 and "Traceback" not in err, err[-2000:]
     assert strict_load(out / "summary.json")["status"] == "interrupted" and (out / "state.pt").exists()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1])
+def test_a_closed_terminal_ctrl_backslash_or_a_schedulers_signal_is_an_interruption(tiny_dataset, tmp_path, signum):
+    """SIGHUP (a closed terminal or ssh session), SIGQUIT and SIGUSR1 end a run as SIGINT does: the summary says
+    "interrupted", exit 128 + signum, and the same command resumes to the uninterrupted numbers."""
+    assert run_cli("--dataset", str(tiny_dataset), "--out", str(tmp_path / "ref"), *RESUMABLE).returncode == 0
+    out = tmp_path / "sig"
+    proc = start("smile.py", "--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE)
+    wait_for(lambda: n_rows(out) >= 3 or proc.poll() is not None)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signum and "Traceback" not in err, err[-2000:]
+    assert strict_load(out / "summary.json")["status"] == "interrupted"
+    res = run_cli("--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE)
+    assert res.returncode == 0 and "resuming" in res.stderr, res.stderr[-2000:]
+    assert outcome(out) == outcome(tmp_path / "ref")
+
+
+def test_a_folder_with_a_runs_files_but_no_state_is_refused_not_started_over(tiny_dataset, tmp_path):
+    """Its state.pt deleted (or not copied by a sync tool): the run's files are not overwritten by a silent start;
+    exit 2 with one line, and --force starts over."""
+    out = tmp_path / "r"
+    argv = ["--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE[:1], "100", *RESUMABLE[2:]]
+    proc = start("smile.py", *argv)
+    wait_for(lambda: n_rows(out) >= 2 or proc.poll() is not None)
+    proc.kill()
+    proc.wait()
+    (out / "state.pt").unlink()
+    before = (out / "progress.csv").read_text()
+    res = run_cli(*argv)
+    assert res.returncode == 2 and "but no state.pt to resume from" in res.stderr and "--force" in res.stderr
+    assert (out / "progress.csv").read_text() == before and "Traceback" not in res.stderr
+    assert run_cli(*argv, "--force").returncode == 0
+
+
+def test_a_resume_with_other_threads_says_it_is_not_bit_exact(tiny_dataset, tmp_path):
+    """--threads (and --device) may change at a resume, but not silently: the arithmetic then differs in its low
+    digits, and one line says so."""
+    out = tmp_path / "r"
+    argv = ["--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE]
+    proc = start("smile.py", *argv)
+    wait_for(lambda: n_rows(out) >= 2 or proc.poll() is not None)
+    proc.kill()
+    proc.wait()
+    res = run_cli(*argv, "--threads", "2")
+    assert res.returncode == 0 and "not be bit-exact" in res.stderr, res.stderr[-1500:]
