@@ -303,6 +303,8 @@ def decision_z(Q, traj_id, n_traj, threshold: int = 1, t0_candidate=True, block:
     Q_low - Q_high (its curve's best t' <= threshold, best t' > threshold) over its standard error, by batch means of
     `block` consecutive samples (each sample alone when it has fewer than two blocks). (n_traj,); NaN for none.
     Not in the paper: the mixture study's guard and the filter's diagnostic (rows of a trajectory are consecutive)."""
+    if threshold + 1 >= Q.shape[1]:  # every t' lies at or below the threshold: each decision is certain
+        return torch.full((n_traj,), float("inf"), dtype=torch.float64, device=Q.device)
     Q_traj = torch.zeros(n_traj, Q.shape[1], device=Q.device).index_add_(0, traj_id, Q)
     if not t0_candidate:
         Q_traj[:, 0] = -float("inf")

@@ -688,6 +688,7 @@ def test_decision_z_is_the_mean_decision_over_its_batch_means_error():
     assert ((z > 0) == (t_tau <= 1)).all() and z[0] > 2 and z[3] < -2
     np.testing.assert_allclose(smile.decision_z(Q, traj_id, 4, threshold=3).numpy(),
                                reference_decision_z(Q, traj_id, threshold=3), rtol=1e-6)
+    assert torch.isinf(smile.decision_z(Q, traj_id, 4, threshold=10)).all()  # every t' at or below it: certain
     # correlated samples: the same decision read 25 times over is no more certain than once (batch means see it)
     Q_rep = Q[traj_id == 0].repeat_interleave(25, 0)
     z_rep = smile.decision_z(Q_rep, torch.zeros(len(Q_rep), dtype=torch.long), 1)
