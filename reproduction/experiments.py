@@ -190,8 +190,8 @@ PROFILES = {
     # more stable than RIL-Co", and against BC and w/o filtering at 2e7, where near-expert data are scarce so that
     # "SMILE beats BC" can fail) on HalfCheetah and Walker2d at 3 seeds, launched last. A task's runs all read one
     # draw of its data set, with its SHA-256: main3's clean runs at the same commands are adopted where main5 made none
-    # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours. Naive SPL with the paper's fixed
-    # rule ran first at 2e6 samples, SMILE scored against it at the same samples (its curve cut there); group "spl"
+    # on another draw (see adopt(), other_draw()); `--estimate` gives the core-hours. Naive SPL with a fixed rule (ours: 0.01)
+    # ran first at 2e6 samples, SMILE scored against it at the same samples (its curve cut there); group "spl"
     # runs it as the paper states Tab. 2, until its D is empty or 2e7 samples. On HalfCheetah, Walker2d and Humanoid,
     # whose main draw was made on another kind of CPU, Tab. 2 and Fig. 4 run on a second draw ("table2" at 2e6,
     # "spl" at 2e7), SMILE beside naive SPL, so that each comparison reads one draw. Fig. 4 (naive reverse at 2e6) on

@@ -94,7 +94,7 @@ def headline() -> str:
 
 def findings() -> str:
     c = claims()
-    fixed, reach = "naive SPL \\(fixed rule, the paper's\\)", by_verdict("^SMILE reaches the expert on {t}$")
+    fixed, reach = re.escape("naive SPL (fixed 0.01, ours)"), by_verdict("^SMILE reaches the expert on {t}$")
     lines = [
         f"- **SMILE reaches the expert** on {listing(reach['holds'])}; not on {listing(reach['does not hold'])}; "
         f"inconclusive on {listing(reach['inconclusive'])} "
@@ -261,8 +261,8 @@ def spl_budget(row: dict) -> str:
 
 
 def table2_by_task() -> str:
-    """Tab. 2 one line per task: the paper's fixed rule (its budget, how much of D it still has) and our median rule."""
-    c, fixed, median = claims(), "naive SPL (fixed rule, the paper's)", "naive SPL (median rule, ours)"
+    """Tab. 2 one line per task: the fixed rule, 0.01 (ours; its budget, how much of D it still has) and our median rule."""
+    c, fixed, median = claims(), "naive SPL (fixed 0.01, ours)", "naive SPL (median rule, ours)"
     left = d_left()
     change = fixed_rule("second_half_change")
     out = ["| task | fixed rule: samples | score [95%] | D left | second half | near random | SMILE at its samples: d "
@@ -286,7 +286,7 @@ def table2_by_task() -> str:
 def table2_reading() -> str:
     """What Tab. 2's rows say together: where each rule is near random (and the paper's), where D emptied, and SMILE
     beside the fixed rule there."""
-    c, fixed = claims(), "naive SPL (fixed rule, the paper's)"
+    c, fixed = claims(), "naive SPL (fixed 0.01, ours)"
     near = where(f"^Tab. 2: {re.escape(fixed)} collapses to near random on {{t}}", "holds")
     rows = {t: c.get(f"Tab. 2: {fixed} collapses to near random on {t}") or
             c.get(f"Tab. 2: {fixed} collapses to near random on {t} (second draw)") for t in TASKS}

@@ -62,7 +62,7 @@ def test_notebook_smoke_profile(monkeypatch):
     fixed = [line.split(",") for line in t2 if line.startswith("HalfCheetah-v4,fixed")]
     assert [row[12] for row in fixed] == ["spl"]
     claims = (res / "claims.md").read_text()
-    assert "| Tab. 2: SMILE beats naive SPL (fixed rule, the paper's) on HalfCheetah-v4 |" in claims
+    assert "| Tab. 2: SMILE beats naive SPL (fixed 0.01, ours) on HalfCheetah-v4 |" in claims
     assert "| Checkpoint setup: SMILE beats RIL-Co on HalfCheetah-v4 |" in claims
 
 
@@ -601,7 +601,7 @@ def test_the_tab2_reading_names_the_tasks_still_at_2e6_and_where_d_empties(tmp_p
 
     from reproduction import render_docs
 
-    fixed = "| Tab. 2: naive SPL (fixed rule, the paper's)"
+    fixed = "| Tab. 2: naive SPL (fixed 0.01, ours)"
     committed = render_docs.MAIN.joinpath("claims.md").read_text().splitlines()
 
     def reading(early):  # the reading of the committed table with the fixed rule's rows of the tasks `early` at 2e6
