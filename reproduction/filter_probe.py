@@ -29,10 +29,9 @@ import torch
 from scipy import stats as sstats
 
 import smile
-from plumbing.below import provenance
 from plumbing import record
 from plumbing.record import ROOT
-from reproduction.replay import prepare
+from reproduction.replay import prepare, probe_args
 
 K_NEIGHBOURS, STATES_PER_TRAJ = 10, 50
 
@@ -294,10 +293,7 @@ def main(argv=None):
     a, rest = ap.parse_known_args(argv)
     if a.render:
         return render(a.render, a.root)
-    args = smile.parse_args(rest)
-    if not args.filtering or args.naive_spl:
-        ap.error("the probe takes apart the self-motivated filter: drop --no-filter / --naive-spl")
-    until, commit = args.iterations, provenance.git_commit()  # the code that runs, taken before the long part
+    args, until, commit = probe_args(ap, rest)
     data, passes = replay(args, until)
     if not passes:
         ap.error(f"no filter pass before iteration {until} (one every --filter-every {args.filter_every})")

@@ -26,10 +26,9 @@ import torch
 from scipy import stats as sstats
 
 import smile
-from plumbing.below import provenance
 from plumbing import record
 from plumbing.record import ROOT
-from reproduction.replay import prepare
+from reproduction.replay import prepare, probe_args
 
 BLOCK, Z = 25, 2.0  # batch means over 25 consecutive steps; |z| >= 2 counts as decided
 BC_ITERATIONS, BC_BATCH = 5000, 256
@@ -257,10 +256,7 @@ def main(argv=None):
         write_judgement(verdicts, out / "mechanism.md")
         print(f"wrote {record.repo_path(out / 'mechanism.md')} from {len(probes)} probe(s)", file=sys.stderr)
         return verdicts
-    args = smile.parse_args(rest)
-    if not args.filtering or args.naive_spl:
-        ap.error("the probe takes apart the self-motivated filter: drop --no-filter / --naive-spl")
-    until, commit = args.iterations, provenance.git_commit()  # the code that runs, taken before the long part
+    args, until, commit = probe_args(ap, rest)
     data, passes = replay(args, until)
     if not passes:
         ap.error(f"no filter pass before iteration {until} (one every --filter-every {args.filter_every})")

@@ -11,6 +11,7 @@ import torch
 
 import smile
 from plumbing import record
+from plumbing.below import provenance
 from smile import seed_everything
 
 
@@ -28,6 +29,15 @@ def prepare(args, select=None) -> tuple:
     state = smile.TrainState(args, obs_all.shape[1], act_all.shape[1], len(train["traj_lengths"]), len(obs_all),
                              torch.device("cpu"), obs_stats)
     return env, data, train, state, tensors
+
+
+def probe_args(ap, rest) -> tuple:
+    """(args, iterations, commit) of a probe that replays the self-motivated filter: smile.py's flags, the filter on,
+    the code's commit taken before the long part."""
+    args = smile.parse_args(rest)
+    if not args.filtering or args.naive_spl:
+        ap.error("the probe takes apart the self-motivated filter: drop --no-filter / --naive-spl")
+    return args, args.iterations, provenance.git_commit()
 
 
 def load_dataset(source, env, extra=(), allow_env_mismatch=False, strict=False) -> dict:
