@@ -581,12 +581,12 @@ def train(args: Args, state: TrainState, obs_all, act_all, traj_id, hooks: Hooks
     return "finished"
 
 
-# --- The command line: one flag per field of Args, in groups ------------------------------------------
+# ============ Above: the method (Alg. 1-2). Below: the frame a run of `python smile.py` needs, and no more ============
+# --- The command line: one flag per field of Args, in groups ---------------------------------------------------
 GROUPS = {"paper": "the paper's hyperparameters", "ablations": "the paper's ablations and our options",
           "run": "data and run"}
-RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf,
-          ">=1": lambda v: v >= 1, "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1,
-          "seed": lambda v: 0 <= v < 2**32}
+RANGES = {">0": lambda v: v > 0 and math.isfinite(v), ">=0": lambda v: 0 <= v < math.inf, ">=1": lambda v: v >= 1,
+          "[0,1)": lambda v: 0 <= v < 1, "[0,1]": lambda v: 0 <= v <= 1, "seed": lambda v: 0 <= v < 2**32}
 EXAMPLES = """examples:
   python smile.py --env HalfCheetah-v4                    # the paper's defaults on data/HalfCheetah-v4/noise.npz
   python smile.py --env HalfCheetah-v4 --iterations 5000  # a first look: two evaluations, one filter pass
@@ -614,12 +614,11 @@ def check_args(args: Args):
 
 
 def check_env_id(env_id: str | None, what: str = "--env"):
-    """A plain task id Name-vN (never 'module:Name', which would make gymnasium import the module); pre-v4 MuJoCo
-    ids are refused before gymnasium's own (confusing) error about gymnasium-robotics."""
+    """A plain task id Name-vN (never 'module:Name', which makes gymnasium import the module); a pre-v4 MuJoCo id is
+    refused before gymnasium's (confusing) error about gymnasium-robotics."""
     if env_id is not None and not re.fullmatch(r"[A-Za-z][\w.\-/]*-v\d+", env_id):
         raise ValueError(f"{what} {env_id!r} is not a task id of the form Name-vN (e.g. {ENVS[0]})")
-    m = re.fullmatch(r"(.+)-v([0-3])", env_id or "")
-    if m and m.group(1) in {e.split("-")[0] for e in ENVS}:
+    if (m := re.fullmatch(r"(.+)-v([0-3])", env_id or "")) and m.group(1) in {e.split("-")[0] for e in ENVS}:
         raise ValueError(f"{what} {env_id}: this implementation uses the MuJoCo -v4 tasks (try {m.group(1)}-v4)")
 
 
@@ -631,31 +630,28 @@ def check_device(device: str):
 
 
 def parse_args(argv=None, cls=None, description=None, groups=GROUPS, epilog=None):
-    """argparse from the dataclass `cls` (default Args), one flag per field in its group's section: a boolean on by
-    default is --flag/--no-flag (metadata "flag" may name it), one off by default is --flag. A ValueError from
-    cls.__post_init__ (a value out of range) is a usage error: exit 2."""
-    cls, width = cls or Args, shutil.get_terminal_size((120, 24)).columns
+    """argparse from the dataclass `cls` (default Args): one flag per field, in its group's section; a boolean on by
+    default is --flag/--no-flag (metadata "flag" may name it). A value out of range is a usage error: exit 2."""
+    cls = cls or Args
     parser = argparse.ArgumentParser(
         description=description or " ".join(__doc__.split("\n\n")[1].split(". ")[1].split()) + ".",
         epilog=epilog or (EXAMPLES if cls is Args else None), usage="%(prog)s [--dataset D.npz] [--env ENV] [options]"
         if cls is Args else None, formatter_class=lambda prog: argparse.RawDescriptionHelpFormatter(
-            prog, max_help_position=34, width=width))
+            prog, max_help_position=34, width=shutil.get_terminal_size((120, 24)).columns))
     sections = {key: parser.add_argument_group(title) for key, title in groups.items()}
     for f in fields(cls):
-        flag = f"--{(f.metadata.get('flag') or f.name).replace('_', '-')}"
-        group = sections[f.metadata.get("group", "paper")]
-        shown = f"{f.default:g}" if isinstance(f.default, float) else str(f.default)
+        kind, choices, shown = f.type.split(" ")[0], f.metadata.get("choices"), f"{f.default:g}" if isinstance(
+            f.default, float) else str(f.default)
         default = "" if f.default is None or f.default is False or f"{shown})" in f.metadata["help"] else \
             f" (default: {shown})"  # each default shown once: where the help cites it, not again
         kw = {"default": f.default, "dest": f.name, "help": f.metadata["help"].replace("%", "%%") + default}
-        if f.type == "bool":
-            group.add_argument(flag, action=argparse.BooleanOptionalAction if f.default else "store_true", **kw)
-        elif f.type == "tuple":
-            group.add_argument(flag, type=float, nargs="+", metavar="X", **kw)
+        if kind == "bool":
+            kw["action"] = argparse.BooleanOptionalAction if f.default else "store_true"
         else:
-            kind = f.type.split(" ")[0]
-            group.add_argument(flag, type={"int": int, "float": float, "str": str}[kind], choices=f.metadata.get("choices"),
-                               metavar=None if f.metadata.get("choices") else {"int": "N", "float": "X"}.get(kind, "S"), **kw)
+            kw.update(type={"int": int, "float": float, "str": str, "tuple": float}[kind], choices=choices, nargs="+"
+                      if kind == "tuple" else None, metavar=None if choices else {"str": "S", "int": "N"}.get(kind, "X"))
+        flag = f"--{(f.metadata.get('flag') or f.name).replace('_', '-')}"
+        sections[f.metadata.get("group", "paper")].add_argument(flag, **kw)
     try:
         return cls(**vars(parser.parse_args(argv)))
     except ValueError as e:
@@ -669,63 +665,51 @@ def fail(message: str, code: int = 1):
     raise SystemExit(code)
 
 
-def to_devnull(stream):
-    """Point a stream whose reader has gone at /dev/null: nothing more reaches the closed pipe."""
-    null = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(null, stream.fileno())
-    os.close(null)
-
-
-def say(line: str):
-    """A line on stdout; when stdout is closed (`| head`), one note on stderr and the run goes on without it."""
-    try:
-        print(line, flush=True)
-    except BrokenPipeError:
-        to_devnull(sys.stdout)
-        print("note: stdout is closed; the run goes on (its progress is in its folder's progress.csv)", file=sys.stderr)
-
-
 class GoesOnWhenClosed:
-    """stderr for the command line: when its reader goes away too (`2>&1 | head`), the write that finds the pipe
-    closed points it at /dev/null, and the run goes on (tqdm's bar and the notes write here)."""
+    """stdout or stderr of the command line, whose reader cannot stop or hang the run: when it has gone (`| head`)
+    the stream is pointed at /dev/null; a pipe is written without blocking, so a full one (`| less`, not scrolled)
+    drops the line instead of holding the run, and SIGTERM or Ctrl-C stop it at once."""
+
     def __init__(self, stream):
         self.stream = stream
+        if stat.S_ISFIFO(os.fstat(stream.fileno()).st_mode):
+            os.set_blocking(stream.fileno(), False)
 
     def write(self, text):
-        try:
-            return self.stream.write(text)
-        except BrokenPipeError:
-            to_devnull(self.stream)
-            return len(text)
+        return self.flush(text) or len(text)
 
-    def flush(self):
+    def flush(self, text=None):
         try:
-            self.stream.flush()
+            self.stream.flush() if text is None else self.stream.write(text)
+        except BlockingIOError:  # a full pipe: what did not fit is dropped
+            pass
         except BrokenPipeError:
-            to_devnull(self.stream)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self.stream.fileno())
+            os.close(null)
+            if self.stream is sys.__stdout__:
+                print("note: stdout is closed; the run goes on (its progress is in progress.csv)", file=sys.stderr)
 
     def __getattr__(self, name):  # fileno, isatty, encoding: the stream's own
         return getattr(self.stream, name)
 
 
-# --- The data set: collect_demos.py's .npz, checked before anything is written ------------------------
+# --- The data set: collect_demos.py's .npz, checked before anything is written ----------------------------------
 DATA_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "traj_lengths")
 IMPLAUSIBLE = 1e6  # an observation beyond this is a glitch or another unit: no MuJoCo task's state reaches it
 
 
 def open_data(args, extra=()) -> tuple:
-    """Step 1 of a run: the data set and its task, both checked; resolves --env, --dataset and --out. `extra`: the
+    """Step 1 of a run: the task and the data set, both checked; resolves --env, --dataset and --out. `extra`: the
     per-trajectory keys a caller reads besides (the baselines' labels)."""
     if args.dataset is None and args.env is None:
         fail("pass --dataset D.npz (made by: python collect_demos.py --env ENV), or --env ENV to read "
              "data/ENV/noise.npz", 2)
     env = make_env(args.env) if args.env else None  # a task that cannot be made: said before the data is read
     if args.dataset is None:
-        args.dataset = str(Path("data") / args.env / "noise.npz")
-        maker = Path(__file__).resolve().parent / "collect_demos.py"
+        args.dataset, maker = str(Path("data") / args.env / "noise.npz"), Path(__file__).resolve().parent / "collect_demos.py"
         if not Path(args.dataset).exists() and maker.is_file():  # in the repository: made first, as the README says
-            print(f"no data set at {args.dataset}: making it with python collect_demos.py --env {args.env}",
-                  file=sys.stderr)
+            print(f"no data set at {args.dataset}: making it with python collect_demos.py --env {args.env}", file=sys.stderr)
             if subprocess.run([sys.executable, str(maker), "--env", args.env, "--out", args.dataset]).returncode:
                 fail(f"collect_demos.py could not make {args.dataset} (its error is above)")
     if not (str(args.dataset).startswith("minari:") or Path(args.dataset).suffix in (".hdf5", ".h5")
@@ -745,6 +729,38 @@ def open_data(args, extra=()) -> tuple:
     return env, {**dict.fromkeys(extra), **check_demonstrations(data, env, args.dataset, data_env)}
 
 
+def read_demonstrations(source, extra=()) -> dict:
+    """A data set's arrays (no pickles) and the SHA-256 of the very bytes they came from. In the repository
+    plumbing/below/formats.py reads it (the .npz headers checked before any array is read; Minari ids, D4RL .hdf5);
+    alone, np.load reads an .npz. Any problem: one line."""
+    keys, other = (*DATA_KEYS, "env_id", "expert_return", *extra), str(source).startswith("minari:") or \
+        Path(source).suffix in (".hdf5", ".h5")
+    try:
+        from plumbing.below import formats
+    except ImportError:
+        formats = other and fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/below/formats.py of "
+                                 f"the repository; this file alone reads .npz files", 2)
+    try:
+        if formats:
+            return formats.read(source, keys)
+        raw = read_regular(source, follow=True)  # one read: the hash is of the bytes the arrays come from
+        with np.load(io.BytesIO(raw), allow_pickle=False) as f:
+            return {**{k: f[k] for k in f.files if k in keys}, "sha256": hashlib.sha256(raw).hexdigest()}
+    except (ValueError, OSError, EOFError, KeyError, MemoryError, zipfile.BadZipFile, zlib.error) as e:
+        fail(str(e) if other and isinstance(e, ValueError) else f"cannot read {source}: not a complete .npz data set "
+             f"({type(e).__name__}: {str(e)[:200].splitlines()[0] if str(e) else ''})")  # Minari's and HDF5's own line
+
+
+def recorded_env(data: dict, source) -> str | None:
+    """The task id a data set records (env_id), checked to be a plain id (one line, exit 1, if not), or None."""
+    if (env_id := data.get("env_id")) is not None and not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
+        fail(f"{source}: env_id must be one string, not {np.asarray(env_id).dtype} of shape {np.shape(env_id)}")
+    try:
+        return None if env_id is None else check_env_id(str(env_id), f"{source} records the env id") or str(env_id)
+    except ValueError as e:
+        fail(str(e))
+
+
 def check_task(data_env: str | None, env_id: str, source, allow_env_mismatch: bool = False):
     """A data set recorded for another task (another version of the same task is the same task) is refused, one line
     and exit 1, unless allow_env_mismatch."""
@@ -753,65 +769,23 @@ def check_task(data_env: str | None, env_id: str, source, allow_env_mismatch: bo
              f"train on it anyway")
 
 
-def read_demonstrations(source, extra=()) -> dict:
-    """The arrays of a data set, no pickles. In the repository plumbing/below/formats.py reads it (.npz headers checked
-    before any array is read; Minari ids and D4RL .hdf5 files); alone, np.load reads an .npz. Any problem: one line."""
-    keys = (*DATA_KEYS, "env_id", "expert_return", *extra)
-    try:
-        from plumbing.below import formats
-    except ImportError:
-        formats = None
-    if formats is None and (str(source).startswith("minari:") or Path(source).suffix in (".hdf5", ".h5")):
-        fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/below/formats.py of the repository; this "
-             f"file alone reads .npz files", 2)
-    try:
-        if formats is not None:
-            return formats.read(source, keys)
-        raw = read_regular(source, follow=True)  # one read: the hash is of the bytes the arrays come from
-        with np.load(io.BytesIO(raw), allow_pickle=False) as f:
-            return {**{k: f[k] for k in f.files if k in keys}, "sha256": hashlib.sha256(raw).hexdigest()}
-    except ValueError as e:
-        if formats is not None and Path(source).suffix != ".npz":  # Minari's and HDF5's own line
-            fail(str(e))
-        error = e
-    except (OSError, EOFError, KeyError, MemoryError, zipfile.BadZipFile, zlib.error) as e:
-        error = e
-    fail(f"cannot read {source}: not a complete .npz data set ({type(error).__name__}: "
-         f"{str(error)[:200].splitlines()[0] if str(error) else ''})")
-
-
-def recorded_env(data: dict, source) -> str | None:
-    """The task id a data set records (env_id), checked to be a plain id (one line, exit 1, if not), or None."""
-    if "env_id" not in data:
-        return None
-    env_id = data["env_id"]
-    if not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
-        fail(f"{source}: env_id must be one string, not {np.asarray(env_id).dtype} of shape {np.shape(env_id)}")
-    try:
-        check_env_id(str(env_id), f"{source} records the env id")
-    except ValueError as e:
-        fail(str(e))
-    return str(env_id)
-
-
 def check_demonstrations(data, env, source, data_env=None) -> dict:
     """The arrays checked against env's spaces: shapes, whole lengths that sum to the rows, finite float32 values of a
     plausible scale. Returns them with env_id and expert_return (None if absent); a problem is one line, exit 1."""
     if missing := [k for k in DATA_KEYS if k not in data]:
         fail(f"{source} lacks {missing}; expected the collect_demos.py format")
-    env_id, (obs, act, lengths) = env.spec.id, (data[k] for k in ("observations", "actions", "traj_lengths"))
-    obs_dim, act_dim, N = env.observation_space.shape[0], env.action_space.shape[0], len(obs)
-    if obs.shape != (N, obs_dim) or act.shape != (N, act_dim):
-        fail(f"{source} has observations {obs.shape} and actions {act.shape}, but {env_id} needs (N, {obs_dim}) "
-             f"and (N, {act_dim})" + (f" (the file was made for {data_env})" if data_env else ""))
+    obs, act, lengths, N = data["observations"], data["actions"], data["traj_lengths"], len(data["observations"])
+    if obs.shape != (N, *env.observation_space.shape) or act.shape != (N, *env.action_space.shape):
+        fail(f"{source} has observations {obs.shape} and actions {act.shape}, but {env.spec.id} needs (N, "
+             f"{env.observation_space.shape[0]}) and (N, {env.action_space.shape[0]})" +
+             (f" (the file was made for {data_env})" if data_env else ""))
     if bad := [k for k in ("rewards", "terminals", "timeouts") if data[k].shape != (N,)]:
         fail(f"{source}: {bad[0]} has shape {data[bad[0]].shape}, expected ({N},)")
     if lengths.ndim != 1 or len(lengths) == 0:
         fail(f"{source} holds no trajectory (traj_lengths has shape {lengths.shape})")
     if lengths.dtype.kind not in "biuf" or not np.all(np.isfinite(lengths)) or np.any(lengths != np.round(lengths)):
         fail(f"{source}: traj_lengths must be whole numbers")
-    whole = [int(n) for n in lengths.tolist()]  # Python ints: a sum that cannot overflow
-    if min(whole) < 1 or sum(whole) != N:
+    if min(whole := [int(n) for n in lengths.tolist()]) < 1 or sum(whole) != N:  # Python ints: a sum cannot overflow
         fail(f"{source}: traj_lengths sum to {sum(whole)} (min {min(whole)}), not N = {N} transitions of >= 1 step")
     if N < 2:
         fail(f"{source} holds {N} transition: the observations' standard deviation needs at least 2")
@@ -824,10 +798,9 @@ def check_demonstrations(data, env, source, data_env=None) -> dict:
         if bad := int(np.size(data[k]) - np.isfinite(data[k]).sum()):
             fail(f"{source}: {k} holds {bad} values that are not finite in float32 (NaN, inf, or beyond +-3.4e38)")
     if rows := int((np.abs(data["observations"]) > IMPLAUSIBLE).any(1).sum()):
-        fail(f"{source}: {rows} rows hold observations beyond +-{IMPLAUSIBLE:g}, no plausible scale for {env_id}: "
+        fail(f"{source}: {rows} rows hold observations beyond +-{IMPLAUSIBLE:g}, no plausible scale for {env.spec.id}: "
              f"they would set the standardisation of every row; fix or drop them")
-    expert = data.get("expert_return")
-    if expert is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
+    if (expert := data.get("expert_return")) is not None and not (np.shape(expert) == () and np.asarray(expert).dtype.kind in "fiu"):
         fail(f"{source}: expert_return must be one number, not {np.asarray(expert).dtype} of shape {np.shape(expert)}")
     return {**data, "env_id": data_env, "expert_return": float(expert) if expert is not None and np.isfinite(expert) else None}
 
@@ -839,9 +812,9 @@ def as_tensors(data: dict, device):
     return torch.as_tensor(data["observations"], device=device), torch.as_tensor(data["actions"], device=device), traj_id
 
 
-# --- The task and its evaluation: deterministic episodes, the same start states at every evaluation ------
+# --- The task and its evaluation: deterministic episodes, the same start states at every evaluation ------------
 def make_env(env_id: str, **kwargs):
-    """gym.make of a flat continuous (Box) task, or one line and exit 2. MuJoCo's warnings about a task's XML
+    """gym.make of a flat continuous (Box) task, or one line and exit 2; MuJoCo's warnings about a task's XML
     ('settotalmass') become one note instead of one per env."""
     warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
     import mujoco  # gymnasium[mujoco]
@@ -852,9 +825,7 @@ def make_env(env_id: str, **kwargs):
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:
         fail(f"unknown environment {env_id!r} ({str(e).splitlines()[0]}); try one of {', '.join(ENVS)}", 2)
-    box = gym.spaces.Box
-    if not (isinstance(env.observation_space, box) and isinstance(env.action_space, box)
-            and len(env.observation_space.shape) == 1 and len(env.action_space.shape) == 1):
+    if not all(isinstance(s, gym.spaces.Box) and len(s.shape) == 1 for s in (env.observation_space, env.action_space)):
         fail(f"--env {env_id} has observations {env.observation_space} and actions {env.action_space}; these methods "
              f"need flat continuous (Box) spaces, as the MuJoCo tasks have: try one of {', '.join(ENVS)}", 2)
     return env
@@ -869,8 +840,7 @@ def note(line: str, told=set()):
 
 def episode_limit(env_id: str, max_steps: int) -> int:
     """The task's own time limit (Reacher: 50), capped at max_steps (1000)."""
-    limit = gym.spec(env_id).max_episode_steps
-    return min(limit, max_steps) if limit else max_steps
+    return min(gym.spec(env_id).max_episode_steps or max_steps, max_steps)
 
 
 def make_eval_envs(env_id: str, episodes: int, max_episode_steps: int) -> list:
@@ -897,7 +867,7 @@ def evaluate(policy, envs: list, device, seed: int = EVAL_SEED) -> np.ndarray:
     return np.array(returns)
 
 
-# --- The run folder: one writer, state.pt its one commit point -------------------------------------------
+# --- The run folder: one writer, state.pt its one commit point, every other file rendered from it ---------------
 PROGRESS = ["iteration", "samples", "return_mean", "return_std", "n_trajectories", "n_transitions",
             "denoiser_loss", "policy_loss", "wall_s"]  # one row per evaluation, every method
 FILTER_LOG = ["iteration", "traj_index", "predicted_t", "kept", "applied"]  # one row per trajectory per filter pass
@@ -916,23 +886,18 @@ def csv_text(header, rows) -> str:
 
 def strict_json(obj) -> str:
     """JSON with null for NaN/inf (json.dumps would write the invalid token NaN)."""
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        return {k: clean(v) for k, v in x.items()} if isinstance(x, dict) else (
-            [clean(v) for v in x] if isinstance(x, (list, tuple)) else x)
+    clean = lambda x: None if isinstance(x, float) and not math.isfinite(x) else {k: clean(v) for k, v in x.items()} \
+        if isinstance(x, dict) else [clean(v) for v in x] if isinstance(x, (list, tuple)) else x  # noqa: E731
     return json.dumps(clean(obj), indent=1, allow_nan=False) + "\n"
 
 
 def torch_bytes(obj) -> bytes:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
+    torch.save(obj, buf := io.BytesIO())
     return buf.getvalue()
 
 
 def npz_bytes(**arrays) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    np.savez(buf := io.BytesIO(), **arrays)
     return buf.getvalue()
 
 
@@ -966,57 +931,42 @@ def read_regular(path, dir_fd=None, follow=False) -> bytes:
 
 
 class RunFolder:
-    """One run's folder, opened once: every file is read and written through the folder's descriptor, so a rename
-    or a replaced path never sends a write elsewhere; one writer, by an exclusive flock on that descriptor (no lock
-    file to remove or to replace by a link); each file whole, by a temporary and os.replace. state.pt is the run:
-    written last at every save, the other files are rendered from it. A finished run is never overwritten without
-    --force, nor an unfinished run of another configuration; an unfinished run of the same one is resumed."""
-
+    """One run's folder, opened once: every file is read and written through the folder's descriptor (a renamed or
+    replaced path never sends a write elsewhere); one writer, by an exclusive flock on it; each file whole, by a
+    temporary and os.replace. A finished run is never overwritten without --force, nor an unfinished run of another
+    configuration, nor a run's files without the state.pt to resume them; an unfinished run of the same one resumes."""
     FILES = ("config.json", "progress.csv", "filter.csv", "eval.npz", "model.pt", "state.pt", "summary.json")
     IGNORED = {"out", "device", "threads", "force", "tensorboard"}  # config keys that do not change the computation
 
     def __init__(self, out, config: dict, force: bool = False, extra_files=()):
-        self.out, self.resume, self.files = Path(out), False, (*self.FILES, *extra_files)
-        made = not self.out.exists()
+        self.out, self.resume, self.files, self.fd = Path(out), False, (*self.FILES, *extra_files), None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             self.fd = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
-        except OSError as e:
-            fail(f"cannot use --out {out}: {e.strerror or e}", 2)
-        try:
-            self.lock()
-        except BaseException:  # another run's folder, or no locks: left as it is
-            self.close()
-            raise
+            for _ in range(10):  # retried for half a second: a look by another process (a shared lock) is brief
+                with contextlib.suppress(BlockingIOError):
+                    fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                time.sleep(0.05)
+            else:
+                self.close()  # another run's folder: left as it is
+                fail(f"{self.out} is in use by another run: wait for it to end, or choose another --out", 2)
+        except OSError as e:  # a read-only parent or a file in the way; or ENOLCK, a file system without locks
+            locking = self.close()
+            fail(f"cannot lock {self.out} ({e.strerror}): one writer cannot be ensured there; use a local --out"
+                 if locking else f"cannot use --out {out}: {e.strerror or e}", 2)
         try:
             self.open(config, force)
         except BaseException:
-            if made:  # a folder this start made and could not use (a full disk): removed if empty, under the lock
-                with contextlib.suppress(OSError):
-                    os.rmdir(self.out)
             self.close()
             raise
 
-    def lock(self):
-        """The exclusive flock, retried for half a second: a look by another process (a shared lock, given back at
-        once) must not refuse the run."""
-        for _ in range(10):
-            try:
-                return fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                time.sleep(0.05)
-            except OSError as e:  # ENOLCK: a file system without locks
-                fail(f"cannot lock {self.out} ({e.strerror}): one writer cannot be ensured there; use a local --out", 2)
-        fail(f"{self.out} is in use by another run: wait for it to end, or choose another --out", 2)
-
     def open(self, config: dict, force: bool):
         names = [f for f in self.files if self.kind(f) is not None]
-        if names and force:
-            for f in (*names, *(f".tmp-{n}" for n in self.files)):
-                self.remove(f)
-        elif names:
-            summary = self.read_json("summary.json")
-            status = summary.get("status") if isinstance(summary, dict) else None
+        for f in (*names, *(f".tmp-{n}" for n in self.files)) if force else ():
+            self.remove(f)
+        if names and not force:
+            status = (summary := self.read_json("summary.json")) and isinstance(summary, dict) and summary.get("status")
             if isinstance(status, str) and status != "interrupted":
                 fail(f"{self.out} holds a run that ended with status {status!r}; pass --force to start it over "
                      f"or choose another --out", 2)
@@ -1024,61 +974,59 @@ class RunFolder:
                 fail(f"{self.out} holds an unfinished run of another configuration (differs in: {', '.join(diff)}); "
                      f"pass --force to start it over or choose another --out", 2)
             self.resume = self.kind("state.pt") is not None
-            if not self.resume and (saved := sorted(set(names) - {"config.json", "summary.json"})):  # not their state
+            if not self.resume and (saved := sorted(set(names) - {"config.json", "summary.json"})):
                 fail(f"{self.out} holds a run's files ({', '.join(saved)}) but no state.pt to resume from; pass --force "
                      f"to start it over or choose another --out", 2)
         if not self.resume:
             self.write("config.json", strict_json(config))
 
-    def close(self):
-        """Give up the folder: closing its descriptor drops the lock, and another process may write there."""
-        if getattr(self, "fd", None) is not None:
+    def close(self) -> bool:
+        """Give up the folder: closing its descriptor drops the lock. Whether it was open."""
+        if opened := self.fd is not None:
             os.close(self.fd)
         self.fd = None
+        return opened
 
     @classmethod
     def differences(cls, old, new) -> list:
+        """Config keys that differ; the data set is the same when its SHA-256 is (not the path it was spelled with)."""
         if not isinstance(old, dict):
             return ["config.json (missing or unreadable)"]
-        # the data set is the same when its SHA-256 is: the path it was spelled with (../d.npz) does not count
         keys = (set(old) | set(new)) - cls.IGNORED - {"argv", "git_commit", "device_used", "versions", "dataset"}
         return sorted(k for k in keys if json.dumps(old.get(k)) != json.dumps(new.get(k)))
 
     def kind(self, name) -> str | None:
         """'file', 'other' (a link, a folder, a device...) or None (absent), never following a link."""
         try:
-            mode = os.stat(name, dir_fd=self.fd, follow_symlinks=False).st_mode
+            return "file" if stat.S_ISREG(os.stat(name, dir_fd=self.fd, follow_symlinks=False).st_mode) else "other"
         except FileNotFoundError:
             return None
-        return "file" if stat.S_ISREG(mode) else "other"
 
     def remove(self, name):
-        if self.kind(name) is None:
-            return
         try:
             os.unlink(name, dir_fd=self.fd)
         except (IsADirectoryError, PermissionError):  # a folder (Linux says EPERM)
             shutil.rmtree(name, dir_fd=self.fd)
+        except FileNotFoundError:
+            pass
 
     def read(self, name) -> bytes:
         return read_regular(name, self.fd)
 
     def read_json(self, name):
         """The parsed file, or None if it is missing, not a regular file, truncated or not JSON."""
-        try:
+        with contextlib.suppress(ValueError):
             return json.loads(self.read(name))
-        except ValueError:
-            return None
 
     def write(self, name, data: bytes | str):
         """data into `name`, whole: a temporary in the folder, then os.replace; an OSError (a full disk) leaves the
         files as the last whole save left them."""
-        tmp, raw = f".tmp-{name}", data.encode() if isinstance(data, str) else data
+        tmp = f".tmp-{name}"
         try:
             self.remove(tmp)  # one writer: a temporary here is a leftover of a killed one, or something planted
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644, dir_fd=self.fd)
-            with os.fdopen(fd, "wb") as f:
-                f.write(raw)
+            with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644, dir_fd=self.fd),
+                           "wb") as f:
+                f.write(data.encode() if isinstance(data, str) else data)
             if self.kind(name) == "other":
                 self.remove(name)  # a folder or a link where the run keeps its file: the run's file replaces it
             os.replace(tmp, name, src_dir_fd=self.fd, dst_dir_fd=self.fd)
@@ -1095,14 +1043,11 @@ class RunFolder:
             return load_torch(self.read("state.pt"), "state.pt")
         except ValueError as e:
             print(f"warning: {e}; starting {self.out} over", file=sys.stderr)
-            return None
 
     def save(self, files: dict, state=None):
         """One save: each of `files` ({name: bytes or text}) whole, then state.pt (a dict), the commit point."""
-        for name, data in files.items():
+        for name, data in {**files, **({"state.pt": torch_bytes(state)} if state is not None else {})}.items():
             self.write(name, data)
-        if state is not None:
-            self.write("state.pt", torch_bytes(state))
 
 
 def rendered_files(saved: dict, args: Args, obs_dim: int, act_dim: int) -> dict:
@@ -1116,7 +1061,7 @@ def rendered_files(saved: dict, args: Args, obs_dim: int, act_dim: int) -> dict:
                                      "obs_dim": obs_dim, "act_dim": act_dim, "args": asdict(args)})}
 
 
-# --- Signals: each end a run as an interruption, at its last save ------------------------------------------
+# --- Signals: each ends a run as an interruption, at its last save; what a run records of itself ----------------
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1)  # Ctrl-C, kill, a closed
 # terminal or ssh session, Ctrl-\, a scheduler's warning
 
@@ -1130,8 +1075,8 @@ class Interrupted(BaseException):
 
 
 def stop_on_signals() -> dict:
-    """From now on SIGNALS raise Interrupted, once: the stop that follows is not interrupted again.
-    Returns the handlers it replaced, which main puts back at its end (a notebook keeps its Ctrl-C)."""
+    """From now on SIGNALS raise Interrupted, once (the stop that follows is not interrupted again). Returns the
+    handlers it replaced, which main puts back at its end (a notebook keeps its Ctrl-C)."""
     def interrupt(signum, frame):
         ignore_signals()
         raise Interrupted(signum)
@@ -1143,23 +1088,6 @@ def ignore_signals():
         signal.signal(s, signal.SIG_IGN)
 
 
-@contextlib.contextmanager
-def signals_held():
-    """One of SIGNALS inside the block is raised at its end, by the handler it found. Blocking the signals in the
-    main thread is not enough: another thread of the process may take one, and its handler then runs in the main
-    thread anyway, wherever that is."""
-    held = []
-    found = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in SIGNALS}
-    try:
-        yield
-    finally:
-        for s, handler in found.items():
-            signal.signal(s, handler)
-        if held and callable(found[held[0]]):
-            found[held[0]](held[0], None)
-
-
-# --- What a run records of itself ---------------------------------------------------------------------------
 def seed_everything(seed: int):
     """random, numpy and torch's global generators (torch's draws the initial weights)."""
     random.seed(seed)
@@ -1175,11 +1103,11 @@ def run_config(args, device, dataset_sha256: str, **extra) -> dict:
     """config.json: every argument, the SHA-256 of the data set's bytes that were read, the command line; in the
     repository also the code's commit and the versions (plumbing/below/provenance.py)."""
     try:
-        from plumbing.below import provenance
+        from plumbing.below.provenance import record
     except ImportError:
-        provenance = None
-    return {**asdict(args), "dataset_sha256": dataset_sha256, "variant": args.variant, "argv": sys.argv,
-            **(provenance.record() if provenance else {}), "device_used": str(device), **extra}
+        record = dict
+    return {**asdict(args), "dataset_sha256": dataset_sha256, "variant": args.variant, "argv": sys.argv, **record(),
+            "device_used": str(device), **extra}
 
 
 def summary_of(args: Args, saved: dict | None, status: str, **extra) -> dict:
@@ -1188,8 +1116,7 @@ def summary_of(args: Args, saved: dict | None, status: str, **extra) -> dict:
     evals, kept = {it: np.asarray(r) for it, r in saved["evals"].items()}, saved.get("kept_traj")
     its = sorted(evals)
     means = [float(np.mean(evals[i])) for i in its]
-    best = int(np.argmax(means)) if its else None
-    kept = None if kept is None else torch.nonzero(kept).flatten().tolist()
+    best, kept = int(np.argmax(means)) if its else None, None if kept is None else torch.nonzero(kept).flatten().tolist()
     return {"status": status, "variant": args.variant, "env": args.env, "seed": args.seed,
             "final_return_mean": means[-1] if its else None,
             "final_return_std": float(np.std(evals[its[-1]])) if its else None,
@@ -1204,22 +1131,19 @@ def closing_line(result: dict, n_traj: int, expert_return: float | None, out) ->
     """How the run ended: final and best return, the expert's (if the data set records it), what is left of D, where."""
     if result.get("final_return_mean") is None:
         return f"{result['status']} before the first evaluation; wrote {out}"
-    line = (f"{result['status']} at iteration {result['iterations']} ({result['samples']:.2e} samples): final return "
-            f"{result['final_return_mean']:.1f} +- {result['final_return_std']:.1f}, best "
-            f"{result['best_return_mean']:.1f} (iteration {result['best_iteration']})")
-    if expert_return is not None:
-        line += f"; expert {expert_return:.1f}"
     left = result.get("n_trajectories_final")
-    return line + (f"; {left} of {n_traj} trajectories left" if left is not None else "") + f"; wrote {out}"
+    return (f"{result['status']} at iteration {result['iterations']} ({result['samples']:.2e} samples): final return "
+            f"{result['final_return_mean']:.1f} +- {result['final_return_std']:.1f}, best {result['best_return_mean']:.1f}"
+            f" (iteration {result['best_iteration']})" + (f"; expert {expert_return:.1f}" if expert_return is not None
+            else "") + (f"; {left} of {n_traj} trajectories left" if left is not None else "") + f"; wrote {out}")
 
 
-# --- One run of the command line, top to bottom ---------------------------------------------------------
+# --- One run of the command line, top to bottom ---------------------------------------------------------------
 def main(args: Args, restore_signals: bool = True) -> dict:
     """Train and evaluate one run in --out: config.json, then at every evaluation progress.csv, filter.csv, eval.npz,
     model.pt and, last, state.pt; at the end summary.json. An unfinished run there is resumed from its state.pt.
-    Exit 1 on divergence, 130 / 143 on SIGINT / SIGTERM (then the files are those of the last save). The caller's
-    signal handlers are put back at the end, but for the command line, whose process ends with the run (a second
-    signal then must not kill it with the default action)."""
+    Exit 1 on divergence or a failure, 128 + the signal's number on one of SIGNALS (the files are then those of the
+    last save). The caller's signal handlers are put back at the end, but for the command line's."""
     env, data = open_data(args)  # 1. the data set and its task, checked before anything is written
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)  # 2. seed: the initial weights below come from it
@@ -1229,15 +1153,15 @@ def main(args: Args, restore_signals: bool = True) -> dict:
     state = TrainState(args, obs_all.shape[1], act_all.shape[1], len(data["traj_lengths"]), len(obs_all), device, obs_stats)
     dims = (obs_all.shape[1], act_all.shape[1])
     eval_envs = make_eval_envs(args.env, args.eval_episodes, args.max_episode_steps)  # 3. the evaluation's episodes
-    if args.tensorboard and Path(args.tensorboard).exists() and not Path(args.tensorboard).is_dir():
-        fail(f"--tensorboard {args.tensorboard} is a file: it needs a folder (made if missing)", 2)
     if args.tensorboard:  # an extra of the repository, imported only for its flag
+        if Path(args.tensorboard).exists() and not Path(args.tensorboard).is_dir():
+            fail(f"--tensorboard {args.tensorboard} is a file: it needs a folder (made if missing)", 2)
         try:
             from plumbing.below.tensorboard import TensorBoard
         except ImportError:
             fail("--tensorboard needs plumbing/below/tensorboard.py of the repository and the tensorboard package", 2)
     config = run_config(args, device, data["sha256"])
-    folder, status, code, bar, board = None, "interrupted", 0, None, None
+    folder, status, code, bar, board, noted = None, "interrupted", 0, None, None, []
     handlers = stop_on_signals()  # from here on (MuJoCo has compiled its models) a signal ends the run at once
     try:
         folder = RunFolder(args.out, config, args.force)  # 4. the run folder: its lock, a resume or a start
@@ -1252,43 +1176,33 @@ def main(args: Args, restore_signals: bool = True) -> dict:
                 print(f"note: the run began with {began}, now threads {args.threads} on {device}: the rest of it will "
                       f"not be bit-exact with an uninterrupted run", file=sys.stderr)
             folder.save(rendered_files(saved, args, *dims))  # the other files, as the state has them
-        if args.tensorboard:
-            board = TensorBoard(args.tensorboard, PROGRESS, folder.resume)
+        board = TensorBoard(args.tensorboard, PROGRESS, folder.resume) if args.tensorboard else None
 
         def evaluate_and_print(state, policy):
             returns = evaluate(policy, eval_envs, device)
-            with tqdm.external_write_mode():
-                say(f"iter {state.iteration:7d}  samples {state.iteration * args.batch_size:.2e}  return "
-                    f"{returns.mean():8.1f} +- {returns.std():6.1f}  trajectories {int(state.kept_traj.sum())}")
+            bar.write(f"iter {state.iteration:7d}  samples {state.iteration * args.batch_size:.2e}  return "
+                      f"{returns.mean():8.1f} +- {returns.std():6.1f}  trajectories {int(state.kept_traj.sum())}",
+                      file=sys.stdout)
             return returns
 
         def save(state):
-            saved = state.state_dict()
-            folder.save(rendered_files(saved, args, *dims), saved)
+            folder.save(rendered_files(saved := state.state_dict(), args, *dims), saved)
             if board is not None:
                 board.write(state.progress)
 
-        with signals_held():  # a signal inside tqdm's constructor would leave half a bar
-            bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
-                       mininterval=2, smoothing=0.02)
+        bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
+                   mininterval=2, smoothing=0.02)
         advice = "the last finite weights are kept; check the data's scale or try a lower --lr"
-        noted = []  # the filter's diagnostic, once: its first pass is what a user needs to see
-
-        def note_once(line):
-            if line and not noted:
-                noted.append(bar.write(f"note: {line}", file=sys.stderr))
-
         hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
-                      log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr), note=note_once)
-        status = train(args, state, obs_all, act_all, traj_id, hooks)  # 5. Alg. 1
+                      log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr),
+                      note=lambda line: line and not noted and noted.append(bar.write(f"note: {line}", file=sys.stderr)))
+        status = train(args, state, obs_all, act_all, traj_id, hooks)  # 5. Alg. 1 (the filter's note: once)
         ignore_signals()  # the run is over: what is left is its summary
         if status == "diverged":
             save(state)  # the last finite weights and the log so far
-        code = int(status == "diverged")
-        saved = state.state_dict()
+        code, saved = int(status == "diverged"), state.state_dict()
     except Interrupted as stop:
-        code = stop.exit_code
-        saved = None if folder is None or folder.kind("state.pt") is None else folder.load_state()  # the last save
+        code, saved = stop.exit_code, None if folder is None or folder.kind("state.pt") is None else folder.load_state()
         if saved is not None:
             folder.save(rendered_files(saved, args, *dims))  # every file as the last save has it
         if bar is not None:
@@ -1305,12 +1219,9 @@ def main(args: Args, restore_signals: bool = True) -> dict:
                  f"command to resume")
         raise
     finally:
-        if bar is not None:
-            bar.close()
-        for e in eval_envs:
-            e.close()
-        if board is not None:
-            board.close()
+        for closing in (bar, board, *eval_envs):
+            if closing is not None:
+                closing.close()
     try:
         if folder is None:
             raise SystemExit(code)
@@ -1322,12 +1233,12 @@ def main(args: Args, restore_signals: bool = True) -> dict:
         for s, handler in handlers.items() if restore_signals else ():  # the caller's handlers again
             signal.signal(s, handler)
     if status != "interrupted":
-        say(closing_line(result, len(data["traj_lengths"]), data["expert_return"], folder.out))
+        print(closing_line(result, len(data["traj_lengths"]), data["expert_return"], folder.out), flush=True)
     if code:
         raise SystemExit(code)
     return result
 
 
 if __name__ == "__main__":
-    sys.stderr = GoesOnWhenClosed(sys.stderr)
+    sys.stdout, sys.stderr = GoesOnWhenClosed(sys.stdout), GoesOnWhenClosed(sys.stderr)
     main(parse_args(), restore_signals=False)

@@ -3,5 +3,5 @@ import sys
 from baselines.methods import main, parse_args
 from smile import GoesOnWhenClosed
 
-sys.stderr = GoesOnWhenClosed(sys.stderr)
+sys.stdout, sys.stderr = GoesOnWhenClosed(sys.stdout), GoesOnWhenClosed(sys.stderr)
 main(parse_args(), restore_signals=False)

@@ -154,8 +154,8 @@ class RunLog:
         self.evals[samples] = (iteration, returns)
         self.rows.append(smile.progress_row(iteration, samples, returns, n_traj, n_trans, float("nan"), loss,
                                                self.wall_s()))
-        smile.say(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
-                  f"  trajectories {n_traj}")  # a closed stdout (`| head`) leaves the run going, as smile.py's
+        print(f"{self.args.algo} samples {samples:.2e} return {returns.mean():8.1f} +- {returns.std():6.1f}"
+              f"  trajectories {n_traj}", flush=True)  # stdout is smile.GoesOnWhenClosed's: `| head` stops no run
         return returns
 
     def files(self, model=None) -> dict:
@@ -197,7 +197,7 @@ class RunLog:
         self.folder.write("summary.json", smile.strict_json(summary))
         self.folder.close()
         if status != "interrupted":
-            smile.say(smile.closing_line(summary, self.n_traj, self.expert_return, self.folder.out))
+            print(smile.closing_line(summary, self.n_traj, self.expert_return, self.folder.out), flush=True)
         return summary
 
 

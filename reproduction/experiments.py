@@ -698,6 +698,9 @@ def run_profile(profile: str, jobs: int = 1, only: str | None = None, address: s
     import ray
     from tqdm import tqdm
 
+    if profile not in PROFILES or not (isinstance(jobs, int) and jobs >= 1):  # the notebook's papermill parameters
+        raise SystemExit(f"run_profile: profile {profile!r} (one of {', '.join(PROFILES)}) and jobs {jobs!r} (a whole "
+                         f"number, at least 1)")
 
     adopt(profile)
     runs = [r for r in (plan(profile) if runs is None else runs) if only is None or only in r.name]
@@ -954,6 +957,24 @@ def estimate(profile: str, measured: str = "main3", only: str | None = None) -> 
         hours += h
         per_method[r.method] = per_method.get(r.method, 0.0) + h
     return {"core_hours": hours, "per_method": per_method, "measured_on": f"results/{measured}/runs"}
+
+
+def notebook_settings(environ=None) -> tuple:
+    """reproduce.ipynb's (PROFILE, JOBS, LAUNCH) from SMILE_PROFILE, SMILE_JOBS and SMILE_LAUNCH, checked as main()
+    checks --profile and --jobs: a bad value ends the cell with one line naming the variable (SystemExit)."""
+    env = os.environ if environ is None else environ
+    profile, jobs, launch = (env.get(k, d) for k, d in (("SMILE_PROFILE", "quick"), ("SMILE_JOBS", "2"),
+                                                         ("SMILE_LAUNCH", "1")))
+    if profile not in PROFILES:
+        raise SystemExit(f"SMILE_PROFILE={profile!r} is not a profile: use one of {', '.join(PROFILES)}")
+    if not (jobs.strip().isdigit() and int(jobs) >= 1):
+        raise SystemExit(f"SMILE_JOBS={jobs!r} must be a whole number of runs at a time, at least 1")
+    if launch not in ("0", "1"):
+        raise SystemExit(f"SMILE_LAUNCH={launch!r} must be 1 (launch the missing runs) or 0 (only draw what is there)")
+    if profile == "custom" and launch == "1":
+        raise SystemExit("SMILE_PROFILE=custom launches with the launcher's --source (python -m reproduction.experiments"
+                         " --profile custom --source ENV=DATASET); then draw it here with SMILE_LAUNCH=0")
+    return profile, int(jobs), launch == "1"
 
 
 def main(argv=None):

@@ -2,6 +2,7 @@
 minari.create_dataset_from_buffers, in a store of the test's own) and a D4RL-layout HDF5 file (made with h5py).
 Both train like the .npz of the same steps, and bad input is one line and exit 1 with nothing written."""
 
+import hashlib
 import json
 
 import h5py
@@ -63,7 +64,7 @@ def cli(store, *argv, script="smile.py"):
 
     from conftest import ROOT, command
 
-    env = {**os.environ, "MINARI_DATASETS_PATH": str(store[0])}
+    env = {**os.environ, **({"MINARI_DATASETS_PATH": str(store[0])} if store else {})}
     return subprocess.run([*command(script), *argv], capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
 
 
@@ -177,3 +178,37 @@ def test_the_launcher_takes_your_own_data_set(store, tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(store[0]))
     agg = summarize(tmp_path / "run")
     assert agg["dataset"] == f"minari:{DATASET_ID}" and len(agg["traj_returns"]) == 4 and agg["expert_return"] is None
+
+
+@pytest.mark.parametrize("kind", ["external storage", "virtual dataset", "external link"])
+def test_an_hdf5_array_kept_in_another_file_is_refused_in_one_line(tmp_path, kind):
+    """The run's recorded SHA-256 is of the .hdf5 file's bytes, read once: observations kept in another file (HDF5
+    external storage, a virtual dataset, an external link) would train on bytes the hash does not cover, and a FIFO
+    there would hang the run. Each is refused before any array is read; a plain copy of the same arrays is read."""
+    arrays = {"observations": np.zeros((10, 17)), "actions": np.zeros((10, 6)), "rewards": np.zeros(10),
+              "terminals": np.zeros(10), "timeouts": np.r_[np.zeros(9), 1.0]}
+    other, path = tmp_path / "other.h5", tmp_path / "d.hdf5"
+    with h5py.File(other, "w") as f:
+        f["observations"] = arrays["observations"]
+    with h5py.File(path, "w") as f:
+        for k, v in arrays.items():
+            if k != "observations":
+                f[k] = v
+        if kind == "external storage":
+            raw = tmp_path / "obs.bin"
+            arrays["observations"].tofile(raw)
+            f.create_dataset("observations", shape=(10, 17), dtype="f8", external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+        elif kind == "virtual dataset":
+            layout = h5py.VirtualLayout(shape=(10, 17), dtype="f8")
+            layout[:] = h5py.VirtualSource(str(other), "observations", shape=(10, 17))
+            f.create_virtual_dataset("observations", layout)
+        else:
+            f["observations"] = h5py.ExternalLink(str(other), "observations")
+    with pytest.raises(ValueError, match="observations keep their data in another file or place"):
+        formats.read_d4rl_hdf5(path)
+    res = cli(None, "--dataset", str(path), "--env", "HalfCheetah-v4", "--out", str(tmp_path / "run"), *TINY)
+    assert res.returncode == 1 and "keep their data in another file" in res.stderr and "Traceback" not in res.stderr
+    with h5py.File(path, "w") as f:
+        for k, v in arrays.items():
+            f[k] = v
+    assert formats.read_d4rl_hdf5(path)["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()

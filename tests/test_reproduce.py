@@ -657,3 +657,20 @@ def test_no_typed_result_numbers_no_dates_and_about_12000_words():
         assert not re.search(r"\b20\d\d-[01]\d-[0-3]\d\b", doc.read_text()), doc.name  # no diary
     words = sum(len(doc.read_text().split()) for doc in docs)
     assert words <= 12500, words
+
+
+@pytest.mark.parametrize("environ, message", [
+    ({"SMILE_JOBS": "0"}, "SMILE_JOBS='0' must be a whole number of runs at a time, at least 1"),
+    ({"SMILE_JOBS": "two"}, "SMILE_JOBS='two' must be"),
+    ({"SMILE_PROFILE": "papr"}, "SMILE_PROFILE='papr' is not a profile: use one of smoke, quick"),
+    ({"SMILE_LAUNCH": "yes"}, "SMILE_LAUNCH='yes' must be 1"),
+    ({"SMILE_PROFILE": "custom"}, "SMILE_PROFILE=custom launches with the launcher's --source")])
+def test_the_notebooks_environment_variables_are_checked_in_one_line_naming_the_variable(environ, message):
+    """SMILE_JOBS=0 once handed Ray no CPU (the notebook then waited forever), SMILE_JOBS=two and an unknown profile
+    ended in a bare ValueError or KeyError: each is now one line that names its variable, as the launcher's flags."""
+    with pytest.raises(SystemExit, match=re.escape(message)):
+        ex.notebook_settings(environ)
+    assert ex.notebook_settings({}) == ("quick", 2, True)
+    assert ex.notebook_settings({"SMILE_PROFILE": "main5", "SMILE_JOBS": "1", "SMILE_LAUNCH": "0"}) == ("main5", 1, False)
+    with pytest.raises(SystemExit, match="jobs 0"):
+        ex.run_profile("smoke", 0)  # papermill's parameters skip notebook_settings: run_profile checks them again

@@ -508,7 +508,9 @@ def test_a_signal_after_the_training_ends_lets_the_summary_be_written(tiny_datas
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # main puts the caller's handlers back
 
 
-def test_a_disk_full_at_the_start_leaves_no_folder(tiny_dataset, tmp_path, monkeypatch, capsys):
+def test_a_disk_full_at_the_start_leaves_a_folder_the_same_command_uses(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """The start's folder stays (empty: removing it would pull it from under a second starter), and the same
+    command, once there is room, starts the run there."""
     real = os.replace
 
     def full(src, dst, **kw):
@@ -520,7 +522,9 @@ def test_a_disk_full_at_the_start_leaves_no_folder(tiny_dataset, tmp_path, monke
     with pytest.raises(SystemExit) as e:
         smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))
     assert e.value.code == 1 and f"{os.strerror(errno.ENOSPC)} ({out / 'config.json'})" in capsys.readouterr().err
-    assert not out.exists()
+    assert list(out.iterdir()) == []
+    monkeypatch.setattr(os, "replace", real)
+    assert smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(out), *TINY]))["status"] == "finished"
 
 
 def test_no_locks_on_the_file_system_is_one_line(tiny_dataset, tmp_path, monkeypatch, capsys):
@@ -585,3 +589,36 @@ def test_odd_run_files_are_one_line_or_ignored(tiny_dataset, tmp_path, planted, 
         assert e.value.code == 2 and "config.json (missing or unreadable)" in capsys.readouterr().err
         argv.append("--force")
     assert smile.main(smile.parse_args(argv))["final_return_mean"] == want["final_return_mean"]
+
+
+@pytest.mark.parametrize("script", ["smile.py", "baselines"])
+def test_a_full_pipe_never_holds_the_run_and_sigterm_still_stops_it(tiny_dataset, tmp_path, script):
+    """`python smile.py ... 2>&1 | less`, never scrolled: stdout and stderr are one pipe that nobody reads. The run
+    goes on past the point where the pipe is full (its writes drop what does not fit instead of blocking), and a
+    SIGTERM then ends it as an interruption, exit 143 (a blocked write in the signal's path once held it for good)."""
+    import fcntl
+    import os
+    import signal
+
+    from conftest import command
+
+    read_end, write_end = os.pipe()
+    fcntl.fcntl(write_end, fcntl.F_SETPIPE_SZ, 4096)  # one page: full after a few dozen lines
+    out = tmp_path / "r"
+    argv = ["--iterations", "100000", "--eval-every", "10", "--eval-episodes", "1", "--max-episode-steps", "5",
+            "--min-trajectories", "2", "--batch-size", "16"] if script == "smile.py" else \
+        ["--algo", "bc", "--num-samples", "1e7", "--batch-size", "16", "--eval-every-samples", "160",
+         "--eval-episodes", "1", "--max-episode-steps", "5"]
+    head = command("smile.py") if script == "smile.py" else [sys.executable, "-m", "baselines"]
+    proc = subprocess.Popen([*head, "--dataset", str(tiny_dataset), "--out", str(out), *argv],
+                            stdout=write_end, stderr=write_end, cwd=ROOT)
+    os.close(write_end)
+    try:
+        wait_for(lambda: n_rows(out) >= 150 or proc.poll() is not None)  # 150 lines of ~80 bytes: the pipe is full
+        assert proc.poll() is None, "the run ended before the pipe was full"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        proc.kill()
+        os.close(read_end)
+    assert strict_load(out / "summary.json")["status"] == "interrupted"

@@ -28,7 +28,7 @@ def read(source, keys=()) -> dict:
     if str(source).startswith(MINARI):
         return {**read_minari(str(source)[len(MINARI):], keys), "sha256": source_sha256(source)}
     if Path(source).suffix in (".hdf5", ".h5"):
-        return {**read_d4rl_hdf5(Path(source)), "sha256": file_sha256(source)}
+        return read_d4rl_hdf5(Path(source))
     return read_npz(source, keys)
 
 
@@ -76,11 +76,6 @@ def npy_header(z: zipfile.ZipFile, info: zipfile.ZipInfo, source) -> tuple:
         raise ValueError(f"{source}: {info.filename} declares {shape} of {dtype} ({declared:,} bytes) in "
                          f"{info.compress_size:,} bytes of the file: not an array it holds")
     return shape, dtype
-
-
-def file_sha256(path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def from_episodes(episodes: list, env_id: str | None) -> dict:
@@ -133,15 +128,23 @@ def read_minari(dataset_id: str, labels=("traj_returns", "traj_noise", "traj_che
 
 
 def read_d4rl_hdf5(path: Path) -> dict:
-    """An env id is read from the file's attributes 'env_id' or 'env' where it has one."""
+    """An env id is read from the file's attributes 'env_id' or 'env' where it has one. The file is read once, and its
+    hash is of those bytes: an array kept in another file (a link to one, HDF5 external storage, a virtual dataset)
+    is refused, as the hash would not cover it."""
     try:
         import h5py
     except ImportError:
         raise ValueError(f"--dataset {path}: the h5py package is missing (pip install -r requirements.txt)")
     if not path.exists():
         raise ValueError(f"no data set at {path}")
+    raw = read_file(path)
     try:
-        with h5py.File(path, "r") as f:
+        with h5py.File(io.BytesIO(raw), "r") as f:
+            if elsewhere := [k for k in D4RL_KEYS if isinstance(f.get(k, getlink=True), (h5py.ExternalLink, h5py.SoftLink))
+                             or isinstance(f.get(k), h5py.Dataset) and (f[k].is_virtual or f[k].external)]:
+                raise ValueError(f"{path}: {', '.join(elsewhere)} keep their data in another file or place (a link, "
+                                 f"HDF5 external storage or a virtual dataset), which the data set's SHA-256 would not "
+                                 f"cover: copy the arrays into the file (h5repack or h5py)")
             missing = [k for k in D4RL_KEYS if not isinstance(f.get(k), h5py.Dataset)]
             if missing:
                 raise ValueError(f"{path} lacks the arrays {missing}; expected D4RL's layout {list(D4RL_KEYS)}")
@@ -158,7 +161,8 @@ def read_d4rl_hdf5(path: Path) -> dict:
         raise ValueError(f"{path}: {', '.join(f'{k} {np.shape(v)}' for k, v in arrays.items())} do not have one row per step")
     ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
     bounds = [0, *ends[ends < N], N]
-    return from_episodes([tuple(arrays[k][a:b] for k in D4RL_KEYS) for a, b in zip(bounds[:-1], bounds[1:])], env_id)
+    return {**from_episodes([tuple(arrays[k][a:b] for k in D4RL_KEYS) for a, b in zip(bounds[:-1], bounds[1:])], env_id),
+            "sha256": hashlib.sha256(raw).hexdigest()}
 
 
 def check_before_reading(path, datasets: dict):
