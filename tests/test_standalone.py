@@ -164,3 +164,63 @@ def test_the_import_graph_has_no_cycle():
     for mod in sorted(graph):
         visit(mod)
     assert "plumbing.below.formats" in graph and "smile" in graph["collect_demos"]  # the graph is the project's
+
+
+def test_smile_py_alone_keeps_its_guarantees_after_signals_damage_links_a_full_disk_and_a_closed_stdout(alone):
+    """Copied alone under `python -I`: SIGTERM, then SIGINT, mid-run and the same command after each give the numbers
+    of an uninterrupted run; a state.pt that is a pickle of code runs nothing and one with a flipped byte is named,
+    and the run starts over; a temporary planted as a link to a file outside --out leaves that file as it was; a
+    file-size limit (a full disk) at a resume is one line, exit 1, and leaves the last state.pt as it was; a closed
+    stdout (`| head`) leaves the run going to its summary."""
+    import io
+    import os
+    import resource
+
+    import torch
+
+    def stop_mid_run(out, signum):
+        proc = smile_alone(alone, "--out", out, *RESUMABLE, wait=False)
+        try:
+            wait_for(lambda: n_rows(alone / out) >= 3 or proc.poll() is not None)
+            proc.send_signal(signum)
+            assert proc.wait(timeout=60) == 128 + signum
+        finally:
+            proc.kill()
+        assert n_rows(alone / out) < 13, "the run ended before its signal: no resume was tested"
+
+    assert smile_alone(alone, "--out", "full", *RESUMABLE).returncode == 0
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        stop_mid_run("stopped", signum)
+    state = (alone / "stopped" / "state.pt").read_bytes()
+    limited = subprocess.run([sys.executable, "-I", "smile.py", "--dataset", "d.npz", "--out", "stopped", *RESUMABLE],
+                             cwd=alone, capture_output=True, text=True, timeout=300,
+                             preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096)))
+    assert limited.returncode == 1 and "File too large" in limited.stderr and "Traceback" not in limited.stderr
+    assert (alone / "stopped" / "state.pt").read_bytes() == state  # the last save stands
+    res = smile_alone(alone, "--out", "stopped", *RESUMABLE)
+    assert res.returncode == 0 and "resuming stopped from iteration" in res.stderr, res.stderr[-1500:]
+    assert outcome(alone / "stopped") == outcome(alone / "full")
+
+    class Code:
+        def __reduce__(self):
+            return os.system, (f"touch {alone / 'ran'}",)
+
+    outside = alone / "outside.txt"
+    outside.write_text("not the run's")
+    for name, message in [("code", "does not load as weights"), ("flipped", "state.pt is ")]:
+        stop_mid_run(name, signal.SIGTERM)
+        raw = bytearray((alone / name / "state.pt").read_bytes())
+        raw[len(raw) // 2] ^= 1  # inside the weights' records
+        torch.save({"x": Code()}, planted := io.BytesIO())
+        (alone / name / "state.pt").write_bytes(planted.getvalue() if name == "code" else bytes(raw))
+        (alone / name / ".tmp-state.pt").symlink_to(outside)
+        res = smile_alone(alone, "--out", name, *RESUMABLE)
+        assert res.returncode == 0 and f"; starting {name} over" in res.stderr and message in res.stderr, res.stderr[-1500:]
+        assert outside.read_text() == "not the run's" and outcome(alone / name) == outcome(alone / "full")
+    assert not (alone / "ran").exists()  # the pickle's code never ran
+
+    proc = smile_alone(alone, "--out", "closed", *RESUMABLE, wait=False)
+    proc.stdout.readline()
+    proc.stdout.close()
+    assert proc.wait(timeout=300) == 0 and "Traceback" not in proc.stderr.read()
+    assert outcome(alone / "closed") == outcome(alone / "full")
