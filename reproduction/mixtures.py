@@ -71,7 +71,7 @@ def rows() -> list:
 
     def add(label, claim, runs_a, runs_b, fn, kind="diff"):
         if len(runs_a) < SEEDS or (runs_b is not None and len(runs_b) < SEEDS):
-            have = f"{len(runs_a)}" + (f" / {len(runs_b)}" if runs_b is not None else "")
+            have = f"the remedy {len(runs_a)}" + (f", its rival {len(runs_b)}" if runs_b is not None else "")
             out.append((label, claim, "", "", "", f"pending ({have} of {SEEDS} seeds landed)"))
         elif runs_b is not None and not same_data(runs_a, runs_b):
             out.append((label, claim, "", "", "", "not comparable (other data sets)"))

@@ -37,7 +37,7 @@ def test_rows_follow_the_preregistered_rule(study):
 
 def test_a_row_waits_for_its_seeds_and_never_mixes_data_sets(study):
     (study / f"{mx.REMEDY}_seed4.json").unlink()
-    assert all(r[5] == "pending (4 of 5 seeds landed)" or r[5] == "pending (4 / 5 of 5 seeds landed)" for r in mx.rows())
+    assert all(r[5] == "pending (the remedy 4 of 5 seeds landed)" or r[5] == "pending (the remedy 4, its rival 5 of 5 seeds landed)" for r in mx.rows())
     assert mx.goal(mx.rows()).startswith("pending")
     shutil.copy(MAIN5_CKPT / "smile_seed4.json", study / f"{mx.REMEDY}_seed4.json")
     other = json.loads((study / f"{mx.REMEDY}_seed0.json").read_text())
