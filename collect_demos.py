@@ -121,7 +121,7 @@ def parse_args(argv=None) -> Args:
 def expert_path(args: Args) -> Path:
     """experts/<env>/expert.pt, or the actor a carried-over expert's card points to (a -v5 task's -v4 expert)."""
     card = Path(args.expert_dir) / args.env / "card.json"
-    carried = json.loads(card.read_text()).get("expert_from") if card.exists() else None
+    carried = read_card(card).get("expert_from")
     if carried is not None and not (isinstance(carried, str) and re.fullmatch(r"[\w.\-]+/expert\.pt", carried)
                                     and ".." not in carried):  # the expert is unpickled: only the expert folder's own
         raise SystemExit(f"error: {card}: expert_from must name <task>/expert.pt in {args.expert_dir}, not {carried!r}")
@@ -150,14 +150,34 @@ def carry_over(args: Args) -> None:
           f"{src_std:.1f} on {args.carry_over_from}); wrote {record.repo_path(out_dir / 'card.json')}")
 
 
+def read_card(path: Path) -> dict:
+    """An expert's card.json ({} where there is none); a damaged one is one line."""
+    if not path.exists():
+        return {}
+    try:
+        card = json.loads(smile.read_regular(path, follow=True))
+    except ValueError as e:
+        raise SystemExit(f"error: {path} is not a readable card ({str(e).splitlines()[0][:120]}): restore it "
+                         f"(git checkout {path}) or make the expert again") from None
+    if not isinstance(card, dict):
+        raise SystemExit(f"error: {path} holds {type(card).__name__}, not an expert's card: restore it (git checkout {path})")
+    return card
+
+
 def load_actor(path: Path, env):
-    """Load an SB3 SAC actor (`Actor.load`) and check that it matches the env's spaces."""
+    """Load an SB3 SAC actor (`Actor.load`), after its zip's CRC-32s (a flipped byte would change a weight silently),
+    and check that it matches the env's spaces."""
     from stable_baselines3.sac.policies import Actor
 
     if not path.exists():
         raise SystemExit(f"error: no expert at {path}. Train one with:\n"
                          f"    python collect_demos.py --env {env.spec.id} --train-expert")
-    actor = Actor.load(str(path), device="cpu")
+    try:
+        smile.check_zip(smile.read_regular(path, follow=True), str(path))
+        actor = Actor.load(str(path), device="cpu")
+    except (ValueError, RuntimeError, EOFError, KeyError) as e:
+        raise SystemExit(f"error: {str(e).splitlines()[0][:200]}: restore it (git checkout {path}) or train the expert "
+                         f"again (--train-expert)") from None
     if (actor.observation_space.shape != env.observation_space.shape
             or actor.action_space.shape != env.action_space.shape):
         raise SystemExit(f"error: expert {path} has spaces obs{actor.observation_space.shape}/"
@@ -374,8 +394,7 @@ def import_run(args: Args) -> None:
         mean, std = evaluate_actor(model.actor, args.env, args.eval_episodes)  # the last one's is the expert's
         returns[int(z.stem.split("_")[1])] = round(mean, 1)
     model.actor.save(str(out_dir / "expert.pt"))
-    old = Path(args.import_run) / "card.json"
-    old = json.loads(old.read_text()) if old.exists() else {}
+    old = read_card(Path(args.import_run) / "card.json")
     print(f"{args.env} expert (imported, {model.num_timesteps} steps): {mean:.1f} +- {std:.1f}")
     write_card(out_dir, args.env, steps=int(model.num_timesteps), seed=old.get("seed"), wall_s=old.get("wall_s", 0.0),
                mean=mean, std=std, episodes=args.eval_episodes,
@@ -539,6 +558,8 @@ def collect(args: Args) -> Path:
     env = smile.make_env(args.env)
     name = args.setup if args.expert_fraction is None else f"{args.setup}_expert{args.expert_fraction:g}"
     out = Path(args.out) if args.out else Path("data") / args.env / f"{name}.npz"  # under the working directory, as smile.py reads it
+    if out.is_dir():  # refused now, not after the rollouts
+        raise SystemExit(f"error: --out {out} is a folder; a data set is an .npz file (e.g. --out {out / 'd.npz'})")
     if out.exists() and not args.force:
         raise SystemExit(f"error: {out} exists; pass --force to overwrite it or --out for another path")
     try:  # fail now, not after the rollouts
@@ -550,7 +571,7 @@ def collect(args: Args) -> Path:
         raise SystemExit(f"error: cannot write {out} ({e.strerror or e})") from None
     expert = load_actor(expert_path(args), env)
     card_file = Path(args.expert_dir) / args.env / "card.json"  # a carried-over expert: its return on this task
-    expert_return = json.loads(card_file.read_text())["eval_return_mean"] if card_file.exists() else float("nan")
+    expert_return = read_card(card_file).get("eval_return_mean", float("nan"))
 
     if args.setup == "noise":
         counts = level_counts(args)
@@ -644,7 +665,17 @@ def to_minari(args: Args) -> None:
 
 
 def main(argv=None):
+    """One command; an OSError (a full disk, a folder where a file goes, no permission) or MemoryError is one line."""
     args = parse_args(argv)
+    try:
+        run(args)
+    except OSError as e:
+        raise SystemExit(f"error: {e.strerror or e} ({e.filename or args.out or args.expert_dir})") from None
+    except MemoryError:
+        raise SystemExit("error: out of memory") from None
+
+
+def run(args: Args):
     if args.import_sb3:
         import_sb3(args)
     elif args.import_run:

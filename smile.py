@@ -904,6 +904,15 @@ def npz_bytes(**arrays) -> bytes:
 def load_torch(raw: bytes, name: str):
     """A torch file's contents, trusted by what it carries: a zip whose every record matches its CRC-32, loaded with
     weights_only (tensors, numbers, strings, lists and dicts: no code runs). ValueError names what is wrong."""
+    check_zip(raw, name)
+    try:
+        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (weights_only refuses a pickle of code with one of many errors)
+        raise ValueError(f"{name} does not load as weights ({type(e).__name__}: {str(e)[:120].splitlines()[0]})") from None
+
+
+def check_zip(raw: bytes, name: str):
+    """ValueError unless raw is a whole zip (a torch file), every record matching its CRC-32."""
     try:
         with zipfile.ZipFile(io.BytesIO(raw)) as z:
             damaged = z.testzip()
@@ -911,10 +920,6 @@ def load_torch(raw: bytes, name: str):
         raise ValueError(f"{name} is not a whole torch file ({type(e).__name__})") from None
     if damaged is not None:
         raise ValueError(f"{name} is damaged (its record {damaged} fails its CRC-32)")
-    try:
-        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001  (weights_only refuses a pickle of code with one of many errors)
-        raise ValueError(f"{name} does not load as weights ({type(e).__name__}: {str(e)[:120].splitlines()[0]})") from None
 
 
 def read_regular(path, dir_fd=None, follow=False) -> bytes:

@@ -168,6 +168,30 @@ def test_bad_input(tmp_path):
     assert res.returncode == 2 and "between 0 and 1" in res.stderr
 
 
+@pytest.mark.parametrize("damage, message", [
+    ("a flipped byte in expert.pt", "is damaged (its record"), ("card.json cut short", "is not a readable card"),
+    ("card.json holding a list", "holds list, not an expert's card"), ("--out a folder", "is a folder; a data set is")])
+def test_a_damaged_expert_or_card_or_a_folder_as_out_is_one_line_before_any_rollout(tmp_path, damage, message):
+    """Each once ended in a traceback (the card), or loaded silently (a flipped weight), or failed only after all
+    its rollouts (--out a folder, with --force); now one line, exit 1, before any rollout."""
+    (tmp_path / "Hopper-v4").mkdir()
+    for name in ("expert.pt", "card.json"):
+        (tmp_path / "Hopper-v4" / name).write_bytes((ROOT / "experts/Hopper-v4" / name).read_bytes())
+    out = tmp_path / "x.npz"
+    if damage.startswith("a flipped"):
+        raw = bytearray((tmp_path / "Hopper-v4" / "expert.pt").read_bytes())
+        raw[len(raw) // 2] ^= 1
+        (tmp_path / "Hopper-v4" / "expert.pt").write_bytes(bytes(raw))
+    elif damage.startswith("card.json"):
+        (tmp_path / "Hopper-v4" / "card.json").write_text('{"env_id' if "short" in damage else "[1, 2]")
+    else:
+        out.mkdir()
+    res = run_cli("--env", "Hopper-v4", "--expert-dir", str(tmp_path), "--out", str(out), "--force",
+                  "--n-per-level", "1", "--max-steps", "10")
+    assert res.returncode == 1 and message in res.stderr and "Traceback" not in res.stderr, res.stderr[-1500:]
+    assert "noise 0.00" not in res.stdout  # no rollout ran
+
+
 def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     """A write that fails half-way (a full disk) leaves neither a partial data set nor its temporary file."""
     def full_disk(path, **arrays):
