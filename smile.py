@@ -1038,7 +1038,7 @@ class RunFolder:
         except BaseException as e:
             with contextlib.suppress(OSError):
                 os.unlink(tmp, dir_fd=self.fd)
-            if isinstance(e, OSError) and not e.filename:  # which file the OS refused, for main's one line
+            if isinstance(e, OSError):  # which file the OS refused, for main's one line
                 e.filename = str(self.out / name)
             raise
 

@@ -338,7 +338,7 @@ def test_a_non_finite_loss_stops_the_run_as_diverged(tiny_dataset, tmp_path, mon
     assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
-@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS])
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EPERM, errno.EACCES])
 def test_a_full_disk_is_one_line_and_the_last_save_stays_whole(tiny_dataset, tmp_path, monkeypatch, capsys, code):
     """An OSError while saving (a full disk, a quota, a file too large, a read-only file system): exit 1 with one line
     naming the file; the files of the previous save are whole, no temporary stays, and the rerun resumes from them
@@ -622,3 +622,34 @@ def test_a_full_pipe_never_holds_the_run_and_sigterm_still_stops_it(tiny_dataset
         proc.kill()
         os.close(read_end)
     assert strict_load(out / "summary.json")["status"] == "interrupted"
+
+
+def test_an_out_on_a_read_only_file_system_is_one_line(tiny_dataset, tmp_path, monkeypatch, capsys):
+    def read_only(self, *a, **kw):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+    monkeypatch.setattr(Path, "mkdir", read_only)
+    with pytest.raises(SystemExit) as e:
+        smile.main(smile.parse_args(["--dataset", str(tiny_dataset), "--out", str(tmp_path / "r"), *TINY]))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err[-1] == f"error: cannot use --out {tmp_path / 'r'}: {os.strerror(errno.EROFS)}"
+
+
+def test_a_live_runs_folder_removed_is_one_line_and_the_same_command_then_starts_it_again(tiny_dataset, tmp_path):
+    """`rm -r` of a running run's folder: its next save finds no folder (the run wrote only through its
+    descriptor, so nothing lands elsewhere): one line, exit 1; the same command then starts the run again."""
+    import shutil
+
+    out = tmp_path / "r"
+    argv = ["--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE]
+    proc = start("smile.py", *argv)
+    try:
+        wait_for(lambda: n_rows(out) >= 2 or proc.poll() is not None)
+        shutil.rmtree(out)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1 and "Traceback" not in err, err[-1500:]
+    assert [line for line in err.splitlines() if line.startswith("error")][0].startswith(
+        f"error: {os.strerror(errno.ENOENT)} ({out}/"), err[-1500:]
+    assert not out.exists()
+    assert run_cli(*argv).returncode == 0 and strict_load(out / "summary.json")["status"] == "finished"
