@@ -384,6 +384,20 @@ def test_the_launcher_leaves_a_run_that_another_process_writes(tmp_path, monkeyp
         os.close(fd)
 
 
+@pytest.mark.parametrize("name", ["summary.json", "config.json"])
+def test_the_launchers_list_never_waits_on_a_pipe_in_a_run_folder(tmp_path, monkeypatch, capsys, name):
+    """summary.json (or config.json) planted as a FIFO: --list reads only regular files, so it answers at once (the
+    run reads as unfinished) instead of waiting for a writer that never comes."""
+    monkeypatch.setattr(ex, "ROOT", tmp_path)
+    r = ex.make_run("smoke", "main", "HalfCheetah-v4", "smile", 0, tmp_path / "noise.npz")
+    r.out.mkdir(parents=True)
+    os.mkfifo(r.out / name)
+    monkeypatch.setattr(ex, "plan", lambda profile: [r])
+    started = time.time()
+    assert ex.main(["--profile", "smoke", "--list"]) == 0
+    assert time.time() - started < 30 and r.name in capsys.readouterr().out
+
+
 def test_a_run_taken_by_another_process_after_the_check_is_not_a_failure(tiny_dataset, tmp_path, monkeypatch):
     """Two launchers can pass the lock check at the same moment; the CLI that comes second exits 2, and its
     launcher reports the run as running elsewhere (not failed, not retried)."""
