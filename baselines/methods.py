@@ -109,6 +109,9 @@ def parse_args(argv=None) -> Args:
 # ---------------------------------------------------------------------------------------------
 # Logging and evaluation shared by all methods (smile.py's files and columns)
 # ---------------------------------------------------------------------------------------------
+OPENED = []  # the run folders this process opened: main gives them up when the OS refuses a save
+
+
 class RunLog:
     """smile.py's files, columns and summary for every method, in a smile.RunFolder; progress.csv,
     eval.npz and (offline methods) the training state are saved atomically at every evaluation."""
@@ -123,6 +126,7 @@ class RunLog:
         self.n_traj, self.expert_return = len(data["traj_lengths"]), data["expert_return"]
         smile.stop_on_signals()  # from here on (the tasks' models are compiled) a signal stops the run at once
         self.folder = smile.RunFolder(args.out, config, args.force, extra_files=("model.zip", "vecnormalize.pkl"))
+        OPENED.append(self.folder)
         self.board = None
         if args.tensorboard:
             from plumbing.below.tensorboard import TensorBoard
@@ -196,6 +200,7 @@ class RunLog:
         smile.ignore_signals()  # the run is over: what is left is its summary
         self.folder.write("summary.json", smile.strict_json(summary))
         self.folder.close()
+        OPENED.remove(self.folder)
         if status != "interrupted":
             print(smile.closing_line(summary, self.n_traj, self.expert_return, self.folder.out), flush=True)
         return summary
@@ -647,12 +652,17 @@ def main(args: Args, restore_signals: bool = True) -> dict:
     torch.set_num_threads(args.threads)
     smile.seed_everything(args.seed)
     device = torch.device("cpu") if args.algo in ("gail", "rilco") else smile.pick_device(args.device)
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # put back at the end (RunLog sets them)
+    handlers = {s: signal.getsignal(s) for s in smile.SIGNALS}  # put back at the end (RunLog sets them)
     try:
         return (train_online if args.algo in ("gail", "rilco") else train_offline)(args, env, data, device)
     except smile.Interrupted as stop:  # before the training loop began: the run folder, if any, is left as it was
         print(f"\ninterrupted ({stop}) before training began", file=sys.stderr)
         raise SystemExit(stop.exit_code)
+    except OSError as e:  # a full disk, a read-only or vanished folder: one line, the last save whole (smile.py's)
+        while OPENED:
+            OPENED.pop().close()  # its lock given back: the same command may run again in this process
+        smile.fail(f"{e.strerror or e} ({e.filename or args.out}); the last save is whole: fix that and rerun the same "
+                   f"command to resume")
     finally:
         for s, handler in handlers.items() if restore_signals else ():  # the command line ends with the run
             signal.signal(s, handler)

@@ -1045,4 +1045,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except OSError as e:  # a full disk, no permission, a folder where a file goes: one line
+        sys.exit(f"error: {e.strerror or e} ({e.filename or 'the launcher'})")

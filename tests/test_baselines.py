@@ -328,3 +328,30 @@ def test_a_state_of_another_method_is_one_line_not_a_traceback(demos, tmp_path):
     res = cli()
     assert res.returncode == 1 and "state.pt is not a training state of bc" in res.stderr, res.stderr[-1500:]
     assert "Traceback" not in res.stderr and cli("--force").returncode == 0
+
+
+def test_a_full_disk_in_a_baseline_is_one_line_and_the_same_command_resumes(demos, tmp_path, monkeypatch, capsys):
+    """BC's third state.pt meets a full disk: one line and exit 1 (once a traceback), the second save whole; the
+    same command then resumes to the numbers of an uninterrupted run."""
+    import errno
+    import os
+
+    budget = ["--num-samples", "19200", "--eval-every-samples", "6400"]
+    ref = run("bc", demos, tmp_path / "ref", *budget)
+    saves, real = [0], os.replace
+
+    def full_on_the_third(src, dst, **kw):
+        saves[0] += dst == "state.pt"
+        if dst == "state.pt" and saves[0] == 3:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst, **kw)
+    monkeypatch.setattr(os, "replace", full_on_the_third)
+    with pytest.raises(SystemExit) as e:
+        run("bc", demos, tmp_path / "full", *budget)
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "Traceback" not in err
+    assert f"error: {os.strerror(errno.ENOSPC)} ({tmp_path / 'full' / 'state.pt'}); the last save is whole" in err
+    monkeypatch.setattr(os, "replace", real)
+    got = run("bc", demos, tmp_path / "full", *budget)
+    assert got["final_return_mean"] == ref["final_return_mean"] and got["status"] == "finished"
+    assert (tmp_path / "full" / "progress.csv").read_text().split("\n")[0] == (tmp_path / "ref" / "progress.csv").read_text().split("\n")[0]
