@@ -175,7 +175,7 @@ def d_left() -> dict:
 
 
 def other_figures() -> str:
-    return compact(r"^Fig. [456]: ")
+    return compact(r"^Fig. [46]: |^Fig. 5: .* at 2e7 samples")  # Fig. 5 at 2e6 too: claims.md
 
 
 def fig7() -> str:
@@ -363,7 +363,7 @@ def power_summary() -> str:
     one = sorted(max(float(x) for x in re.findall(r"[-+±] ?(\d+\.\d+)", r["power"].split(" ", 1)[1]))
                  for r in rows if not r["power"].startswith("±"))  # "0.95 -0.13 / +0.18": the larger side
     pees = [float(r["holm"]) for r in claims().values() if r["holm"]]
-    few = len(inconclusive) - len(rows)
+    few = sum(r["verdict"].startswith("inconclusive (") for r in inconclusive)  # "inconclusive (2 seeds < 3)"
     return (f"{len(inconclusive)} rows are inconclusive ({few} for lack of seeds). Of the "
             f"others, {len(diff)} are differences whose cells decide a true d "
             f"beyond ±{np.median(diff):.2f} (median; from ±{diff[0]:.2f} to ±{diff[-1]:.2f}) with 80% power, and "

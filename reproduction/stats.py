@@ -5,7 +5,7 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
     score of a run     the primary metric, fixed in advance: the mean evaluation return over the second half of
                        the run (the evaluations at or after half its samples), normalised per task:
                        (score - random) / (expert - random), 0 = uniform random policy, 1 = the shipped expert's
-                       mean return over 30 episodes on the evaluation's start states (expert_reference)
+                       mean return over 30 episodes (Ant: 100) on the evaluation's start states (expert_reference)
     "A beats B"        per task, on the difference of the mean normalised scores d = mean(A) - mean(B) and its 95%
                        Welch t interval: "holds" when the interval lies above +MARGIN, "level" when it lies within
                        [-MARGIN, +MARGIN], "does not hold" when it lies below -MARGIN (B beats A by the same rule),
@@ -45,7 +45,7 @@ keeps each direction's false verdict at or below 2.5% (error_rates, tested at 3 
 the IQM and mean intervals of the aggregate figure.
 
     python -m reproduction.stats                     # the random policies' returns, results/random_returns.json (cached)
-    python -m reproduction.stats --reference         # and the experts' 30-episode references, results/expert_returns.json
+    python -m reproduction.stats --reference         # and the experts' references (Ant 100 episodes), results/expert_returns.json
 """
 
 from __future__ import annotations
@@ -143,7 +143,7 @@ def expert_reference(env: str, episodes: int | None = None) -> float | None:
 
 
 def reference_of(runs: list, env: str) -> float:
-    """The 1 of the normalised scale for these runs: the shipped expert's 30-episode reference when the runs' data
+    """The 1 of the normalised scale for these runs: the expert's reference (30 episodes, Ant 100) when the runs' data
     set was made from that expert (its card's return), else the return the data set records."""
     recorded = runs[0]["expert_return"]
     card = ROOT / "experts" / env / "card.json"
@@ -152,8 +152,8 @@ def reference_of(runs: list, env: str) -> float:
 
 
 def reference_error(runs: list, env: str) -> tuple:
-    """(standard error, episodes) of the 1 of the scale for these runs: the 30-episode reference's std / sqrt(30)
-    from results/expert_returns.json when the scale is that reference (reference_of), else (0.0, None): a data set's
+    """(standard error, episodes) of the 1 of the scale for these runs: the reference's std / sqrt(its episodes, 30 or
+    Ant's 100) from results/expert_returns.json when the scale is the reference (reference_of), else (0.0, None): a data set's
     recorded return has no spread on record, and is taken as exact."""
     cache = json.loads(EXPERT_RETURNS.read_text()) if EXPERT_RETURNS.exists() else {}
     ref = cache.get(env)
@@ -647,7 +647,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", nargs="+", default=["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4",
                                                  "Reacher-v4"])
-    ap.add_argument("--reference", nargs="*", default=None, help="also the experts' 30-episode references of these "
+    ap.add_argument("--reference", nargs="*", default=None, help="also the experts' references (Ant: 100 episodes) of these "
                     "tasks (all of --env when given without a task)")
     a = ap.parse_args(argv)
     for env in a.env:

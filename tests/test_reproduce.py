@@ -688,3 +688,22 @@ def test_the_notebooks_environment_variables_are_checked_in_one_line_naming_the_
     assert ex.notebook_settings({"SMILE_PROFILE": "main5", "SMILE_JOBS": "1", "SMILE_LAUNCH": "0"}) == ("main5", 1, False)
     with pytest.raises(SystemExit, match="jobs 0"):
         ex.run_profile("smoke", 0)  # papermill's parameters skip notebook_settings: run_profile checks them again
+
+
+def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
+    """On the committed main5 table (each assertion fails on the table before these rules): every claim name is one
+    row (the two Fig. 5 budgets once shared names, so rendering dropped one); Prop. 3.4's rows, which hold by
+    construction (REPORT), and Fig. 4's speed row (1 pass against T = 10, no setting in the paper) never read as a
+    plain "holds"; the header says the rule was revised after the 5-seed runs and that Ant's reference has 100
+    episodes."""
+    from reproduction import render_docs
+
+    lines = render_docs.MAIN.joinpath("claims.md").read_text().splitlines()
+    rows = [line.split(" | ") for line in lines if line.startswith("| ") and not line.startswith(("| claim", "|---"))]
+    names = [r[0] for r in rows]
+    assert len(names) == len(set(names)) and len(render_docs.claims()) == len(rows)
+    prop34 = [r for r in rows if "Prop. 3.4" in r[0]]
+    speed = [r for r in rows if "decides faster than naive reverse" in r[0]]
+    assert prop34 and all("holds by construction" in " | ".join(r) for r in prop34)
+    assert speed and all(" holds " not in " | ".join(r) and "no verdict" in " | ".join(r) for r in speed)
+    assert "revised after them" in lines[0] and "Ant's 100" in lines[0] and "30-episode" not in lines[0]
