@@ -157,8 +157,9 @@ def reaches() -> str:
 
 
 def over_tasks() -> str:
-    rows = [{**r, "number": score(r), "tasks": r["ours"].split("(")[1].split(";")[0].rstrip(")")} for r in select(r"^SMILE beats .* over \d tasks")]
-    return table(rows, ["claim", "number", "tasks", "verdict"], ["claim", "ours [95% interval]", "tasks", "verdict"])
+    rows = [{**r, "number": score(r), "tasks": re.sub(r" of \d tasks, tasks as a sample", "", r["ours"].split("(")[1].split(";")[0]
+                                                      .rstrip(")"))} for r in select(r"^SMILE beats .* over \d tasks")]
+    return table(rows, ["claim", "number", "tasks", "verdict"], ["claim", "ours [95% interval]", "tasks: wins, losses", "verdict"])
 
 
 def fixed_rule(column: str) -> dict:

@@ -707,3 +707,7 @@ def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
     assert prop34 and all("holds by construction" in " | ".join(r) for r in prop34)
     assert speed and all(" holds " not in " | ".join(r) and "no verdict" in " | ".join(r) for r in speed)
     assert "revised after them" in lines[0] and "Ant's 100" in lines[0] and "30-episode" not in lines[0]
+    over = {r[0].removeprefix("| "): r for r in rows if " over 6 tasks" in r[0]}
+    assert {"SMILE beats GAIL over 6 tasks", "SMILE beats RIL-Co over 6 tasks"} <= set(over)  # once missing
+    for name in ("SMILE beats COIL over 6 tasks", "SMILE beats naive SPL (median rule, ours) over 6 tasks"):
+        assert "at the end of the shorter run on" in over[name][2]  # once a plain "2e+07 samples"
