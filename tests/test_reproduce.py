@@ -711,3 +711,9 @@ def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
     assert {"SMILE beats GAIL over 6 tasks", "SMILE beats RIL-Co over 6 tasks"} <= set(over)  # once missing
     for name in ("SMILE beats COIL over 6 tasks", "SMILE beats naive SPL (median rule, ours) over 6 tasks"):
         assert "at the end of the shorter run on" in over[name][2]  # once a plain "2e+07 samples"
+    collapse = [r for r in rows if "collapses to near random" in r[0]]  # Tab. 2: where D emptied, else the share left
+    assert collapse and all(("; D emptied" in r[2]) != ("; judged at the cap, " in r[2]) for r in collapse)
+    headline = (ex.ROOT / "README.md").read_text()
+    assert "| naive SPL (fixed 0.01, ours) collapses to near random (Tab. 2" in headline
+    assert all(re.search(r"\| 2e\+07 samples \(Reacher: [0-9.e+-]+\) \|", line) for line in headline.splitlines()
+               if line.startswith("| naive SPL (") and "(Tab. 2" in line)  # the rule's real budget on Reacher
