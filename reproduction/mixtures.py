@@ -97,8 +97,13 @@ def goal(table: list) -> str:
     """The pre-registered goal from the rows: met, not met, or pending."""
     need = [r for r in table if r[1] in (f"the remedy reaches {GOAL} of the expert", "the remedy beats BC",
                                          "the remedy beats SMILE w/o filtering", "the remedy is no worse than SMILE")]
-    if any(r[5].startswith("pending") for r in need):
-        return f"pending: {sum(not r[5].startswith('pending') for r in need)} of its {len(need)} rows decided so far"
+    pending = sum(r[5].startswith("pending") for r in need)
+    failed = [f"{r[1]} on {r[0]}" for r in need if r[5] == "does not hold"]
+    if pending and failed:  # a conjunction: one row that does not hold decides it
+        return (f"not met, already: {'; '.join(failed)} does not hold ({pending} of its {len(need)} rows still "
+                f"pending)")
+    if pending:
+        return f"pending: {len(need) - pending} of its {len(need)} rows decided so far"
     missed = [f"{r[1]} on {r[0]} ({r[5]})" for r in need if r[5] != "holds"]
     return "met" if not missed else f"not met: {len(missed)} of its {len(need)} rows do not hold: " + "; ".join(missed)
 

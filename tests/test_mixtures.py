@@ -56,3 +56,13 @@ def test_no_worse_than():
 
 def test_the_committed_rows_are_their_rendering():
     assert mx.main(["--check"]) == 0, "rerun: python -m reproduction.mixtures"
+
+
+def test_the_goal_is_not_met_once_one_of_its_rows_does_not_hold_even_with_others_pending():
+    """The goal is a conjunction: one row that does not hold decides it; an inconclusive one does not."""
+    row = lambda where, claim, verdict: (where, claim, "", "", "", verdict)  # noqa: E731
+    table = [row("A", "the remedy reaches 0.9 of the expert", "does not hold"),
+             row("B", "the remedy beats BC", "pending (the remedy 2, its rival 5 of 5 seeds landed)")]
+    assert mx.goal(table) == ("not met, already: the remedy reaches 0.9 of the expert on A does not hold (1 of its 2 "
+                              "rows still pending)")
+    assert mx.goal([row("A", "the remedy beats BC", "inconclusive"), table[1]]).startswith("pending: 1 of its 2")
