@@ -100,5 +100,17 @@ def outcome(out):
     return read_progress(out), filt, {k: s.get(k) for k in keys}
 
 
+def files_of(out):
+    """Every file a run computed, as numbers: outcome() plus eval.npz's returns and model.pt's weights (the data-loss
+    check: a resumed run equals an uninterrupted one file by file)."""
+    import torch
+
+    with np.load(Path(out) / "eval.npz") as z:
+        evals = {k: z[k].tolist() for k in z.files}
+    model = torch.load(Path(out) / "model.pt", weights_only=True)
+    weights = {k: {n: t.tolist() for n, t in v.items()} for k, v in model.items() if k in ("denoiser", "policy")}
+    return outcome(out), evals, weights
+
+
 def no_temporary_files(out):
     return not [p for p in Path(out).iterdir() if p.name.startswith(".tmp-")]

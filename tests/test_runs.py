@@ -9,7 +9,7 @@ import time
 import pytest
 import torch
 
-from conftest import RESUMABLE, TINY, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
+from conftest import RESUMABLE, TINY, files_of, n_rows, no_temporary_files, outcome, read_progress, run_cli, start, strict_load, wait_for
 
 torch.set_num_threads(1)
 
@@ -173,7 +173,7 @@ def test_a_closed_terminal_ctrl_backslash_or_a_schedulers_signal_is_an_interrupt
     assert strict_load(out / "summary.json")["status"] == "interrupted"
     res = run_cli("--dataset", str(tiny_dataset), "--out", str(out), *RESUMABLE)
     assert res.returncode == 0 and "resuming" in res.stderr, res.stderr[-2000:]
-    assert outcome(out) == outcome(tmp_path / "ref")
+    assert files_of(out) == files_of(tmp_path / "ref")  # file by file: progress, filter log, returns, weights
 
 
 def test_a_folder_with_a_runs_files_but_no_state_is_refused_not_started_over(tiny_dataset, tmp_path):

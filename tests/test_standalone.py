@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from conftest import RESUMABLE, ROOT, TINY, n_rows, outcome, wait_for
+from conftest import RESUMABLE, ROOT, TINY, files_of, n_rows, outcome, wait_for
 
 STDLIB_OR_CORE = set(sys.stdlib_module_names) | {"numpy", "torch", "gymnasium", "tqdm", "mujoco", "__future__"}
 
@@ -199,7 +199,7 @@ def test_smile_py_alone_keeps_its_guarantees_after_signals_damage_links_a_full_d
     assert (alone / "stopped" / "state.pt").read_bytes() == state  # the last save stands
     res = smile_alone(alone, "--out", "stopped", *RESUMABLE)
     assert res.returncode == 0 and "resuming stopped from iteration" in res.stderr, res.stderr[-1500:]
-    assert outcome(alone / "stopped") == outcome(alone / "full")
+    assert files_of(alone / "stopped") == files_of(alone / "full")  # file by file
 
     class Code:
         def __reduce__(self):
