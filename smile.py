@@ -1093,6 +1093,21 @@ def ignore_signals():
         signal.signal(s, signal.SIG_IGN)
 
 
+@contextlib.contextmanager
+def signals_held():
+    """One of SIGNALS inside the block is raised at its end, by the handler it found (blocking the signals in the main
+    thread would not do: another thread may take one, and its handler then runs in the main thread anyway)."""
+    held = []
+    found = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in found.items():
+            signal.signal(s, handler)
+        if held and callable(found[held[0]]):
+            found[held[0]](held[0], None)
+
+
 def seed_everything(seed: int):
     """random, numpy and torch's global generators (torch's draws the initial weights)."""
     random.seed(seed)
@@ -1195,8 +1210,9 @@ def main(args: Args, restore_signals: bool = True) -> dict:
             if board is not None:
                 board.write(state.progress)
 
-        bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
-                   mininterval=2, smoothing=0.02)
+        with signals_held():  # a signal inside tqdm's constructor would leave half a bar (and a traceback at exit)
+            bar = tqdm(total=args.iterations, initial=state.iteration, desc=f"{args.variant} {args.env}", unit="it",
+                       mininterval=2, smoothing=0.02)
         advice = "the last finite weights are kept; check the data's scale or try a lower --lr"
         hooks = Hooks(evaluate=evaluate_and_print, save=save, tick=lambda: bar.update(1),
                       log=lambda line: bar.write(f"{line}; {advice}", file=sys.stderr),

@@ -179,9 +179,10 @@ def test_smile_py_alone_keeps_its_guarantees_after_signals_damage_links_a_full_d
     import torch
 
     def stop_mid_run(out, signum):
+        before = n_rows(alone / out)  # a resume renders these again first: wait for two evaluations of its own
         proc = smile_alone(alone, "--out", out, *RESUMABLE, wait=False)
         try:
-            wait_for(lambda: n_rows(alone / out) >= 3 or proc.poll() is not None)
+            wait_for(lambda: n_rows(alone / out) >= max(3, before + 2) or proc.poll() is not None)
             proc.send_signal(signum)
             assert proc.wait(timeout=60) == 128 + signum
         finally:
