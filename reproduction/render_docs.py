@@ -309,7 +309,7 @@ def table2_reading() -> str:
     kept = [v for t, v in d_left().items() if t.removesuffix("-v4") not in empty]  # the share of D left at the end
     paper_near = [t.removesuffix("-v4") for t, r in rows.items()  # the paper's naive SPL on the scale of its SMILE
                   if r is not None and float(r["paper"].split(" of ")[0]) < 0.25]
-    return (f"The fixed rule ({'; '.join(f'{b} samples on {listing(ts)}' for b, ts in budgets.items())}) empties D on "
+    return (f"The fixed rule ({'; '.join(f'{b} samples at most on {listing(ts)}' for b, ts in budgets.items())}) empties D on "
             f"{listing(empty)}"
             + (f" ({min(kept):.0%}-{max(kept):.0%} of it left{' on the others' * bool(empty)})" if kept else "")
             + f" and is near random on {listing(near)}" + (f" ({'; '.join(smile_there)})" if smile_there else "")

@@ -627,10 +627,10 @@ def test_the_tab2_reading_names_the_tasks_still_at_2e6_and_where_d_empties(tmp_p
         return render_docs.table2_reading()
 
     landed = reading([])
-    assert "2e6" not in landed and landed.startswith("The fixed rule (2e7 samples on Hopper, Walker2d, HalfCheetah, Ant, "
+    assert "2e6" not in landed and landed.startswith("The fixed rule (2e7 samples at most on Hopper, Walker2d, HalfCheetah, Ant, "
                                                      "Humanoid, Reacher) empties D on ")
     early = reading(["Ant-v4", "Humanoid-v4"])
-    assert "2e6 samples on Ant, Humanoid)" in early
+    assert "2e6 samples at most on Ant, Humanoid)" in early
     assert "The rows of Ant, Humanoid at 2e6 stop with most of D left" in early
     emptied = [t.removesuffix("-v4") for t in render_docs.TASKS for line in committed  # runs that stopped early
                if line.startswith(f"{fixed} collapses to near random on {t}") and " ran " in line.split(" | ")[2]]
@@ -711,6 +711,13 @@ def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
     assert {"SMILE beats GAIL over 6 tasks", "SMILE beats RIL-Co over 6 tasks"} <= set(over)  # once missing
     for name in ("SMILE beats COIL over 6 tasks", "SMILE beats naive SPL (median rule, ours) over 6 tasks"):
         assert "at the end of the shorter run on" in over[name][2]  # once a plain "2e+07 samples"
+    for r in rows:  # a rival within the margin of the expert is marked: there "holds" is hardly possible
+        if m := re.match(r"d = [-+]\d\.\d+ \(\d\.\d+ vs (\d\.\d+)", r[1]):
+            assert (" at the ceiling;" in r[1]) == (float(m.group(1)) >= 0.98), r[:2]
+    assert any(", ceiling)" in line for line in (ex.ROOT / "README.md").read_text().splitlines())
+    humanoid = [line.split(" | ")[6] for line in (ex.ROOT / "README.md").read_text().splitlines()
+                if line.startswith("| SMILE beats SMILE w/o filtering | ")]
+    assert humanoid and humanoid[0].endswith(", 4 seeds)")  # a thin cell says so: 4 seeds of SMILE on Humanoid
     collapse = [r for r in rows if "collapses to near random" in r[0]]  # Tab. 2: where D emptied, else the share left
     assert collapse and all(("; D emptied" in r[2]) != ("; judged at the cap, " in r[2]) for r in collapse)
     headline = (ex.ROOT / "README.md").read_text()
