@@ -733,15 +733,17 @@ def read_demonstrations(source, extra=()) -> dict:
     """A data set's arrays (no pickles) and the SHA-256 of the very bytes they came from. In the repository
     plumbing/below/formats.py reads it (the .npz headers checked before any array is read; Minari ids, D4RL .hdf5);
     alone, np.load reads an .npz. Any problem: one line."""
-    keys, other = (*DATA_KEYS, "env_id", "expert_return", *extra), str(source).startswith("minari:") or \
-        Path(source).suffix in (".hdf5", ".h5")
+    keys = (*DATA_KEYS, "env_id", "expert_return", *extra)
+    other = str(source).startswith("minari:") or Path(source).suffix in (".hdf5", ".h5")  # not an .npz
     try:
         from plumbing.below import formats
     except ImportError:
-        formats = other and fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/below/formats.py of "
-                                 f"the repository; this file alone reads .npz files", 2)
+        formats = None
+        if other:
+            fail(f"--dataset {source}: Minari and HDF5 data sets need plumbing/below/formats.py of the repository; "
+                 f"this file alone reads .npz files", 2)
     try:
-        if formats:
+        if formats is not None:
             return formats.read(source, keys)
         raw = read_regular(source, follow=True)  # one read: the hash is of the bytes the arrays come from
         with np.load(io.BytesIO(raw), allow_pickle=False) as f:
@@ -755,10 +757,13 @@ def recorded_env(data: dict, source) -> str | None:
     """The task id a data set records (env_id), checked to be a plain id (one line, exit 1, if not), or None."""
     if (env_id := data.get("env_id")) is not None and not (np.ndim(env_id) == 0 and np.asarray(env_id).dtype.kind == "U"):
         fail(f"{source}: env_id must be one string, not {np.asarray(env_id).dtype} of shape {np.shape(env_id)}")
+    if env_id is None:
+        return None
     try:
-        return None if env_id is None else check_env_id(str(env_id), f"{source} records the env id") or str(env_id)
+        check_env_id(str(env_id), f"{source} records the env id")
     except ValueError as e:
         fail(str(e))
+    return str(env_id)
 
 
 def check_task(data_env: str | None, env_id: str, source, allow_env_mismatch: bool = False):
