@@ -25,7 +25,8 @@ METHOD = ["x_diffusion_schedule", "x_q_sample", "x_draw_t_eps", "x_denoiser_loss
           "x_naive_spl_filter", "x_reverse_sample", "x_ema_step", "xǁDenoiserǁforward", "x_update_denoiser",
           "x_update_policy", "x_acting_policy", "x_train",
           # the loop's steps that were inside train() before it was split: the same code, counted as before
-          "x_samples_of_d", "x_update_emas", "x_self_motivated_step", "x_naive_spl_step", "x_record_evaluation"]
+          "x_samples_of_d", "x_update_emas", "x_self_motivated_step", "x_naive_spl_step", "x_record_evaluation",
+          "x_decision_z"]  # the mixture remedy's test of a decision against a tie (--filter-confidence)
 # the networks' and the training state's construction and the small steps beside them, mutated since; counted apart
 # ("counts_state") so that "counts" stays comparable with the earlier records
 STATE = ["xǁPolicyǁ__init__", "xǁPolicyǁforward", "xǁDenoiserǁ__init__", "x_add_obs_stats", "x_standardise",

@@ -323,6 +323,8 @@ def secondary() -> str:
     ileed = by_verdict("^Fig. 2: ILEED falls short of the expert on {t}$")
     coil = where("^Fig. 2: COIL falls short of the expert on {t}$", "holds")
     stable = by_verdict("^Fig. 2: SMILE is more stable than RIL-Co on {t}$")
+    moved = [f"{t.removesuffix('-v4')} {m.group(1)}" for t in TASKS if (m := re.search(  # where the verdict depends on them
+        r"; ([a-z ]+ at \d+ of \d+) neighbouring choices", c.get(f"Fig. 2: SMILE is more stable than RIL-Co on {t}", {}).get("ours", "")))]
     over = {f"{a} beats {b}": c.get(f"Fig. 2: {a} beats {b} over 6 tasks") for a in ("ILEED", "COIL") for b in ("BC", "GAIL")}
     return "\n".join([
         f"- *ILEED and COIL struggle to reach the expert*: COIL falls short on {listing(coil)}; ILEED falls short on "
@@ -336,7 +338,8 @@ def secondary() -> str:
         f"({score(c['Fig. 2: RIL-Co falls short of the expert on HalfCheetah-v4'])}).",
         f"- *SMILE fluctuates less than RIL-Co* (the spread of its second-half evaluations): holds on "
         f"{listing(stable['holds'])}, does not hold on {listing(stable['does not hold'])}, inconclusive on "
-        f"{listing(stable['inconclusive'])}."])
+        f"{listing(stable['inconclusive'])}" + (f"; at other choices of the matched evaluations {', '.join(moved)}"
+                                                 if moved else "") + "."])
 
 
 def filter_summary() -> str:

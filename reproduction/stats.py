@@ -18,8 +18,9 @@ Every verdict in results/<profile>/claims.md comes from here. The rule, fixed be
                        and spreads (detectable: the noncentral t); for one method against a threshold, below and
                        above it, the reference's error taken at threshold -+ that distance (detectable_ratio)
     stability          "A is more stable than B": the spreads of the second-half evaluations, each run's over the
-                       same number of evaluations spread evenly over its second half (steadier), "level" within half
-                       the smaller spread, a B near random said in the row
+                       evaluations at the same fractions of its budget (steadier), "level" within half the smaller
+                       spread, a B near random said in the row, and the verdicts of neighbouring choices of the
+                       matched evaluations where they differ
     p-values           an exact two-sided permutation test of d = 0 (every split of the pooled seeds) beside each
                        interval, and Holm's step-down correction over every p-value of one claims table
     over tasks         d averaged over tasks, tasks taken as a sample: the t interval over the per-task differences;
@@ -51,6 +52,7 @@ the IQM and mean intervals of the aggregate figure.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import warnings
 
@@ -534,40 +536,77 @@ def second_half(agg: dict) -> list:
     return [p["return_mean"] for p in agg["progress"] if p["samples"] >= end / 2]
 
 
-def second_half_spread(agg: dict, env: str, expert: float, points: int | None = None) -> float:
+def second_half_fractions(agg: dict) -> np.ndarray:
+    """Where a run's second-half evaluations sit, as fractions of its end (its last samples, or its cut)."""
+    end = agg.get("window_end", agg["progress"][-1]["samples"])
+    return np.array([p["samples"] / end for p in agg["progress"] if p["samples"] >= end / 2])
+
+
+def matched_points(agg: dict, fractions, shifts=None) -> list:
+    """The indices into second_half(agg) of the evaluations nearest `fractions` of the run's end; `shifts` moves
+    each one by that many evaluations (a neighbouring choice), or None where a shift leaves the second half or
+    makes two points one."""
+    at = second_half_fractions(agg)
+    picks = [int(np.argmin(np.abs(at - f))) for f in fractions]
+    picks = [i + s for i, s in zip(picks, shifts or [0] * len(picks))]
+    return picks if all(0 <= i < len(at) for i in picks) and len(set(picks)) == len(picks) else None
+
+
+def second_half_spread(agg: dict, env: str, expert: float, fractions=None, shifts=None) -> float:
     """Fig. 7's stability of one run: the standard deviation of its normalised mean evaluation returns over the
-    second half of the run; with `points`, of that many of them spread evenly over the second half (the first,
-    the last and evenly between), so that two runs evaluated at different rates are compared on equal footing."""
+    second half of the run; with `fractions`, of the evaluations at those fractions of the run's end (matched_points),
+    so that two runs evaluated at different rates are compared at the same points of their budgets."""
     x = second_half(agg)
-    if points is not None and points < len(x):
-        x = [x[i] for i in np.linspace(0, len(x) - 1, points).round().astype(int)]
+    if fractions is not None:
+        x = [x[i] for i in matched_points(agg, fractions, shifts)]
     return float(np.std(normalised(x, env, expert)))
 
 
 def steadier(runs_a: list, runs_b: list, env: str) -> dict:
     """Claim "A is more stable than B" (Fig. 7): d = mean spread of B - mean spread of A over seeds (second_half_spread),
-    each run's spread over the same number of evaluations (the fewest any run of the two has in its second half,
-    spread evenly over it: a standard deviation of 3 points runs low against one of 32), with the rule of beats and
-    its budgets. "Level" needs the interval within +-(half the smaller mean spread), when that is below MARGIN:
-    a margin larger than both spreads would call any two runs level. "b_near_random" marks a B whose mean score is
-    below NEAR_RANDOM: being steadier than a method that did not learn says little."""
+    each run's spread over the evaluations at the same fractions of its budget: those of the run with the fewest
+    second-half evaluations (a standard deviation of 3 points runs low against one of 32), every other run's nearest
+    to them; with the rule of beats and its budgets. "Level" needs the interval within +-(half the smaller mean
+    spread), when that is below MARGIN: a margin larger than both spreads would call any two runs level.
+    "b_near_random" marks a B whose mean score is below NEAR_RANDOM: being steadier than a method that did not learn
+    says little. "sensitivity": the verdicts when each matched evaluation of the more often evaluated runs moves to
+    a neighbour (one before or after, every combination), {verdict: how many of those choices give it}."""
     runs_a, runs_b, budget = comparable(runs_a, runs_b)
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "spread_a": float("nan"),
-                "spread_b": float("nan"), "budget": budget, "points": 0, "margin": float("nan"), "b_near_random": False,
-                "detectable": float("nan"), "verdict": "not comparable"}
+                "spread_b": float("nan"), "budget": budget, "points": 0, "fractions": [], "margin": float("nan"),
+                "b_near_random": False, "detectable": float("nan"), "verdict": "not comparable", "sensitivity": {}}
     expert = reference_of(runs_a, env)
-    points = min(len(second_half(r)) for r in (*runs_a, *runs_b))
-    xa = np.array([second_half_spread(r, env, expert, points) for r in runs_a])
-    xb = np.array([second_half_spread(r, env, expert, points) for r in runs_b])
-    margin = min(MARGIN, 0.5 * min(xa.mean(), xb.mean()))
-    d, lo, hi = welch_interval(xb, xa)
+    fractions = [float(f) for f in second_half_fractions(min((*runs_a, *runs_b), key=lambda r: len(second_half(r))))]
+    points = len(fractions)
+
+    def judged(shifts=None):
+        moved = lambda r: shifts if len(second_half(r)) > points else None  # noqa: E731  (the sparsest stay put)
+        xa = np.array([second_half_spread(r, env, expert, fractions, moved(r)) for r in runs_a])
+        xb = np.array([second_half_spread(r, env, expert, fractions, moved(r)) for r in runs_b])
+        margin = min(MARGIN, 0.5 * min(xa.mean(), xb.mean()))
+        d, lo, hi = welch_interval(xb, xa)
+        return xa, xb, margin, (d, lo, hi), difference_verdict(lo, hi, min(len(runs_a), len(runs_b)), margin)
+
+    xa, xb, margin, (d, lo, hi), verdict_ = judged()
+    sensitivity = {}
+    for shifts in itertools.product((-1, 0, 1), repeat=points):
+        if any(shifts) and all(matched_points(r, fractions, shifts) is not None
+                               for r in (*runs_a, *runs_b) if len(second_half(r)) > points):
+            v = judged(list(shifts))[-1]
+            sensitivity[v] = sensitivity.get(v, 0) + 1
     b_score = float(np.mean(normalised([run_score(r) for r in runs_b], env, expert)))
     return {"n": (len(runs_a), len(runs_b)), "d": d, "ci": (lo, hi), "p": permutation_p(xb, xa),
             "spread_a": float(xa.mean()), "spread_b": float(xb.mean()), "budget": budget, "points": points,
-            "margin": margin, "b_near_random": b_score < NEAR_RANDOM,
-            "detectable": detectable(*welch_se(xb, xa), margin),
-            "verdict": difference_verdict(lo, hi, min(len(runs_a), len(runs_b)), margin)}
+            "fractions": fractions, "margin": margin, "b_near_random": b_score < NEAR_RANDOM,
+            "detectable": detectable(*welch_se(xb, xa), margin), "verdict": verdict_, "sensitivity": sensitivity}
+
+
+def sensitivity_note(c: dict) -> str:
+    """Where a stability verdict depends on which evaluations are matched: how many neighbouring choices say else."""
+    others = sum(c.get("sensitivity", {}).values())
+    differ = {v: k for v, k in c.get("sensitivity", {}).items() if v != c["verdict"]}
+    return "; ".join(f"{v} at {k} of {others} neighbouring choices" for v, k in sorted(differ.items()))
 
 
 def argmax_within(argmaxes, lo: float, hi: float) -> dict:

@@ -695,7 +695,7 @@ def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
     row (the two Fig. 5 budgets once shared names, so rendering dropped one); Prop. 3.4's rows, which hold by
     construction (REPORT), and Fig. 4's speed row (1 pass against T = 10, no setting in the paper) never read as a
     plain "holds"; the header says the rule was revised after the 5-seed runs and that Ant's reference has 100
-    episodes."""
+    episodes; a stability row says where its spreads were taken and how often a neighbouring choice says else."""
     from reproduction import render_docs
 
     lines = render_docs.MAIN.joinpath("claims.md").read_text().splitlines()
@@ -724,3 +724,7 @@ def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
     assert "| naive SPL (fixed 0.01, ours) collapses to near random (Tab. 2" in headline
     assert all(re.search(r"\| 2e\+07 samples \(Reacher: [0-9.e+-]+\) \|", line) for line in headline.splitlines()
                if line.startswith("| naive SPL (") and "(Tab. 2" in line)  # the rule's real budget on Reacher
+    stable = [r for r in rows if " more stable than RIL-Co" in r[0]]  # spreads at matched points of each budget
+    assert len(stable) == 10 and all(re.search(r" at (\d\.\d\d, )+\d\.\d\d of each run's budget", r[1]) for r in stable)
+    ant = [r for r in stable if r[0].endswith("on Ant-v4")][0]  # a verdict that depends on the choice says so
+    assert ant[7] == "holds" and re.search(r"; inconclusive at \d+ of \d+ neighbouring choices", ant[1])

@@ -512,7 +512,7 @@ def test_the_power_column_of_a_one_method_row_takes_the_references_error_at_the_
 
 
 def test_steadier_compares_equal_numbers_of_evaluations_and_says_when_b_is_near_random():
-    """32 evaluations of A against 4 of B: A's spread is taken over 4 of its own, spread evenly over its second half,
+    """32 evaluations of A against 4 of B: A's spread is taken over 4 of its own, at B's fractions of the budget,
     so a standard deviation of few points (which runs low) is not set against one of many. Two runs of equal small
     spreads are level only within half that spread; a B that never learned is flagged."""
     rng = np.random.default_rng(0)
@@ -522,11 +522,35 @@ def test_steadier_compares_equal_numbers_of_evaluations_and_says_when_b_is_near_
     res = stats.steadier(many, few, "X")
     assert len(stats.second_half(many[0])) == 32 and len(stats.second_half(few[0])) == 4 and res["points"] == 4
     assert res["margin"] == pytest.approx(0.5 * min(res["spread_a"], res["spread_b"])) and res["margin"] < stats.MARGIN
-    assert not res["b_near_random"]
+    assert not res["b_near_random"] and res["fractions"] == pytest.approx([3 / 6, 4 / 6, 5 / 6, 1])
     half = [r / 1000 for r in stats.second_half(many[0])]
-    assert stats.second_half_spread(many[0], "X", 1000.0, points=3) == pytest.approx(np.std([half[0], half[16], half[31]]))
+    assert stats.second_half_spread(many[0], "X", 1000.0, [0.5, 0.75, 1]) == pytest.approx(np.std([half[0], half[15], half[31]]))  # 47/63 nearest 0.75
     dead = [fake_run([0, *(50 + 15 * rng.standard_normal(6))], samples_per_eval=1e6 / 6, variant="rilco") for _ in range(5)]
     assert stats.steadier(many, dead, "X")["b_near_random"]
+
+
+def test_steadier_matches_the_fractions_of_each_budget_and_counts_the_neighbouring_choices():
+    """B is evaluated at 0.64, 0.96 and 1.00 of its budget (RIL-Co's 640k, 960k and 1,001,472 steps); A, evaluated
+    every 1/32, is steady at exactly those points and swings between them. At matched fractions A's spread is 0 and
+    A is steadier; spreading A's three points evenly by index (0.5, 0.75, 1.0, the former rule) would have taken its
+    swings. Moving A's points to their neighbours changes the verdict at most of those choices: the row says so."""
+    rng = np.random.default_rng(1)
+    grid = np.arange(65) / 64  # A: evaluations at k/64 of 2e7 samples
+
+    def calm_at_b(noise):
+        r = np.where(np.isin(np.round(grid, 4), [0.6406, 0.9531, 1.0]), 900.0, 900 + 300 * (-1) ** np.arange(65))
+        return fake_run(list(r + noise * rng.standard_normal(65)), samples_per_eval=2e7 / 64)
+
+    a = [calm_at_b(1.0) for _ in range(5)]
+    b = [{**fake_run([0, 0, 0], variant="rilco"), "progress": [{"samples": s, "return_mean": 900 + 40 * rng.standard_normal()}
+          for s in (0, 320000, 640000, 960000, 1001472)], "command": "python -m baselines --algo rilco"} for _ in range(5)]
+    res = stats.steadier(a, b, "X")
+    assert res["fractions"] == pytest.approx([0.639, 0.959, 1.0], abs=1e-3) and res["spread_a"] < 0.002
+    assert res["verdict"] == "holds"
+    assert sum(res["sensitivity"].values()) == 17  # 3 x 3 x 2 choices (the last point has no neighbour after it) - 1
+    assert res["sensitivity"].get("does not hold", 0) > 8 and "does not hold at" in stats.sensitivity_note(res)
+    evenly = [stats.second_half(r) for r in a]  # the former rule: the first, middle and last of the second half
+    assert np.mean([np.std(np.array(x)[[0, 16, 32]] / 1000) for x in evenly]) > 0.1
 
 
 def test_over_tasks_keeps_the_per_task_rules_false_holds_at_six_tasks():
