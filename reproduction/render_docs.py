@@ -99,7 +99,7 @@ def findings() -> str:
         f"- **SMILE reaches the expert** on {listing(reach['holds'])}; not on {listing(reach['does not hold'])}; "
         f"inconclusive on {listing(reach['inconclusive'])} "
         f"({score(c['SMILE reaches the expert on Ant-v4'])}, the reference's own error included).",
-        f"- **Tab. 2**: SMILE at the same samples beats the fixed rule: " + "; ".join(
+        "- **Tab. 2**: SMILE at the same samples beats the fixed rule: " + "; ".join(
             f"{v} on {listing(ts)}" for v, ts in by_verdict(f"^Tab. 2: SMILE beats {fixed} on {{t}}").items() if ts)
         + f". {table2_reading()}",
         f"- **ILEED reaches the expert** where the paper says it struggles: its \"falls short\" does not hold on "

@@ -233,8 +233,6 @@ def test_the_committed_references_come_from_a_clean_commit_and_the_shipped_exper
     command, a commit without uncommitted changes, and (experts) the SHA-256 of the expert file shipped now."""
     import json
 
-    import smile
-
     experts, randoms = (json.loads((stats.ROOT / "results" / f).read_text()) for f in ("expert_returns.json", "random_returns.json"))
     for cache in (experts, randoms):
         for env, ref in cache.items():
