@@ -548,7 +548,9 @@ def matched_points(agg: dict, fractions, shifts=None) -> list:
     makes two points one."""
     at = second_half_fractions(agg)
     picks = [int(np.argmin(np.abs(at - f))) for f in fractions]
-    picks = [i + s for i, s in zip(picks, shifts or [0] * len(picks))]
+    if shifts is None:
+        return picks
+    picks = [i + s for i, s in zip(picks, shifts)]
     return picks if all(0 <= i < len(at) for i in picks) and len(set(picks)) == len(picks) else None
 
 
