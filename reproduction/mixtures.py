@@ -100,8 +100,8 @@ def goal(table: list) -> str:
     pending = sum(r[5].startswith("pending") for r in need)
     failed = [f"{r[1]} on {r[0]}" for r in need if r[5] == "does not hold"]
     if pending and failed:  # a conjunction: one row that does not hold decides it
-        return (f"not met, already: {'; '.join(failed)} does not hold ({pending} of its {len(need)} rows still "
-                f"pending)")
+        return (f"not met, already: {'; '.join(failed)} {'does' if len(failed) == 1 else 'do'} not hold ({pending} of "
+                f"its {len(need)} rows still pending)")
     if pending:
         return f"pending: {len(need) - pending} of its {len(need)} rows decided so far"
     missed = [f"{r[1]} on {r[0]} ({r[5]})" for r in need if r[5] != "holds"]
