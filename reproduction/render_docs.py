@@ -231,6 +231,21 @@ def checkpoints(methods=("SMILE w/o filtering", "BC", "ILEED", "COIL", "GAIL", "
     return " ".join(out)
 
 
+def guard(sets: str = "Fig. 6 checkpoints") -> str:
+    """The mixture study's decided rows on Fig. 6's three checkpoint sets (results/mixtures/claims.md), a clause per
+    claim, and how many of the study's rows are still pending."""
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in
+            (ROOT / "results" / "mixtures" / "claims.md").read_text().splitlines() if line.startswith("| ")][1:]
+    out = []
+    for claim in ("reaches 0.9 of the expert", "beats SMILE", "beats SMILE w/o filtering", "beats BC"):
+        tasks = {v: [data.split(", ")[-1].removesuffix("-v4") for data, name, *_, verdict in rows
+                     if data.startswith(sets) and name == f"the remedy {claim}" and verdict == v]
+                 for v in ("holds", "level", "inconclusive", "does not hold")}
+        out.append(f"{claim}: " + ", ".join(f"{v} on {', '.join(ts)}" for v, ts in tasks.items() if ts))
+    pending = sum(r[-1].startswith("pending") for r in rows)
+    return "; ".join(out) + f" ({pending} of its {len(rows)} rows pending)."
+
+
 def reference() -> str:
     """The experts' references: mean, spread, episodes and standard error on the scale (results/expert_returns.json)."""
     refs = json.loads((ROOT / "results" / "expert_returns.json").read_text())
@@ -380,7 +395,7 @@ BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget
           "over-tasks": over_tasks, "reference": reference, "secondary": secondary,
           "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
           "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "ceiling": ceiling, "power": power_summary,
-          "holdout": holdout}
+          "holdout": holdout, "guard": guard}
 
 
 def rendered(text: str) -> str:

@@ -1,6 +1,7 @@
 """The mixture study's rows (reproduction/mixtures.py): the pre-registered comparisons, from the aggregates."""
 
 import json
+import re
 import shutil
 
 import pytest
@@ -66,3 +67,21 @@ def test_the_goal_is_not_met_once_one_of_its_rows_does_not_hold_even_with_others
     assert mx.goal(table) == ("not met, already: the remedy reaches 0.9 of the expert on A does not hold (1 of its 2 "
                               "rows still pending)")
     assert mx.goal([row("A", "the remedy beats BC", "inconclusive"), table[1]]).startswith("pending: 1 of its 2")
+
+
+def test_the_report_sentence_names_each_decided_checkpoint_row_once():
+    """REPORT's guard block (render_docs.guard) from results/mixtures/claims.md: each decided row of the three
+    checkpoint sets under its verdict, its task once, and the count of pending rows as the table has it."""
+    from reproduction import render_docs
+
+    text, table = render_docs.guard(), mx.rows()
+    decided = [r for r in table if r[0].startswith("Fig. 6 checkpoints") and r[1] in (
+        "the remedy reaches 0.9 of the expert", "the remedy beats SMILE", "the remedy beats SMILE w/o filtering",
+        "the remedy beats BC") and not r[5].startswith("pending")]
+    clauses = dict(c.split(": ", 1) for c in text.split(" (")[0].split("; "))
+    for data, claim, *_, verdict in decided:
+        said = clauses[claim.removeprefix("the remedy ")]
+        task = data.split(", ")[-1].removesuffix("-v4")
+        assert any(part.startswith(f"{verdict} on") and task in part.split(" on ", 1)[1].split(", ")
+                   for part in re.split(r", (?=holds|level|inconclusive|does not hold)", said)), (claim, task, said)
+    assert text.endswith(f"({sum(r[5].startswith('pending') for r in table)} of its {len(table)} rows pending).")

@@ -720,6 +720,8 @@ def test_the_claims_table_says_what_ran_and_no_holds_is_a_tautology():
     assert humanoid and humanoid[0].endswith(", 4 seeds)")  # a thin cell says so: 4 seeds of SMILE on Humanoid
     collapse = [r for r in rows if "collapses to near random" in r[0]]  # Tab. 2: where D emptied, else the share left
     assert collapse and all(("; D emptied" in r[2]) != ("; judged at the cap, " in r[2]) for r in collapse)
+    reacher = [r for r in collapse if "on Reacher-v4" in r[0]]  # its runs stopped with D empty, before the cap
+    assert reacher and all(r[2].endswith("; D emptied") for r in reacher)  # once "judged at the cap, 0% of D left"
     headline = (ex.ROOT / "README.md").read_text()
     assert "| naive SPL (fixed 0.01, ours) collapses to near random (Tab. 2" in headline
     assert all(re.search(r"\| 2e\+07 samples \(Reacher: [0-9.e+-]+\) \|", line) for line in headline.splitlines()
