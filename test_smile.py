@@ -696,6 +696,22 @@ def test_decision_z_is_the_mean_decision_over_its_batch_means_error():
     assert abs(float(z_rep[0])) < abs(naive[0]) / 3
 
 
+def test_decision_z_at_its_edges():
+    """decision_z's edges against the loop: a trajectory of exactly two full batches (50 samples) is read by batches,
+    one of 49 sample by sample; a threshold one below T leaves a single t' above it; without the t' = 0 candidate
+    the best t' at or below the threshold comes from 1..threshold (here t' = 0 leads every curve)."""
+    gen = torch.Generator().manual_seed(1)
+    traj_id = torch.repeat_interleave(torch.arange(3), torch.tensor([50, 49, 60]))
+    Q = torch.randn(len(traj_id), 11, generator=gen)
+    Q[:, 0] += 0.5
+    no_t0 = torch.cat([torch.full((len(Q), 1), -1e9), Q[:, 1:]], 1)  # the loop's way of leaving t' = 0 out
+    for z, want in [(smile.decision_z(Q, traj_id, 3), reference_decision_z(Q, traj_id)),
+                    (smile.decision_z(Q, traj_id, 3, threshold=9), reference_decision_z(Q, traj_id, threshold=9)),
+                    (smile.decision_z(Q, traj_id, 3, t0_candidate=False), reference_decision_z(no_t0, traj_id))]:
+        np.testing.assert_allclose(z.numpy(), want, rtol=1e-6)
+    assert not np.allclose(reference_decision_z(no_t0, traj_id), reference_decision_z(Q, traj_id))
+
+
 def test_the_confidence_guard_drops_only_clear_decisions(monkeypatch):
     """--filter-confidence Z: a trajectory at t(tau) <= 1 is dropped only when its decision_z >= Z; off (None, the
     paper's rule) every t(tau) <= 1 goes, whatever its z."""

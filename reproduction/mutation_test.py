@@ -1,4 +1,4 @@
-"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about 35 minutes of one core).
+"""Mutation testing of smile.py's method with mutmut 3 (not part of CI; about 40 minutes of one core).
 
     pip install mutmut==3.8.1
     python -m reproduction.mutation_test            # mutate the method functions, run test_smile.py on each mutant
