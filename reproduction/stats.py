@@ -536,6 +536,9 @@ def second_half(agg: dict) -> list:
     return [p["return_mean"] for p in agg["progress"] if p["samples"] >= end / 2]
 
 
+SENSITIVITY_POINTS = 6  # steadier's neighbouring choices: 3^6 = 729 at most
+
+
 def second_half_fractions(agg: dict) -> np.ndarray:
     """Where a run's second-half evaluations sit, as fractions of its end (its last samples, or its cut)."""
     end = agg.get("window_end", agg["progress"][-1]["samples"])
@@ -572,7 +575,8 @@ def steadier(runs_a: list, runs_b: list, env: str) -> dict:
     spread), when that is below MARGIN: a margin larger than both spreads would call any two runs level.
     "b_near_random" marks a B whose mean score is below NEAR_RANDOM: being steadier than a method that did not learn
     says little. "sensitivity": the verdicts when each matched evaluation of the more often evaluated runs moves to
-    a neighbour (one before or after, every combination), {verdict: how many of those choices give it}."""
+    a neighbour (one before or after, every combination), {verdict: how many of those choices give it}; empty
+    where no run is evaluated more often, or at more than SENSITIVITY_POINTS points (3^points choices)."""
     runs_a, runs_b, budget = comparable(runs_a, runs_b)
     if runs_a is None:
         return {"n": (0, 0), "d": float("nan"), "ci": (float("nan"),) * 2, "p": float("nan"), "spread_a": float("nan"),
@@ -591,10 +595,9 @@ def steadier(runs_a: list, runs_b: list, env: str) -> dict:
         return xa, xb, margin, (d, lo, hi), difference_verdict(lo, hi, min(len(runs_a), len(runs_b)), margin)
 
     xa, xb, margin, (d, lo, hi), verdict_ = judged()
-    sensitivity = {}
-    for shifts in itertools.product((-1, 0, 1), repeat=points):
-        if any(shifts) and all(matched_points(r, fractions, shifts) is not None
-                               for r in (*runs_a, *runs_b) if len(second_half(r)) > points):
+    sensitivity, denser = {}, [r for r in (*runs_a, *runs_b) if len(second_half(r)) > points]
+    for shifts in itertools.product((-1, 0, 1), repeat=points) if denser and points <= SENSITIVITY_POINTS else ():
+        if any(shifts) and all(matched_points(r, fractions, shifts) is not None for r in denser):
             v = judged(list(shifts))[-1]
             sensitivity[v] = sensitivity.get(v, 0) + 1
     b_score = float(np.mean(normalised([run_score(r) for r in runs_b], env, expert)))

@@ -549,6 +549,8 @@ def test_steadier_matches_the_fractions_of_each_budget_and_counts_the_neighbouri
     assert res["sensitivity"].get("does not hold", 0) > 8 and "does not hold at" in stats.sensitivity_note(res)
     lumpy = [{**r, "progress": r["progress"][:40] + r["progress"][-1:]} for r in a]  # 0.96 and 1.00: one nearest
     assert stats.matched_points(lumpy[0], res["fractions"]) == [7, 8, 8] and stats.steadier(lumpy, b, "X")["points"] == 3
+    same = stats.steadier(a, a, "X")  # as often evaluated (32 points): no neighbouring choice, and no 3^32 loop
+    assert same["points"] == 33 and same["sensitivity"] == {} and same["verdict"] == "level"
     evenly = [stats.second_half(r) for r in a]  # the former rule: the first, middle and last of the second half
     assert np.mean([np.std(np.array(x)[[0, 16, 32]] / 1000) for x in evenly]) > 0.1
 
