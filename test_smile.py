@@ -725,6 +725,17 @@ def test_the_confidence_guard_drops_only_clear_decisions(monkeypatch):
     assert smile.Args().filter_confidence is None  # off by default: the paper's rule
 
 
+def test_the_guard_reads_the_filters_own_threshold_and_candidates(monkeypatch):
+    """decision_z is asked about the filter's threshold and its t' = 0 candidate, as passed (not their defaults)."""
+    seen = []
+    monkeypatch.setattr(smile, "decision_z", lambda Q, tid, n, threshold, t0_candidate:
+                        seen.append((threshold, t0_candidate)) or torch.zeros(n, dtype=torch.float64))
+    obs, act, traj_id, sigmas = steps_data([0, 1, 0, 1, 3, 4])
+    smile.self_motivated_filter(ConstantDenoiser(), zero_policy, obs, act, traj_id, torch.ones(6, dtype=torch.bool),
+                                sigmas, 2, 1, False, 2.0)
+    assert seen == [(2, False)]
+
+
 def test_the_filter_notes_when_it_decides_on_little(monkeypatch):
     """self_motivated_step returns a one-line note when more than half of D's decisions lie within 2 standard errors
     of a tie, and nothing otherwise; the note changes nothing in the state."""
