@@ -4,16 +4,24 @@ same files (results/main5/runs/).
 
     python -m reproduction.mixtures          # writes results/mixtures/claims.md
     python -m reproduction.mixtures --check  # exit 1 when the committed claims.md is not its rendering
+    python -m reproduction.mixtures --notes runs/mixtures/logs  # first: the filter's notes from the launcher's logs
+
+smile.py prints its filter note (most of D's decisions lie within their noise) to the run's output only; --notes
+keeps each landed run's notes, with the SHA-256 of the log they come from, in results/mixtures/notes.json.
 
 A row counts only at the seeds the pre-registration names (SEEDS); until then it says how many have landed.
 """
 
 import argparse
+import json
+import re
+import statistics
 import sys
 from pathlib import Path
 
 
 from plumbing import record
+from plumbing.below import provenance
 from plumbing.record import ROOT
 from reproduction import stats
 
@@ -31,6 +39,7 @@ MIXTURES = [(f"Fig. 6 checkpoints, {env}", env, "mix_checkpoints", {m: MAIN5 / "
 NOISE = [("noise, Hopper-v4 (main draw)", "Hopper-v4", "mix_noise", MAIN5 / "main" / "Hopper-v4"),
          ("noise, HalfCheetah-v4 (second draw)", "HalfCheetah-v4", "mix_noise_table2", MAIN5 / "spl" / "HalfCheetah-v4"),
          ("noise, Walker2d-v4 (second draw)", "Walker2d-v4", "mix_noise_table2", MAIN5 / "spl" / "Walker2d-v4")]
+NOTE = re.compile(r"note: filter pass at iteration (\d+): for (\d+) of the (\d+) trajectories in D")
 NAMES = {"smile": "SMILE", "smile_no_filter": "SMILE w/o filtering", "bc": "BC", "ileed": "ILEED"}
 
 
@@ -108,6 +117,62 @@ def goal(table: list) -> str:
     return "met" if not missed else f"not met: {len(missed)} of its {len(need)} rows do not hold: " + "; ".join(missed)
 
 
+def collect_notes(logs: Path) -> dict:
+    """results/mixtures/notes.json with every landed run's filter notes read from its launcher log in `logs` (named
+    <group>_<env>_<method>_seed<k>.log): its provenance, the log's SHA-256, and each note's pass and count. A run
+    whose log is gone keeps what was read before."""
+    path = OUT / "notes.json"
+    known = (record.read_json(path) or {}).get("runs", {})
+    for agg in sorted((OUT / "runs").glob("*/*/*_seed*.json")):
+        name = str(agg.relative_to(OUT / "runs").with_suffix(""))
+        log = Path(logs) / (name.replace("/", "_") + ".log")
+        if not log.is_file():
+            continue
+        run = record.read_json(agg)
+        lines = log.read_bytes().decode(errors="replace").replace("\r", "\n").splitlines()
+        known[name] = {**{k: run[k] for k in ("command", "seed", "git_commit", "dataset_sha256")},
+                       "log": f"runs/mixtures/logs/{log.name}", "log_sha256": provenance.file_sha256(log),
+                       "notes": [dict(zip(("iteration", "unclear", "in_d"), map(int, m.groups())))
+                                 for m in map(NOTE.match, lines) if m]}
+    record.write_text(path, json.dumps({"runs": dict(sorted(known.items()))}, indent=1) + "\n")
+    return known
+
+
+def note_rows() -> list:
+    """Per data set and method: (set, method, runs, runs with a note, first note's passes, the set's reach row)."""
+    runs = (record.read_json(OUT / "notes.json") or {}).get("runs", {})
+    reach = {r[0]: f"{r[1].removeprefix('the remedy ')}: {r[2].split(' (')[0]}, {r[5]}" for r in rows()
+             if "reaches" in r[1] and not r[5].startswith("pending")}
+    sets = [(label, group, env) for label, env, group, _ in MIXTURES] + [(label, g, env) for label, env, g, _ in NOISE]
+    out = []
+    for label, group, env in sets:
+        for method in (REMEDY, "smile"):
+            mine = {k: v for k, v in runs.items() if re.fullmatch(f"{group}/{env}/{method}_seed\\d+", k)}
+            if mine:
+                first = sorted(v["notes"][0]["iteration"] for v in mine.values() if v["notes"])
+                out.append((label, "the remedy" if method == REMEDY else "SMILE", len(mine),
+                            sum(bool(v["notes"]) for v in mine.values()), ", ".join(map(str, first)) or "-",
+                            reach.get(label, "pending") if method == REMEDY else ""))
+    return out
+
+
+def final_d_rows() -> list:
+    """Per mixture whose runs have all landed, for SMILE, the remedy and SMILE w/o filtering (all of the data): D's
+    trajectories at the end (median over seeds) and the mean return of their demonstrators as a share of the
+    expert's (mean over seeds; the labels are read here, after the runs, never in training)."""
+    out = []
+    for label, env, group, rivals in MIXTURES:
+        sides = [("SMILE", load(rivals["smile"], "smile")), ("the remedy", load(OUT / "runs" / group / env, REMEDY)),
+                 ("SMILE w/o filtering", load(rivals["smile_no_filter"], "smile_no_filter"))]
+        if any(len(runs) < SEEDS for _, runs in sides):
+            continue
+        for who, runs in sides:
+            kept = [r["summary"].get("kept_trajectories") or range(len(r["traj_returns"])) for r in runs]
+            share = [sum(r["traj_returns"][k] for k in ks) / len(ks) / r["expert_return"] for r, ks in zip(runs, kept)]
+            out.append((label, who, f"{statistics.median(map(len, kept)):g} of {len(runs[0]['traj_returns'])}",
+                        f"{statistics.fmean(share):.2f}"))
+    return out
+
 def render() -> str:
     table = rows()
     lines = ["# Mixture study: the pre-registered rows", "",
@@ -119,13 +184,37 @@ def render() -> str:
              f"filtering; on every noise set it is no worse than SMILE): {goal(table)}.", "",
              "| data set | claim | measure | 95% interval | power | verdict |", "|---|---|---|---|---|---|"]
     lines += ["| " + " | ".join(r) + " |" for r in table]
+    kept = final_d_rows()
+    if kept:
+        lines += ["", "**What each filter left in D.** Not pre-registered; the demonstrators' returns are read here, "
+                  "after the runs, never in training.", "",
+                  "| data set | run | trajectories in D at the end (median) | their mean return, share of the expert's |",
+                  "|---|---|---|---|"]
+        lines += ["| " + " | ".join(r) + " |" for r in kept]
+    notes = note_rows()
+    if notes:
+        lines += ["", "**The filter's note.** smile.py notes once per run when more than half of D's decisions lie "
+                  "within 2 standard errors of their noise (`smile.decision_z`), meaning the filter decides on little. "
+                  "Not pre-registered as a claim: how often it spoke in the study's runs, read from their logs "
+                  "([notes.json](notes.json)), beside whether the filter reached its target.", "",
+                  "| data set | run | runs | runs with the note | first note at iteration | the remedy's target |",
+                  "|---|---|---|---|---|---|"]
+        lines += ["| " + " | ".join(map(str, r)) + " |" for r in notes]
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="exit 1 when results/mixtures/claims.md is not its rendering")
+    ap.add_argument("--notes", metavar="LOGS", type=Path,
+                    help="first read the filter's notes from the launcher's logs (runs/mixtures/logs of the checkout "
+                         "that ran them) into results/mixtures/notes.json")
     a = ap.parse_args(argv)
+    if a.notes is not None:
+        if not a.notes.is_dir():
+            print(f"error: --notes {a.notes}: no such folder (the launcher's runs/mixtures/logs)", file=sys.stderr)
+            return 2
+        print(f"read the notes of {len(collect_notes(a.notes))} runs", file=sys.stderr)
     text, path = render(), OUT / "claims.md"
     if a.check:
         same = path.exists() and path.read_text() == text

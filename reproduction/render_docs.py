@@ -108,7 +108,7 @@ def findings() -> str:
         f"- **Fig. 6, checkpoints** (the paper: SMILE learns the expert and beats the others on most tasks): it does "
         f"not reach the expert on "
         f"{listing(where('^Fig. 6: SMILE reaches the expert from checkpoint demonstrations on {t}$', 'does not hold'))}"
-        f". Against the online baselines: {checkpoints(('GAIL', 'RIL-Co'))}",
+        f"; the label-free guard below does not fix it.",
         f"- **The filter** drops noisier demonstrations than it keeps on "
         f"{listing(where('^Fig. 3: the filter drops noisier demonstrations than it keeps on {t}$', 'holds'))}, but "
         f"ends without a noise-free one on "
@@ -231,20 +231,62 @@ def checkpoints(methods=("SMILE w/o filtering", "BC", "ILEED", "COIL", "GAIL", "
     return " ".join(out)
 
 
-def guard(sets: str = "Fig. 6 checkpoints") -> str:
-    """The mixture study's decided rows on Fig. 6's three checkpoint sets (results/mixtures/claims.md), a clause per
-    claim, and how many of the study's rows are still pending."""
-    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in
-            (ROOT / "results" / "mixtures" / "claims.md").read_text().splitlines() if line.startswith("| ")][1:]
-    out = []
-    for claim in ("reaches 0.9 of the expert", "beats SMILE", "beats SMILE w/o filtering", "beats BC"):
-        tasks = {v: [data.split(", ")[-1].removesuffix("-v4") for data, name, *_, verdict in rows
-                     if data.startswith(sets) and name == f"the remedy {claim}" and verdict == v]
-                 for v in ("holds", "level", "inconclusive", "does not hold")}
-        out.append(f"{claim}: " + ", ".join(f"{v} on {', '.join(ts)}" for v, ts in tasks.items() if ts))
-    pending = sum(r[-1].startswith("pending") for r in rows)
-    return "; ".join(out) + f" ({pending} of its {len(rows)} rows pending)."
+def guard() -> str:
+    """REPORT's sentence on the mixture study (reproduction/mixtures.py, from the committed aggregates): the goal's
+    verdict, then each decided row of its claims under its verdict (the reach rows with their intervals), and how
+    many rows are still pending."""
+    from reproduction import mixtures
 
+    table = mixtures.rows()
+    out = []
+    for claim in (f"reaches {mixtures.GOAL} of the expert", "beats SMILE", "beats SMILE w/o filtering", "beats BC",
+                  "is no worse than SMILE"):
+        mine = [r for r in table if r[1] == f"the remedy {claim}" and not r[5].startswith("pending")]
+        said = lambda r: study_name(r[0]) + (f" ({r[2].split(' ')[0]} {r[3]})" if "reaches" in claim else "")  # noqa: E731
+        parts = [f"{v} on {', '.join(said(r) for r in mine if r[5] == v)}"
+                 for v in ("holds", "level", "inconclusive", "does not hold") if any(r[5] == v for r in mine)]
+        if parts:
+            out.append(f"{claim}: {', '.join(parts)}")
+    pending = sum(r[5].startswith("pending") for r in table)
+    return (f"its goal is {mixtures.goal(table).split(':')[0]}; " + "; ".join(out)
+            + f" ({pending} of its {len(table)} rows pending).")
+
+def study_name(label: str) -> str:
+    """A mixture study's data set as prose: "Fig. 6 checkpoints, Hopper-v4" -> "Hopper", "medium-expert, Hopper-v4"
+    -> "Hopper (medium-expert)", "noise, Hopper-v4 (main draw)" -> "Hopper (noise)"."""
+    kind, task = label.split(" (")[0].split(", ")
+    task = task.removesuffix("-v4")
+    kind = kind.replace(" run's checkpoints", "")
+    return task if kind == "Fig. 6 checkpoints" else f"{task} ({kind})"
+
+def flag() -> str:
+    """README's word on --filter-confidence 2: the mixture study's goal, the reach rows with their intervals and the
+    noise rows (reproduction/mixtures.py, from the committed aggregates)."""
+    from reproduction import mixtures
+
+    table = mixtures.rows()
+    decided = [r for r in table if not r[5].startswith("pending")]
+    reach = [r for r in decided if r[1] == f"the remedy reaches {mixtures.GOAL} of the expert"]
+    noise = [r for r in decided if r[1] == "the remedy is no worse than SMILE"]
+    return (f"Its pre-registered goal is {mixtures.goal(table).split(':')[0]} "
+            f"([results/mixtures/](results/mixtures/claims.md), {mixtures.SEEDS} seeds, 2e7 samples): it reached "
+            + ", ".join(f"{r[2].split(' ')[0]} {r[3]} ({study_name(r[0])})" for r in reach)
+            + f" of the expert ({mixtures.GOAL} needed; unnamed sets are Fig. 6's checkpoints); no worse than SMILE on "
+            f"noise data: "
+            + (", ".join(f"{r[5]} on {study_name(r[0])}" for r in noise) or "pending") + ".")
+
+def notes() -> str:
+    """REPORT's sentence on smile.py's filter note in the study's runs (mixtures.note_rows): on how many data sets it
+    matched the outcome, speaking in every run where the remedy fell short of its target and in none where it met it."""
+    from reproduction import mixtures
+
+    judged = [(label, spoke == runs, verdict.endswith("holds") and not verdict.endswith("not hold"))
+              for label, who, runs, spoke, _, verdict in mixtures.note_rows()
+              if who == "the remedy" and verdict != "pending" and spoke in (0, runs)]
+    wrong = [f"{'spoke' if spoke else 'was silent'} on {study_name(label)}" for label, spoke, met in judged if spoke == met]
+    mixed = sum(who == "the remedy" and spoke not in (0, runs) for _, who, runs, spoke, *_ in mixtures.note_rows())
+    return (f"it matched the outcome on {len(judged) - len(wrong)} of {len(judged)} data sets"
+            + (f" (it {', '.join(wrong)})" if wrong else "") + (f"; it spoke in some runs only on {mixed}" if mixed else ""))
 
 def reference() -> str:
     """The experts' references: mean, spread, episodes and standard error on the scale (results/expert_returns.json)."""
@@ -395,7 +437,7 @@ BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget
           "over-tasks": over_tasks, "reference": reference, "secondary": secondary,
           "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
           "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "ceiling": ceiling, "power": power_summary,
-          "holdout": holdout, "guard": guard}
+          "holdout": holdout, "guard": guard, "flag": flag, "notes": notes}
 
 
 def rendered(text: str) -> str:
