@@ -173,6 +173,7 @@ def final_d_rows() -> list:
                         f"{statistics.fmean(share):.2f}"))
     return out
 
+
 def render() -> str:
     table = rows()
     lines = ["# Mixture study: the pre-registered rows", "",

@@ -251,6 +251,7 @@ def guard() -> str:
     return (f"its goal is {mixtures.goal(table).split(':')[0]}; " + "; ".join(out)
             + f" ({pending} of its {len(table)} rows pending).")
 
+
 def study_name(label: str) -> str:
     """A mixture study's data set as prose: "Fig. 6 checkpoints, Hopper-v4" -> "Hopper", "medium-expert, Hopper-v4"
     -> "Hopper (medium-expert)", "noise, Hopper-v4 (main draw)" -> "Hopper (noise)"."""
@@ -258,6 +259,7 @@ def study_name(label: str) -> str:
     task = task.removesuffix("-v4")
     kind = kind.replace(" run's checkpoints", "")
     return task if kind == "Fig. 6 checkpoints" else f"{task} ({kind})"
+
 
 def flag() -> str:
     """README's word on --filter-confidence 2: the mixture study's goal, the reach rows with their intervals and the
@@ -275,18 +277,20 @@ def flag() -> str:
             f"noise data: "
             + (", ".join(f"{r[5]} on {study_name(r[0])}" for r in noise) or "pending") + ".")
 
+
 def notes() -> str:
     """REPORT's sentence on smile.py's filter note in the study's runs (mixtures.note_rows): on how many data sets it
     matched the outcome, speaking in every run where the remedy fell short of its target and in none where it met it."""
     from reproduction import mixtures
 
-    judged = [(label, spoke == runs, verdict.endswith("holds") and not verdict.endswith("not hold"))
+    judged = [(label, spoke == runs, verdict.endswith(", holds"))
               for label, who, runs, spoke, _, verdict in mixtures.note_rows()
               if who == "the remedy" and verdict != "pending" and spoke in (0, runs)]
     wrong = [f"{'spoke' if spoke else 'was silent'} on {study_name(label)}" for label, spoke, met in judged if spoke == met]
     mixed = sum(who == "the remedy" and spoke not in (0, runs) for _, who, runs, spoke, *_ in mixtures.note_rows())
     return (f"it matched the outcome on {len(judged) - len(wrong)} of {len(judged)} data sets"
             + (f" (it {', '.join(wrong)})" if wrong else "") + (f"; it spoke in some runs only on {mixed}" if mixed else ""))
+
 
 def reference() -> str:
     """The experts' references: mean, spread, episodes and standard error on the scale (results/expert_returns.json)."""
