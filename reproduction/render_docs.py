@@ -108,7 +108,7 @@ def findings() -> str:
         f"- **Fig. 6, checkpoints** (the paper: SMILE learns the expert and beats the others on most tasks): it does "
         f"not reach the expert on "
         f"{listing(where('^Fig. 6: SMILE reaches the expert from checkpoint demonstrations on {t}$', 'does not hold'))}"
-        f"; the label-free guard below does not fix it.",
+        f"{fig6_guard()}.",
         f"- **The filter** drops noisier demonstrations than it keeps on "
         f"{listing(where('^Fig. 3: the filter drops noisier demonstrations than it keeps on {t}$', 'holds'))}, but "
         f"ends without a noise-free one on "
@@ -252,6 +252,18 @@ def guard() -> str:
             + f" ({pending} of its {len(table)} rows pending).")
 
 
+
+def fig6_guard() -> str:
+    """The findings' clause on the guard: whether it brought any checkpoint set to the study's goal."""
+    from reproduction import mixtures
+
+    reach = [r for r in mixtures.rows() if r[0].startswith("Fig. 6") and r[1].startswith("the remedy reaches")]
+    if any(r[5].startswith("pending") for r in reach):
+        return ""
+    fixed = [study_name(r[0]) for r in reach if r[5] == "holds"]
+    return (f"; the label-free guard `--filter-confidence 2` brings {listing(fixed)} to {mixtures.GOAL} of the expert"
+            if fixed else f"; the label-free guard `--filter-confidence 2` brings none to {mixtures.GOAL} of the expert")
+
 def study_name(label: str) -> str:
     """A mixture study's data set as prose: "Fig. 6 checkpoints, Hopper-v4" -> "Hopper", "medium-expert, Hopper-v4"
     -> "Hopper (medium-expert)", "noise, Hopper-v4 (main draw)" -> "Hopper (noise)"."""
@@ -270,12 +282,19 @@ def flag() -> str:
     decided = [r for r in table if not r[5].startswith("pending")]
     reach = [r for r in decided if r[1] == f"the remedy reaches {mixtures.GOAL} of the expert"]
     noise = [r for r in decided if r[1] == "the remedy is no worse than SMILE"]
-    return (f"Its pre-registered goal is {mixtures.goal(table).split(':')[0]} "
-            f"([results/mixtures/](results/mixtures/claims.md), {mixtures.SEEDS} seeds, 2e7 samples): it reached "
-            + ", ".join(f"{r[2].split(' ')[0]} {r[3]} ({study_name(r[0])})" for r in reach)
-            + f" of the expert ({mixtures.GOAL} needed; unnamed sets are Fig. 6's checkpoints); no worse than SMILE on "
-            f"noise data: "
-            + (", ".join(f"{r[5]} on {study_name(r[0])}" for r in noise) or "pending") + ".")
+    helped = {r[0]: r[5] == "holds" for r in decided if r[1] == "the remedy beats SMILE"}
+    left = {label: n.split(" ")[0] for label, who, n, _ in mixtures.final_d_rows() if who == "SMILE" and label in helped}
+    out = (f"Its pre-registered goal is {mixtures.goal(table).split(':')[0]} "
+           f"([results/mixtures/](results/mixtures/claims.md), {mixtures.SEEDS} seeds, 2e7 samples): it reached "
+           + ", ".join(f"{r[2].split(' ')[0]} {r[3]} ({study_name(r[0])})" for r in reach)
+           + f" of the expert ({mixtures.GOAL} needed; unnamed sets are Fig. 6's checkpoints); no worse than SMILE on "
+           f"noise data: " + (", ".join(f"{r[5]} on {study_name(r[0])}" for r in noise) or "pending") + ".")
+    if left:
+        out += (' "Beats SMILE" holds on ' + (", ".join(study_name(k) for k in left if helped[k]) or "no set")
+                + " and not on " + (", ".join(study_name(k) for k in left if not helped[k]) or "any other")
+                + "; SMILE's filter had left "
+                + ", ".join(f"{n} ({study_name(k)})" for k, n in left.items()) + " trajectories in D (median).")
+    return out
 
 
 def notes() -> str:

@@ -94,6 +94,11 @@ def test_the_report_and_readme_sentences_name_each_decided_row_once_with_the_rea
         if r[1] == "the remedy reaches 0.9 of the expert" and not r[5].startswith("pending"):
             assert f"{r[2].split(' ')[0]} {r[3]}" in text and f"{r[2].split(' ')[0]} {r[3]}" in readme
     assert text.endswith(f"({sum(r[5].startswith('pending') for r in table)} of its {len(table)} rows pending).")
+    for label, who, n, _ in mx.final_d_rows():  # README's hint: how much of D SMILE's own filter left
+        assert who != "SMILE" or f"{n.split(' ')[0]} ({render_docs.study_name(label)})" in readme
+    reached = [r for r in table if r[0].startswith("Fig. 6") and r[1] == "the remedy reaches 0.9 of the expert"]
+    if all(r[5] == "does not hold" for r in reached):
+        assert render_docs.fig6_guard().endswith("brings none to 0.9 of the expert")
 
 
 def test_the_study_names_are_short_and_distinct():
