@@ -253,6 +253,18 @@ def guard() -> str:
 
 
 
+HYPOTHESES = {"a": "(a) resolution: t(tau) ties, the late drops are noise", "b": "(b) distance, not direction",
+              "c": "(c) saturation", "d": "(d) fit"}  # results/mixtures/PREREGISTRATION.md, part 1
+
+
+def mechanism() -> str:
+    """The mixture probe's verdict on each pre-registered hypothesis (results/mixtures/mechanism.md's first table)."""
+    text = (ROOT / "results" / "mixtures" / "mechanism.md").read_text()
+    first_table = text.split("\n| ", 1)[1].split("\n\n")[0].splitlines()[2:]
+    verdicts = {cells[0]: cells[-1] for cells in ([c.strip() for c in line.strip("|").split("|")] for line in first_table)
+                if cells[0]}
+    return "; ".join(f"{HYPOTHESES[h]}: {v}" for h, v in verdicts.items())
+
 def fig6_guard() -> str:
     """The findings' clause on the guard: whether it brought any checkpoint set to the study's goal."""
     from reproduction import mixtures
@@ -460,7 +472,8 @@ BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget
           "over-tasks": over_tasks, "reference": reference, "secondary": secondary,
           "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
           "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "ceiling": ceiling, "power": power_summary,
-          "holdout": holdout, "guard": guard, "flag": flag, "notes": notes}
+          "holdout": holdout, "guard": guard, "flag": flag, "notes": notes,
+          "mechanism": mechanism}
 
 
 def rendered(text: str) -> str:

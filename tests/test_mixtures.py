@@ -168,3 +168,14 @@ def test_the_notes_come_from_each_landed_runs_log_and_outlive_it(study, tmp_path
     mx.collect_notes(logs)  # the logs are gone: what was read stays
     assert json.loads((tmp_path / "notes.json").read_text())["runs"] == runs
     assert mx.main(["--notes", str(tmp_path / "nowhere")]) == 2
+
+
+def test_the_mechanism_sentence_gives_each_hypothesis_its_verdict_from_the_probe():
+    """render_docs.mechanism: each hypothesis of mechanism.md's first table once, with that table's verdict."""
+    from reproduction import render_docs
+
+    rows = [line.strip("|").split("|") for line in (mx.OUT / "mechanism.md").read_text().splitlines()
+            if re.match(r"\| [a-d] \|", line)]
+    said = dict(part.rsplit(": ", 1) for part in render_docs.mechanism().split("; "))
+    assert said == {render_docs.HYPOTHESES[r[0].strip()]: r[-1].strip() for r in rows}
+    assert len(said) == 4 and said[render_docs.HYPOTHESES["a"]] == "holds"
