@@ -176,11 +176,14 @@ def final_d_rows() -> list:
 
 def render() -> str:
     table = rows()
+    commits = sorted({r["git_commit"][:7] for agg in (OUT / "runs").glob("*/*/*_seed*.json")
+                      if (r := record.read_json(agg))})
     lines = ["# Mixture study: the pre-registered rows", "",
              "Rendered by `python -m reproduction.mixtures` from the committed aggregates, by the rule of "
              "[PREREGISTRATION.md](PREREGISTRATION.md) (reproduction/stats.py: second-half normalised score, 95% Welch "
              f"intervals, margin ±{stats.MARGIN}). The remedy is `smile.py --filter-confidence 2`; 2e7 samples, "
-             f"{SEEDS} seeds. Power: the smallest true effect the cell decides with 80% power.", "",
+             f"{SEEDS} seeds; the study's runs record commit {', '.join(commits) or '(none yet)'}. Power: the smallest "
+             "true effect the cell decides with 80% power.", "",
              f"**The goal** (on every mixture the remedy reaches {GOAL} of the expert and beats BC and SMILE w/o "
              f"filtering; on every noise set it is no worse than SMILE): {goal(table)}.", "",
              "| data set | claim | measure | 95% interval | power | verdict |", "|---|---|---|---|---|---|"]
