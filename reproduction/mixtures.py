@@ -156,6 +156,19 @@ def note_rows() -> list:
     return out
 
 
+def note_match(table: list) -> str:
+    """On how many data sets the note matched the outcome (note_rows): it spoke in every run where the remedy fell
+    short of its target, or in none where it met it; sets where it spoke in some runs only are counted apart."""
+    mine = [r for r in table if r[1] == "the remedy" and r[5] != "pending"]
+    judged = [(label, spoke == runs, verdict.endswith(", holds")) for label, _, runs, spoke, _, verdict in mine
+              if spoke in (0, runs)]
+    wrong = [f"{'spoke' if spoke else 'was silent'} on {label}" for label, spoke, met in judged if spoke == met]
+    mixed = len(mine) - len(judged)
+    return (f"It matched the outcome on {len(judged) - len(wrong)} of {len(judged)} decided data sets"
+            + (f": it {'; '.join(wrong)}" if wrong else "") + (f"; it spoke in some runs only on {mixed}" if mixed else "")
+            + ".")
+
+
 def final_d_rows() -> list:
     """Per mixture whose runs have all landed, for SMILE, the remedy and SMILE w/o filtering (all of the data): D's
     trajectories at the end (median over seeds) and the mean return of their demonstrators as a share of the
@@ -204,6 +217,7 @@ def render() -> str:
                   "| data set | run | runs | runs with the note | first note at iteration | the remedy's target |",
                   "|---|---|---|---|---|---|"]
         lines += ["| " + " | ".join(map(str, r)) + " |" for r in notes]
+        lines += ["", note_match(notes)]
     return "\n".join(lines) + "\n"
 
 

@@ -309,20 +309,6 @@ def flag() -> str:
     return out
 
 
-def notes() -> str:
-    """REPORT's sentence on smile.py's filter note in the study's runs (mixtures.note_rows): on how many data sets it
-    matched the outcome, speaking in every run where the remedy fell short of its target and in none where it met it."""
-    from reproduction import mixtures
-
-    judged = [(label, spoke == runs, verdict.endswith(", holds"))
-              for label, who, runs, spoke, _, verdict in mixtures.note_rows()
-              if who == "the remedy" and verdict != "pending" and spoke in (0, runs)]
-    wrong = [f"{'spoke' if spoke else 'was silent'} on {study_name(label)}" for label, spoke, met in judged if spoke == met]
-    mixed = sum(who == "the remedy" and spoke not in (0, runs) for _, who, runs, spoke, *_ in mixtures.note_rows())
-    return (f"it matched the outcome on {len(judged) - len(wrong)} of {len(judged)} data sets"
-            + (f" (it {', '.join(wrong)})" if wrong else "") + (f"; it spoke in some runs only on {mixed}" if mixed else ""))
-
-
 def reference() -> str:
     """The experts' references: mean, spread, episodes and standard error on the scale (results/expert_returns.json)."""
     refs = json.loads((ROOT / "results" / "expert_returns.json").read_text())
@@ -472,8 +458,7 @@ BLOCKS = {"headline": headline, "findings": findings, "full-budget": full_budget
           "over-tasks": over_tasks, "reference": reference, "secondary": secondary,
           "table2-by-task": table2_by_task, "table2-reading": table2_reading, "filter-summary": filter_summary,
           "other-figures": other_figures, "checkpoints": checkpoints, "fig7": fig7, "ceiling": ceiling, "power": power_summary,
-          "holdout": holdout, "guard": guard, "flag": flag, "notes": notes,
-          "mechanism": mechanism}
+          "holdout": holdout, "guard": guard, "flag": flag, "mechanism": mechanism}
 
 
 def rendered(text: str) -> str:

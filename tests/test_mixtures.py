@@ -132,19 +132,18 @@ def test_what_each_filter_left_reads_the_final_d_and_its_labels(study, monkeypat
     assert mx.final_d_rows() == []  # waits for every seed
 
 
-def test_the_notes_sentence_counts_where_the_note_matched_the_outcome(monkeypatch):
-    """render_docs.notes: a set matches when the note spoke in every run and the remedy fell short of its target, or
-    in none and it met it; a set where it spoke in some runs only is counted apart."""
-    from reproduction import render_docs
-
-    rows = [("Fig. 6 checkpoints, Hopper-v4", "the remedy", 5, 0, "-", "reaches 0.9 of the expert: 0.370, does not hold"),
-            ("noise, Hopper-v4 (main draw)", "the remedy", 5, 5, "2500", "reaches the expert: 0.999, holds"),
-            ("Fig. 6 checkpoints, HalfCheetah-v4", "the remedy", 5, 5, "15000", "reaches 0.9 of the expert: 0.674, does not hold"),
-            ("Fig. 6 checkpoints, Walker2d-v4", "the remedy", 5, 2, "2500", "reaches 0.9 of the expert: 0.690, does not hold"),
-            ("medium-expert, Hopper-v4", "SMILE", 5, 5, "2500", "")]
-    monkeypatch.setattr(mx, "note_rows", lambda: rows)
-    assert render_docs.notes() == ("it matched the outcome on 1 of 3 data sets (it was silent on Hopper, spoke on "
-                                   "Hopper (noise)); it spoke in some runs only on 1")
+def test_the_notes_sentence_counts_where_the_note_matched_the_outcome():
+    """mixtures.note_match: a set matches when the note spoke in every run and the remedy fell short of its target, or
+    in none and it met it; a set where it spoke in some runs only is counted apart; SMILE's rows and pending sets are
+    not judged."""
+    rows = [("A", "the remedy", 5, 0, "-", "reaches 0.9 of the expert: 0.370, does not hold"),
+            ("B", "the remedy", 5, 5, "2500", "reaches the expert: 0.999, holds"),
+            ("C", "the remedy", 5, 5, "15000", "reaches 0.9 of the expert: 0.674, does not hold"),
+            ("D", "the remedy", 5, 2, "2500", "reaches 0.9 of the expert: 0.690, does not hold"),
+            ("E", "the remedy", 5, 0, "-", "reaches the expert: 0.999, holds"),
+            ("F", "the remedy", 3, 0, "-", "pending"), ("G", "SMILE", 5, 5, "2500", "")]
+    assert mx.note_match(rows) == ("It matched the outcome on 2 of 4 decided data sets: it was silent on A; spoke on "
+                                   "B; it spoke in some runs only on 1.")
 
 def test_the_notes_come_from_each_landed_runs_log_and_outlive_it(study, tmp_path):
     """--notes reads each landed run's filter notes from its launcher log (progress bars' carriage returns
