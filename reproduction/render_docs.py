@@ -248,7 +248,7 @@ def guard() -> str:
         if parts:
             out.append(f"{claim}: {', '.join(parts)}")
     pending = sum(r[5].startswith("pending") for r in table)
-    return (f"its goal is {mixtures.goal(table).split(':')[0]}; " + "; ".join(out)
+    return (f"its goal is {goal_verdict(table)}; " + "; ".join(out)
             + f" ({pending} of its {len(table)} rows pending).")
 
 
@@ -276,6 +276,15 @@ def fig6_guard() -> str:
     return (f"; the label-free guard `--filter-confidence 2` brings {listing(fixed)} to {mixtures.GOAL} of the expert"
             if fixed else f"; the label-free guard `--filter-confidence 2` brings none to {mixtures.GOAL} of the expert")
 
+
+def goal_verdict(table: list) -> str:
+    """The mixture study's goal in a word or three: met, not met, already not met (a row that decides it has failed
+    while others are pending), or pending."""
+    from reproduction import mixtures
+
+    return mixtures.goal(table).split(":")[0].replace("not met, already", "already not met")
+
+
 def study_name(label: str) -> str:
     """A mixture study's data set as prose: "Fig. 6 checkpoints, Hopper-v4" -> "Hopper", "medium-expert, Hopper-v4"
     -> "Hopper (medium-expert)", "noise, Hopper-v4 (main draw)" -> "Hopper (noise)"."""
@@ -296,7 +305,7 @@ def flag() -> str:
     noise = [r for r in decided if r[1] == "the remedy is no worse than SMILE"]
     helped = {r[0]: r[5] == "holds" for r in decided if r[1] == "the remedy beats SMILE"}
     left = {label: n.split(" ")[0] for label, who, n, _ in mixtures.final_d_rows() if who == "SMILE" and label in helped}
-    out = (f"Its pre-registered goal is {mixtures.goal(table).split(':')[0]} "
+    out = (f"Its pre-registered goal is {goal_verdict(table)} "
            f"([results/mixtures/](results/mixtures/claims.md), {mixtures.SEEDS} seeds, 2e7 samples): it reached "
            + ", ".join(f"{r[2].split(' ')[0]} {r[3]} ({study_name(r[0])})" for r in reach)
            + f" of the expert ({mixtures.GOAL} needed; unnamed sets are Fig. 6's checkpoints); no worse than SMILE on "

@@ -76,8 +76,8 @@ def test_the_report_and_readme_sentences_name_each_decided_row_once_with_the_rea
     from reproduction import render_docs
 
     text, readme, table = render_docs.guard(), render_docs.flag(), mx.rows()
-    assert text.startswith(f"its goal is {mx.goal(table).split(':')[0]}; ")
-    assert readme.startswith(f"Its pre-registered goal is {mx.goal(table).split(':')[0]} ")
+    verdict = {"not met, already": "already not met"}.get(mx.goal(table).split(":")[0], mx.goal(table).split(":")[0])
+    assert text.startswith(f"its goal is {verdict}; ") and readme.startswith(f"Its pre-registered goal is {verdict} ")
     clauses = dict(c.split(": ", 1) for c in text.removeprefix("its goal is ").rsplit(" (", 1)[0].split("; ")[1:])
     said = {}
     for claim, listing in clauses.items():
