@@ -265,6 +265,7 @@ def mechanism() -> str:
                 if cells[0]}
     return "; ".join(f"{HYPOTHESES[h]}: {v}" for h, v in verdicts.items())
 
+
 def fig6_guard() -> str:
     """The findings' clause on the guard: whether it brought any checkpoint set to the study's goal."""
     from reproduction import mixtures

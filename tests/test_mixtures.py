@@ -145,6 +145,7 @@ def test_the_notes_sentence_counts_where_the_note_matched_the_outcome():
     assert mx.note_match(rows) == ("It matched the outcome on 2 of 4 decided data sets: it was silent on A; spoke on "
                                    "B; it spoke in some runs only on 1.")
 
+
 def test_the_notes_come_from_each_landed_runs_log_and_outlive_it(study, tmp_path):
     """--notes reads each landed run's filter notes from its launcher log (progress bars' carriage returns
     included), records the log's SHA-256 and the run's provenance, and keeps what it read once the log is gone."""
