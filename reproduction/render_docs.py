@@ -310,7 +310,9 @@ def flag() -> str:
            f"([results/mixtures/](results/mixtures/claims.md), {mixtures.SEEDS} seeds, 2e7 samples): it reached "
            + ", ".join(f"{r[2].split(' ')[0]} {r[3]} ({study_name(r[0])})" for r in reach)
            + f" of the expert ({mixtures.GOAL} needed; unnamed sets are Fig. 6's checkpoints); no worse than SMILE on "
-           f"noise data: " + (", ".join(f"{r[5]} on {study_name(r[0])}" for r in noise) or "pending") + ".")
+           f"noise data: " + ("; ".join(f"{v} on {', '.join(study_name(r[0]) for r in noise if r[5] == v)}"
+                                        for v in ("holds", "inconclusive", "does not hold")
+                                        if any(r[5] == v for r in noise)) or "pending") + ".")
     if left:
         out += (' "Beats SMILE" holds on ' + (", ".join(study_name(k) for k in left if helped[k]) or "no set")
                 + " and not on " + (", ".join(study_name(k) for k in left if not helped[k]) or "any other")
