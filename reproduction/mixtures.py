@@ -138,10 +138,11 @@ def collect_notes(logs: Path) -> dict:
     return known
 
 
-def note_rows() -> list:
-    """Per data set and method: (set, method, runs, runs with a note, first note's passes, the set's reach row)."""
+def note_rows(table: list) -> list:
+    """Per data set and method: (set, method, runs, runs with a note, first note's passes, the set's reach row of
+    the study's table)."""
     runs = (record.read_json(OUT / "notes.json") or {}).get("runs", {})
-    reach = {r[0]: f"{r[1].removeprefix('the remedy ')}: {r[2].split(' (')[0]}, {r[5]}" for r in rows()
+    reach = {r[0]: f"{r[1].removeprefix('the remedy ')}: {r[2].split(' (')[0]}, {r[5]}" for r in table
              if "reaches" in r[1] and not r[5].startswith("pending")}
     sets = [(label, group, env) for label, env, group, _ in MIXTURES] + [(label, g, env) for label, env, g, _ in NOISE]
     out = []
@@ -208,7 +209,7 @@ def render() -> str:
                   "| data set | run | trajectories in D at the end (median) | their mean return, share of the expert's |",
                   "|---|---|---|---|"]
         lines += ["| " + " | ".join(r) + " |" for r in kept]
-    notes = note_rows()
+    notes = note_rows(table)
     if notes:
         lines += ["", "**The filter's note.** smile.py notes once per run when more than half of D's decisions lie "
                   "within 2 standard errors of their noise (`smile.decision_z`), meaning the filter decides on little. "

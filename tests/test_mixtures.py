@@ -161,7 +161,7 @@ def test_the_notes_come_from_each_landed_runs_log_and_outlive_it(study, tmp_path
     first = runs[f"mix_checkpoints/HalfCheetah-v4/{mx.REMEDY}_seed0"]
     assert first["notes"] == [{"iteration": 15000, "unclear": 48, "in_d": 89}] and len(first["log_sha256"]) == 64
     assert first["seed"] == 0 and first["dataset_sha256"] == json.loads((study / f"{mx.REMEDY}_seed0.json").read_text())["dataset_sha256"]
-    assert mx.note_rows() == [("ckpt", "the remedy", 2, 1, "15000",
+    assert mx.note_rows(mx.rows()) == [("ckpt", "the remedy", 2, 1, "15000",
                                "reaches 0.9 of the expert: 0.593, does not hold")]
     shutil.rmtree(logs)
     logs.mkdir()
