@@ -243,14 +243,11 @@ def guard() -> str:
                   "is no worse than SMILE"):
         mine = [r for r in table if r[1] == f"the remedy {claim}" and not r[5].startswith("pending")]
         said = lambda r: study_name(r[0]) + (f" ({r[2].split(' ')[0]} {r[3]})" if "reaches" in claim else "")  # noqa: E731
-        parts = [f"{v} on {', '.join(said(r) for r in mine if r[5] == v)}"
-                 for v in ("holds", "level", "inconclusive", "does not hold") if any(r[5] == v for r in mine)]
-        if parts:
-            out.append(f"{claim}: {', '.join(parts)}")
+        if mine:
+            out.append(f"{claim}: {under_verdicts(mine, said)}")
     pending = sum(r[5].startswith("pending") for r in table)
     return (f"its goal is {goal_verdict(table)}; " + "; ".join(out)
             + f" ({pending} of its {len(table)} rows pending).")
-
 
 
 HYPOTHESES = {"a": "(a) resolution: t(tau) ties, the late drops are noise", "b": "(b) distance, not direction",
@@ -286,6 +283,12 @@ def goal_verdict(table: list) -> str:
     return mixtures.goal(table).split(":")[0].replace("not met, already", "already not met")
 
 
+def under_verdicts(rows: list, name=lambda r: study_name(r[0])) -> str:
+    """The mixture study's rows named under their verdicts: "holds on A, B, inconclusive on C"."""
+    return ", ".join(f"{v} on {', '.join(name(r) for r in rows if r[5] == v)}"
+                     for v in ("holds", "level", "inconclusive", "does not hold") if any(r[5] == v for r in rows))
+
+
 def study_name(label: str) -> str:
     """A mixture study's data set as prose: "Fig. 6 checkpoints, Hopper-v4" -> "Hopper", "medium-expert, Hopper-v4"
     -> "Hopper (medium-expert)", "noise, Hopper-v4 (main draw)" -> "Hopper (noise)"."""
@@ -310,9 +313,7 @@ def flag() -> str:
            f"([results/mixtures/](results/mixtures/claims.md), {mixtures.SEEDS} seeds, 2e7 samples): it reached "
            + ", ".join(f"{r[2].split(' ')[0]} {r[3]} ({study_name(r[0])})" for r in reach)
            + f" of the expert ({mixtures.GOAL} needed; unnamed sets are Fig. 6's checkpoints); no worse than SMILE on "
-           f"noise data: " + ("; ".join(f"{v} on {', '.join(study_name(r[0]) for r in noise if r[5] == v)}"
-                                        for v in ("holds", "inconclusive", "does not hold")
-                                        if any(r[5] == v for r in noise)) or "pending") + ".")
+           f"noise data: " + (under_verdicts(noise) or "pending") + ".")
     if left:
         out += (' "Beats SMILE" holds on ' + (", ".join(study_name(k) for k in left if helped[k]) or "no set")
                 + " and not on " + (", ".join(study_name(k) for k in left if not helped[k]) or "any other")
